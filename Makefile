@@ -1,0 +1,35 @@
+# mcjax: every target that needs the virtualenv depends on it, so a fresh clone needs only
+# `make run` or `make test`.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: venv test test-all run bench lint clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+test-all: $(STAMP)
+	$(BIN)/python -m pytest -q -m ''
+
+run: $(STAMP)
+	$(BIN)/mcjax run sweeps/demo.toml --out results/demo --overwrite
+
+bench: $(STAMP)
+	$(BIN)/mcjax bench traffic
+	$(BIN)/mcjax bench step
+
+lint: $(STAMP)
+	$(BIN)/ruff check mcjax tests analysis
+
+clean:
+	rm -rf $(VENV) results .pytest_cache

@@ -1,0 +1,107 @@
+"""Benchmarks (``mcjax bench ...``): figures measured side by side in one run, never asserted."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from mcjax.config import Config
+from mcjax.distribution import Distribution, cdf_window, inverse_cdf, load_distribution
+
+__all__ = ["bench_traffic", "numpy_traffic_episode"]
+
+
+def _np_interval(p0, v0, a_lo, a_hi, dt, n, v_max):
+    """Reachable position interval by the O(N) speed-profile recursion (straddling Û)."""
+    hi = [p0]
+    lo = [p0]
+    fh = fl = v0
+    for _ in range(n):
+        nh = min(fh + dt * a_hi, v_max)
+        nl = max(fl + dt * a_lo, 0.0)
+        hi.append(hi[-1] + 0.5 * dt * (fh + nh))
+        lo.append(lo[-1] + 0.5 * dt * (fl + nl))
+        fh, fl = nh, nl
+    return np.array(lo), np.array(hi)
+
+
+def numpy_traffic_episode(cfg: Config, dist: Distribution, rng: np.random.Generator) -> dict:
+    """One episode's traffic phase as a plain per-episode Python/numpy loop (the baseline of
+    ``mcjax bench traffic``): sampling, bounds and the three policies' occupancies."""
+    s, t = cfg.scenario, cfg.traffic
+    n_sv, k_steps, n, dt = s.n_svs, s.steps, s.horizon, s.dt_s
+    lo_w, hi_w = cdf_window(dist, *t.lead_acc_window_mps2)
+    x = np.array(s.sv_x0_m, float)
+    v = np.array(s.sv_v0_mps, float)
+    b_lo = np.full(n_sv, min(cfg.estimation.initial_values))
+    b_hi = np.full(n_sv, max(cfg.estimation.initial_values))
+    w = cfg.reachability.worst_case_acc_mps2
+    ell = cfg.vehicle.length_m
+    occ = np.zeros((3, k_steps, n_sv, n + 1, 2))
+    for k in range(k_steps):
+        for sv in range(n_sv):
+            for pi, (a0, a1) in enumerate(((b_lo[sv], b_hi[sv]), (0.0, 0.0), (-w, w))):
+                lo, hi = _np_interval(x[sv], v[sv], a0, a1, dt, n, t.v_adm_mps)
+                occ[pi, k, sv, :, 0] = lo - ell
+                occ[pi, k, sv, :, 1] = hi + ell
+        a = np.empty(n_sv)
+        for sv in range(n_sv):
+            if sv == 0:
+                u = lo_w + (hi_w - lo_w) * rng.random()
+                a[0] = inverse_cdf(dist.xi, dist.cdf, u) if x[0] >= t.lead_trigger_x_m else 0.0
+                if v[0] >= t.speed_cap_mps:
+                    a[0] = 0.0
+            else:
+                ai = float(inverse_cdf(dist.xi, dist.cdf, rng.random()))
+                gap = (x[sv - 1] - x[sv]) / v[sv] if v[sv] > 0 else np.inf
+                brake = v[sv] >= t.speed_cap_mps or gap <= t.follower_time_gap_s
+                a[sv] = -abs(ai) if brake else ai
+        b_lo, b_hi = np.minimum(b_lo, a), np.maximum(b_hi, a)
+        x, v = x + dt * v + 0.5 * dt * dt * a, v + dt * a
+    return {"occupancy": occ}
+
+
+def bench_traffic(cfg: Config, episodes: int = 10_000, loop_episodes: int = 20,
+                  repeats: int = 3) -> dict:
+    """Batched JAX traffic phase vs. the per-episode numpy loop, measured in the same run."""
+    import jax
+
+    from mcjax.montecarlo import POLICIES, traffic_batch
+
+    dist = load_distribution(cfg.distribution)
+    idx = np.arange(episodes)
+    steps = cfg.scenario.steps
+    t0 = time.perf_counter()
+    traffic_batch(cfg, idx[: min(episodes, 8)], POLICIES, dist)  # other shape: warm caches
+    t_small = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    traffic_batch(cfg, idx, POLICIES, dist)
+    t_first = time.perf_counter() - t0
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        traffic_batch(cfg, idx, POLICIES, dist)
+        runs.append(time.perf_counter() - t0)
+    t_batch = min(runs)
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    for _ in range(loop_episodes):
+        numpy_traffic_episode(cfg, dist, rng)
+    t_loop = (time.perf_counter() - t0) / loop_episodes
+    batched = episodes * steps / t_batch
+    looped = steps / t_loop
+    return {
+        "episodes": episodes,
+        "steps": steps,
+        "svs": cfg.scenario.n_svs,
+        "horizon": cfg.scenario.horizon,
+        "policies": len(POLICIES),
+        "devices": jax.local_device_count(),
+        "compile_s": round(max(t_first - t_batch, 0.0) + t_small, 3),
+        "batch_s": round(t_batch, 4),
+        "batched_episode_steps_per_s": round(batched),
+        "loop_episodes": loop_episodes,
+        "looped_episode_steps_per_s": round(looped),
+        "speedup": round(batched / looped, 1),
+    }

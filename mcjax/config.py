@@ -1,0 +1,543 @@
+"""Configuration: frozen, nested dataclasses, loaded from TOML and validated.
+
+One source of truth per parameter. Defaults are the paper's Table I/II values and the
+reference-implementation spec; the ``variant`` preset (``paper`` | ``code``) switches every
+row of the spec's §9 table at once (see :data:`VARIANT_PRESETS`).
+
+Every validation error is a :class:`ConfigError` whose message names the dotted key and the
+offending value, e.g. ``decision.d_min_m = -1.0: must be >= 0``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, get_args, get_origin
+
+__all__ = [
+    "ConfigError",
+    "Config",
+    "ScenarioConfig",
+    "VehicleConfig",
+    "TrafficConfig",
+    "DistributionConfig",
+    "EstimationConfig",
+    "ReachabilityConfig",
+    "DecisionConfig",
+    "NMPCConfig",
+    "BranchConfig",
+    "MetricsConfig",
+    "RunConfig",
+    "VARIANT_PRESETS",
+    "from_dict",
+    "load_config",
+    "apply_overrides",
+    "parse_override",
+    "to_dict",
+    "to_toml",
+    "config_hash",
+]
+
+
+class ConfigError(ValueError):
+    """Invalid configuration; the message names the dotted key and the value."""
+
+
+def _fail(key: str, value: Any, why: str) -> typing.NoReturn:
+    raise ConfigError(f"{key} = {value!r}: {why}")
+
+
+def _check(cond: bool, key: str, value: Any, why: str) -> None:
+    if not cond:
+        _fail(key, value, why)
+
+
+def _finite(key: str, value: float) -> None:
+    _check(math.isfinite(value), key, value, "must be finite")
+
+
+def _positive(key: str, value: float) -> None:
+    _finite(key, value)
+    _check(value > 0, key, value, "must be > 0")
+
+
+def _nonneg(key: str, value: float) -> None:
+    _finite(key, value)
+    _check(value >= 0, key, value, "must be >= 0")
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """Road, horizon and initial states (paper Table I/II, spec §1)."""
+
+    dt_s: float = 0.25  # sampling time T of every model
+    steps: int = 51  # planner calls per episode, k = 0..steps-1 (spec §1.3: 51)
+    horizon: int = 20  # N: decision / occupancy horizon
+    x_ter_m: float = 1000.0  # end of lane 1 (p_x,ter)
+    lane_width_m: float = 4.0
+    # EV vehicle-frame state [x, y, phi, v, a]
+    ev_init: tuple[float, ...] = (822.5, 2.0, 0.0, 30.0, 0.0)
+    # One entry per surrounding vehicle; SV 0 leads, SV s follows SV s-1. Its length is
+    # the number of SVs.
+    sv_x0_m: tuple[float, ...] = (812.5, 772.5)
+    sv_v0_mps: tuple[float, ...] = (30.0, 30.0)
+
+    def __post_init__(self) -> None:
+        _positive("scenario.dt_s", self.dt_s)
+        _check(self.steps >= 1, "scenario.steps", self.steps, "must be >= 1")
+        _check(self.horizon >= 1, "scenario.horizon", self.horizon, "must be >= 1")
+        _positive("scenario.lane_width_m", self.lane_width_m)
+        _finite("scenario.x_ter_m", self.x_ter_m)
+        _check(len(self.ev_init) == 5, "scenario.ev_init", self.ev_init,
+               "must have 5 entries [x, y, phi, v, a]")
+        for v in self.ev_init:
+            _finite("scenario.ev_init", v)
+        _check(len(self.sv_x0_m) >= 1, "scenario.sv_x0_m", self.sv_x0_m, "needs >= 1 SV")
+        _check(len(self.sv_v0_mps) == len(self.sv_x0_m), "scenario.sv_v0_mps",
+               self.sv_v0_mps, f"must have {len(self.sv_x0_m)} entries like scenario.sv_x0_m")
+        for v in self.sv_x0_m:
+            _finite("scenario.sv_x0_m", v)
+        for v in self.sv_v0_mps:
+            _nonneg("scenario.sv_v0_mps", v)
+
+    @property
+    def n_svs(self) -> int:
+        return len(self.sv_x0_m)
+
+    def lane_center_m(self, lane: int) -> float:
+        """Centre of lane 0 (lane 1 of the paper, y_ref of VT1) or lane 1 (VT2)."""
+        return (lane + 0.5) * self.lane_width_m
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """Vehicle geometry, the same for the EV and the SVs (Table I)."""
+
+    length_m: float = 4.3
+    width_m: float = 1.8
+    lf_m: float = 1.65
+    lr_m: float = 1.65
+
+    def __post_init__(self) -> None:
+        for name in ("length_m", "width_m", "lf_m", "lr_m"):
+            _positive(f"vehicle.{name}", getattr(self, name))
+
+
+@dataclass(frozen=True)
+class TrafficConfig:
+    """SV behaviour models (spec §2): a leader that suddenly accelerates, followers that keep
+    a time gap."""
+
+    v_adm_mps: float = 50.0  # admissible SV speed (state set X^s)
+    speed_cap_mps: float = 40.0  # v_adm - 10: at or above it an SV stops accelerating
+    lead_trigger_x_m: float = 851.0  # the leader samples its window once x >= this
+    # Acceleration window of the leader's sudden acceleration; mapped to the CDF window of
+    # the grid points nearest to these accelerations (spec §2).
+    lead_acc_window_mps2: tuple[float, float] = (0.9, 1.05)
+    follower_time_gap_s: float = 1.2  # at or below it a follower brakes or holds
+
+    def __post_init__(self) -> None:
+        _positive("traffic.v_adm_mps", self.v_adm_mps)
+        _positive("traffic.speed_cap_mps", self.speed_cap_mps)
+        _finite("traffic.lead_trigger_x_m", self.lead_trigger_x_m)
+        w = self.lead_acc_window_mps2
+        _check(len(w) == 2 and all(math.isfinite(x) for x in w) and w[0] <= w[1],
+               "traffic.lead_acc_window_mps2", w, "must be [lo, hi] with lo <= hi")
+        _nonneg("traffic.follower_time_gap_s", self.follower_time_gap_s)
+
+
+@dataclass(frozen=True)
+class DistributionConfig:
+    """The SVs' empirical acceleration distribution (spec §8)."""
+
+    path: str = ""  # "" = the built-in highD-derived table shipped with mcjax
+    format: Literal["cdf", "samples"] = "cdf"  # CSV of xi,cdf or of raw samples
+    sampling: Literal["nearest", "interp"] = "nearest"
+
+
+@dataclass(frozen=True)
+class EstimationConfig:
+    """Initial information set I_0 (Eq. 6-7)."""
+
+    initial: Literal["default", "sampled"] = "default"
+    initial_values: tuple[float, ...] = (-0.01, 0.01)  # the "minor, yet non-empty" set
+    initial_size: int = 16  # |I_0| when sampled from each SV's own sampler
+
+    def __post_init__(self) -> None:
+        _check(len(self.initial_values) >= 1, "estimation.initial_values",
+               self.initial_values, "must be non-empty")
+        for v in self.initial_values:
+            _finite("estimation.initial_values", v)
+        _check(self.initial_size >= 1, "estimation.initial_size", self.initial_size,
+               "must be >= 1")
+
+
+@dataclass(frozen=True)
+class ReachabilityConfig:
+    """Forward reachable sets and occupancies (Eq. 8-9, spec §3)."""
+
+    method: Literal["exact", "coarse_spline"] = "exact"
+    coarse_steps: int = 4  # coarse_spline: N_coarse steps of dt*N/N_coarse
+    worst_case_acc_mps2: float = 6.958  # RMPC's U = [-mu g, mu g], mu = 0.71, g = 9.8
+    occupancy_y_m: tuple[float, float] = (4.2, 7.8)  # [1.5 w_lane - w_veh, 2 w_lane - w/2]
+
+    def __post_init__(self) -> None:
+        _check(self.coarse_steps >= 2, "reachability.coarse_steps", self.coarse_steps,
+               "must be >= 2")
+        _positive("reachability.worst_case_acc_mps2", self.worst_case_acc_mps2)
+        y = self.occupancy_y_m
+        _check(len(y) == 2 and y[0] < y[1], "reachability.occupancy_y_m", y,
+               "must be [lo, hi] with lo < hi")
+
+
+@dataclass(frozen=True)
+class DecisionConfig:
+    """Algorithm 1, the reference-speed QP (Eq. 10) and the maneuver selection."""
+
+    d_min_m: float = 0.5  # d_min of the QP
+    weights: tuple[float, float, float, float] = (0.1, 0.1, 0.7, 0.1)  # W_x, W_y, W_v, W_l
+    # K_lon on (p - p_ref, v - v_ref, a). Table I: [0, 0.3847, 0.8663]; the authors' code
+    # uses 0.3487 (digits swapped), selectable with variant = "code".
+    k_lon: tuple[float, float, float] = (0.0, 0.3847, 0.8663)
+    k_lat: tuple[float, float, float] = (0.5681, 1.4003, 1.7260)
+    # QP objective: sum over the horizon of (v_x,i - v_ref)^2 (paper) or (v_x,now - v_ref)^2
+    qp_objective: Literal["horizon", "current"] = "horizon"
+    # Margin measured from the occupancy box [reach - l, reach + l]: "box" adds d_min (the
+    # code's and the consistent reading of d_min^qp = d_min + l); "literal" adds d_min + l/2.
+    clearance: Literal["box", "literal"] = "box"
+    terminal_margin_m: float = 4.3  # VT1: p <= x_ter - margin - d_min (paper l_veh; code 23)
+    cost_integral: Literal["sum", "trapezoid"] = "sum"  # acceleration terms of J_m
+    cost_eps: float = 1e-4  # keeps 1/sqrt(J) finite
+    qp_solver: str = "closed_form"  # "closed_form" or any qpsolvers solver name
+    unavailable_speed_mps: float = -10.0  # sentinel reference speed of an unavailable maneuver
+
+    def __post_init__(self) -> None:
+        _nonneg("decision.d_min_m", self.d_min_m)
+        for w in self.weights:
+            _nonneg("decision.weights", w)
+        for k in (*self.k_lon, *self.k_lat):
+            _finite("decision.k_lon/k_lat", k)
+        _check(self.k_lon[1] > 0, "decision.k_lon", self.k_lon, "speed gain must be > 0")
+        _nonneg("decision.terminal_margin_m", self.terminal_margin_m)
+        _positive("decision.cost_eps", self.cost_eps)
+        _finite("decision.unavailable_speed_mps", self.unavailable_speed_mps)
+        if self.qp_solver != "closed_form":
+            import qpsolvers
+
+            _check(self.qp_solver in qpsolvers.available_solvers, "decision.qp_solver",
+                   self.qp_solver,
+                   f"unknown; choose closed_form or one of {sorted(qpsolvers.available_solvers)}")
+
+
+@dataclass(frozen=True)
+class NMPCConfig:
+    """Motion-planning NMPC (Eq. 11, spec §5)."""
+
+    horizon: int = 10  # N_p
+    q: tuple[float, float, float, float] = (100.0, 0.001, 1.0, 1.0)  # Q1 d^2, Q2 eta^2, Q3 y, v
+    v_bounds_mps: tuple[float, float] = (0.0, 50.0)
+    a_bounds_mps2: tuple[float, float] = (-5.0, 2.5)
+    delta_max_rad: float = 0.1
+    y_max_m: float = 7.0  # 2 w_lane - 1
+    lane_margin_m: float = 1.0  # lower y bound = lane edge + margin
+    lane2_lock_m: float = 0.75  # |y - 6| <= this: the EV may no longer return to lane 1
+    d_min_m: float = 0.1  # clearance of the dual collision constraints
+    solver: Literal["ipopt", "fatrop"] = "ipopt"
+    linear_solver: str = "mumps"
+    warm_start: Literal["none", "shift"] = "shift"
+    max_iter: int = 3000
+    tol: float = 1e-8
+    on_failure: Literal["use_iterate", "shift_previous"] = "shift_previous"
+    advance: Literal["integrate", "prediction"] = "integrate"  # EV plant: f(x, u_0) or X[:, 1]
+
+    def __post_init__(self) -> None:
+        _check(self.horizon >= 1, "nmpc.horizon", self.horizon, "must be >= 1")
+        for v in self.q:
+            _nonneg("nmpc.q", v)
+        for name in ("v_bounds_mps", "a_bounds_mps2"):
+            b = getattr(self, name)
+            _check(len(b) == 2 and b[0] < b[1], f"nmpc.{name}", b, "must be [lo, hi], lo < hi")
+        _positive("nmpc.delta_max_rad", self.delta_max_rad)
+        _nonneg("nmpc.d_min_m", self.d_min_m)
+        _check(self.max_iter >= 1, "nmpc.max_iter", self.max_iter, "must be >= 1")
+        _positive("nmpc.tol", self.tol)
+
+
+@dataclass(frozen=True)
+class BranchConfig:
+    """IA-BMPC baseline (spec §7)."""
+
+    k_sv: float = 1.0  # SV tracking gain: a = -K_SV (v - v_r)
+    v_r_max_mps: float = 55.0
+    weights: tuple[float, float, float, float] = (10.0, 10.0, 0.5, 0.1)  # d^2, eta^2, v, y
+    road_x_m: tuple[float, float] = (750.0, 1500.0)
+    road_y_m: tuple[float, float] = (1.0, 7.0)
+    # super-ellipse keep-out ((x - xc)/rx)^p + ((y - yc)/ry)^p >= level (end of lane 1)
+    ellipse: tuple[float, float, float, float, float, float] = (1490.0, -4.0, 550.0, 9.0,
+                                                                  4.0, 1.1)
+    risk_tol_m: float = 1e-6
+
+    def __post_init__(self) -> None:
+        _positive("branch.k_sv", self.k_sv)
+        _positive("branch.v_r_max_mps", self.v_r_max_mps)
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    """Outcome definitions (spec §1.5)."""
+
+    lane2_tol_m: float = 0.75  # "in lane 2": |y - centre of lane 2| <= this
+    rotated_ev_box: bool = False  # collision test with the EV box rotated by phi
+
+    def __post_init__(self) -> None:
+        _positive("metrics.lane2_tol_m", self.lane2_tol_m)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    seed: int = 0
+    chunk_size: int = 1024  # episodes per vmapped traffic call
+
+    def __post_init__(self) -> None:
+        _check(self.seed >= 0, "run.seed", self.seed, "must be >= 0")
+        _check(self.chunk_size >= 1, "run.chunk_size", self.chunk_size, "must be >= 1")
+
+
+@dataclass(frozen=True)
+class Config:
+    """The fully resolved configuration of one study point."""
+
+    variant: Literal["paper", "code"] = "paper"
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    traffic: TrafficConfig = field(default_factory=TrafficConfig)
+    distribution: DistributionConfig = field(default_factory=DistributionConfig)
+    estimation: EstimationConfig = field(default_factory=EstimationConfig)
+    reachability: ReachabilityConfig = field(default_factory=ReachabilityConfig)
+    decision: DecisionConfig = field(default_factory=DecisionConfig)
+    nmpc: NMPCConfig = field(default_factory=NMPCConfig)
+    branch: BranchConfig = field(default_factory=BranchConfig)
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+    def replace(self, **dotted: Any) -> Config:
+        """A copy with dotted keys replaced, e.g. ``cfg.replace(**{"decision.d_min_m": 1})``."""
+        return from_dict(apply_overrides(explicit_dict(self), dotted))
+
+
+# The spec's §9 table: what ``variant = "code"`` sets (the authors' implementation choices).
+# ``paper`` is the dataclass defaults.
+VARIANT_PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "code": {
+        "decision.k_lon": (0.0, 0.3487, 0.8663),  # row 1
+        "reachability.worst_case_acc_mps2": 7.0,  # row 2
+        "decision.qp_objective": "current",  # row 3
+        "decision.clearance": "box",  # row 4 (same as paper default)
+        "decision.terminal_margin_m": 23.0,  # row 6
+        "decision.cost_integral": "trapezoid",  # row 7
+        "reachability.method": "coarse_spline",  # row 9
+        "reachability.occupancy_y_m": (4.2, 8.0),  # row 10
+        "nmpc.warm_start": "none",  # cold start from zeros
+        "nmpc.on_failure": "use_iterate",  # failure not detected, last iterate used
+        "nmpc.advance": "prediction",  # next EV state = column 1 of the NMPC prediction
+    },
+}
+
+
+# ----------------------------------------------------------------------------- conversion
+
+
+def _is_dataclass_type(tp: Any) -> bool:
+    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
+
+
+def _coerce(key: str, tp: Any, value: Any) -> Any:
+    """Check ``value`` against type hint ``tp`` and convert lists to tuples."""
+    origin = get_origin(tp)
+    if origin is Literal:
+        choices = get_args(tp)
+        _check(value in choices, key, value, f"must be one of {list(choices)}")
+        return value
+    if origin in (typing.Union, types.UnionType):
+        for arg in get_args(tp):
+            try:
+                return _coerce(key, arg, value)
+            except ConfigError:
+                continue
+        _fail(key, value, f"has the wrong type (expected {tp})")
+    if origin is tuple:
+        _check(isinstance(value, (list, tuple)), key, value, "must be a list")
+        args = get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(key, args[0], v) for v in value)
+        _check(len(value) == len(args), key, value, f"must have {len(args)} entries")
+        return tuple(_coerce(key, a, v) for a, v in zip(args, value, strict=True))
+    if tp is float:
+        _check(isinstance(value, (int, float)) and not isinstance(value, bool), key, value,
+               "must be a number")
+        return float(value)
+    if tp is int:
+        _check(isinstance(value, int) and not isinstance(value, bool), key, value,
+               "must be an integer")
+        return value
+    if tp is bool:
+        _check(isinstance(value, bool), key, value, "must be true or false")
+        return value
+    if tp is str:
+        _check(isinstance(value, str), key, value, "must be a string")
+        return value
+    raise TypeError(f"unsupported config type {tp} at {key}")  # programming error
+
+
+def _build(cls: type, data: Any, prefix: str) -> Any:
+    if not isinstance(data, dict):
+        _fail(prefix or "config", data, "must be a table")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    for k in data:
+        if k not in names:
+            _fail(f"{prefix}{k}", data[k], f"unknown key (known: {', '.join(sorted(names))})")
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        key = f"{prefix}{f.name}"
+        tp = hints[f.name]
+        if _is_dataclass_type(tp):
+            kwargs[f.name] = _build(tp, data[f.name], key + ".")
+        else:
+            kwargs[f.name] = _coerce(key, tp, data[f.name])
+    return cls(**kwargs)
+
+
+def _set_dotted(data: dict, key: str, value: Any) -> None:
+    parts = key.split(".")
+    node = data
+    for p in parts[:-1]:
+        nxt = node.setdefault(p, {})
+        if not isinstance(nxt, dict):
+            _fail(key, value, f"'{p}' is not a table")
+        node = nxt
+    node[parts[-1]] = value
+
+
+def _flatten(data: dict, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in data.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def from_dict(data: dict[str, Any]) -> Config:
+    """Build and validate a :class:`Config` from nested plain data.
+
+    The variant preset is applied first; explicitly given keys win over it.
+    """
+    if not isinstance(data, dict):
+        _fail("config", data, "must be a table")
+    variant = data.get("variant", "paper")
+    _check(variant in VARIANT_PRESETS, "variant", variant,
+           f"must be one of {list(VARIANT_PRESETS)}")
+    merged: dict[str, Any] = {}
+    for k, v in VARIANT_PRESETS[variant].items():
+        _set_dotted(merged, k, list(v) if isinstance(v, tuple) else v)
+    for k, v in _flatten(data).items():
+        _set_dotted(merged, k, v)
+    return _build(Config, merged, "")
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """Parse ``dotted.key=value``; the value is read as a TOML value, else as a string."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected dotted.key=value")
+    key, raw = text.split("=", 1)
+    key, raw = key.strip(), raw.strip()
+    if not key:
+        raise ConfigError(f"--set {text!r}: empty key")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key, value
+
+
+def apply_overrides(data: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """Return a deep copy of nested ``data`` with dotted-key overrides applied."""
+    out = json.loads(json.dumps(data))
+    for k, v in overrides.items():
+        _set_dotted(out, k, v)
+    return out
+
+
+def explicit_dict(cfg: Config) -> dict[str, Any]:
+    """The keys of ``cfg`` that differ from its variant's preset, as nested data."""
+    ref = _flatten(to_dict(from_dict({"variant": cfg.variant})))
+    out: dict[str, Any] = {"variant": cfg.variant}
+    for k, v in _flatten(to_dict(cfg)).items():
+        if ref.get(k) != v:
+            _set_dotted(out, k, v)
+    return out
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Plain nested data (tuples as lists), JSON- and TOML-serialisable."""
+
+    def conv(x: Any) -> Any:
+        if dataclasses.is_dataclass(x):
+            return {f.name: conv(getattr(x, f.name)) for f in dataclasses.fields(x)}
+        if isinstance(x, tuple):
+            return [conv(v) for v in x]
+        return x
+
+    return conv(cfg)
+
+
+def to_toml(cfg: Config) -> str:
+    import tomli_w
+
+    return tomli_w.dumps(to_dict(cfg))
+
+
+def config_hash(cfg: Config) -> str:
+    """A stable short hash of the resolved configuration (for provenance)."""
+    blob = json.dumps(to_dict(cfg), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"config file {str(p)!r}: not found")
+    try:
+        with p.open("rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"config file {str(p)!r}: malformed TOML: {e}") from None
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:
+    """Load a config (or the ``base`` table of a sweep file) and apply dotted overrides."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        raw = read_toml(path)
+        # A sweep file keeps its config under [base]; a plain config file is the config.
+        data = raw.get("base", {}) if _is_sweep(raw) else raw
+    return from_dict(apply_overrides(data, overrides or {}))
+
+
+SWEEP_KEYS = {"base", "planners", "episodes", "seed", "grid", "zip", "name", "description"}
+
+
+def _is_sweep(raw: dict[str, Any]) -> bool:
+    return "base" in raw or "planners" in raw or "grid" in raw or "zip" in raw

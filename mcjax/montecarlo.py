@@ -1,0 +1,219 @@
+"""The traffic phase of a study: the only place that vmaps and jits over episodes.
+
+Episode i's key is ``fold_in(PRNGKey(seed), i)``, so its traffic is the same whatever the
+batch size, chunking, worker or machine; every planner and sweep point sees the same SVs
+(common random numbers). Within an episode, ``fold_in(key, 0)`` drives the SV rollout and
+``fold_in(key, 1)`` the sampled initial information set.
+
+Output of one episode (:class:`EpisodeTraffic`, shapes without the leading episode axis E
+that batches add; K = scenario.steps, S = SVs, N = scenario.horizon):
+
+- ``sv_x``, ``sv_v``: f[K+1, S] SV states at steps 0..K;
+- ``sv_a``: f[K, S] applied accelerations (row k from k to k+1);
+- ``acc_bounds``: f[K, S, 2] estimated bounds Û_k = [min I_k, max I_k];
+- ``occupancy[policy]``: f[K, S, N+1, 2] longitudinal occupancy box [lo, hi] of each SV over
+  the horizon at each planner step (row 0: the current box); its lateral extent is
+  ``reachability.occupancy_y_m``;
+- ``occupancy_empty[policy]``: bool[K, S, N+1] where the exact reachable set was empty.
+
+Policies (:data:`POLICIES`): ``estimated`` (Û_k, proposed planner), ``zero`` ({0}, DMPC:
+constant velocity on the fine grid whatever the reachability method, spec §3.4) and
+``worst_case`` ([-w, w] with w = ``reachability.worst_case_acc_mps2``, RMPC).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+
+from mcjax._jax import jax, jnp
+from mcjax.bounds import initial_bounds, running_bounds
+from mcjax.config import Config
+from mcjax.distribution import Distribution, load_distribution
+from mcjax.reachability import occupancy
+from mcjax.traffic import SVState, TrafficParams, make_params, rollout, sampler_window
+
+__all__ = [
+    "POLICIES",
+    "TrafficSpec",
+    "EpisodeTraffic",
+    "episode_traffic",
+    "derive_traffic",
+    "traffic_batch",
+    "traffic_for_episodes",
+    "traffic_from_record",
+]
+
+POLICIES = ("estimated", "zero", "worst_case")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrafficSpec:
+    """Static (hashable) part of the traffic phase, from the config."""
+
+    x0: tuple[float, ...]
+    v0: tuple[float, ...]
+    steps: int
+    horizon: int
+    dt: float
+    v_adm: float
+    half_extent: float
+    sampling: str
+    reach_method: str
+    coarse_steps: int
+    worst_case: float
+    initial: str
+    initial_values: tuple[float, ...]
+    initial_size: int
+    policies: tuple[str, ...] = POLICIES
+
+    @classmethod
+    def from_config(cls, cfg: Config, policies: Sequence[str] = POLICIES) -> TrafficSpec:
+        for p in policies:
+            if p not in POLICIES:
+                raise ValueError(f"policy {p!r}: unknown (known: {list(POLICIES)})")
+        s = cfg.scenario
+        return cls(
+            x0=s.sv_x0_m, v0=s.sv_v0_mps, steps=s.steps, horizon=s.horizon, dt=s.dt_s,
+            v_adm=cfg.traffic.v_adm_mps, half_extent=cfg.vehicle.length_m,
+            sampling=cfg.distribution.sampling, reach_method=cfg.reachability.method,
+            coarse_steps=cfg.reachability.coarse_steps,
+            worst_case=cfg.reachability.worst_case_acc_mps2,
+            initial=cfg.estimation.initial, initial_values=cfg.estimation.initial_values,
+            initial_size=cfg.estimation.initial_size, policies=tuple(policies),
+        )
+
+
+class EpisodeTraffic(NamedTuple):
+    sv_x: jax.Array
+    sv_v: jax.Array
+    sv_a: jax.Array
+    acc_bounds: jax.Array
+    occupancy: dict[str, jax.Array]
+    occupancy_empty: dict[str, jax.Array]
+    needs_full: jax.Array  # bool[]: the O(N^2) reachability sweep was required
+
+
+def _policy_bounds(policy: str, acc_bounds, spec: TrafficSpec):
+    if policy == "estimated":
+        return acc_bounds[..., 0], acc_bounds[..., 1]
+    if policy == "zero":
+        z = jnp.zeros(acc_bounds.shape[:-1])
+        return z, z
+    w = spec.worst_case
+    return jnp.full(acc_bounds.shape[:-1], -w), jnp.full(acc_bounds.shape[:-1], w)
+
+
+def derive_traffic(sv_x, sv_v, sv_a, init_bounds, spec: TrafficSpec,
+                   full: bool = False) -> EpisodeTraffic:
+    """Bounds and occupancies of one episode from its SV trajectories.
+
+    sv_x, sv_v: f[K+1, S]; sv_a: f[K, S]; init_bounds: f[S, 2] (bounds of I_0).
+    """
+    acc_bounds = running_bounds(init_bounds, sv_a)
+    px, vx = sv_x[:-1], sv_v[:-1]  # the states the planner sees at k = 0..K-1
+    occ, empty, needs = {}, {}, jnp.asarray(False)
+    for policy in spec.policies:
+        lo, hi = _policy_bounds(policy, acc_bounds, spec)
+        method = "exact" if policy == "zero" else spec.reach_method
+        fn = functools.partial(occupancy, dt=spec.dt, n=spec.horizon, v_max=spec.v_adm,
+                               half_extent=spec.half_extent, method=method,
+                               coarse_steps=spec.coarse_steps, full=full)
+        box, e, nf = jax.vmap(jax.vmap(fn))(px, vx, lo, hi)  # over steps, then SVs
+        occ[policy], empty[policy] = box, e
+        needs = needs | jnp.any(nf)
+    return EpisodeTraffic(sv_x, sv_v, sv_a, acc_bounds, occ, empty, needs)
+
+
+def episode_traffic(key, params: TrafficParams, spec: TrafficSpec,
+                    full: bool = False) -> EpisodeTraffic:
+    """Sample one episode's SV traffic and derive its bounds and occupancies."""
+    init = SVState(jnp.asarray(spec.x0, jnp.float64), jnp.asarray(spec.v0, jnp.float64))
+    states, acc = rollout(init, jax.random.fold_in(key, 0), params, spec.steps, spec.sampling)
+    windows = sampler_window(params, len(spec.x0))
+    b0 = initial_bounds(jax.random.fold_in(key, 1), windows, params.xi, params.cdf,
+                        spec.initial, spec.initial_values, spec.initial_size, spec.sampling)
+    return derive_traffic(states.x, states.v, acc, b0, spec, full)
+
+
+@functools.partial(jax.jit, static_argnames=("spec", "full"))
+def _batch(seed, indices, params: TrafficParams, spec: TrafficSpec,
+           full: bool = False) -> EpisodeTraffic:
+    master = jax.random.PRNGKey(seed)
+    keys = jax.vmap(lambda i: jax.random.fold_in(master, i))(indices)
+    return jax.vmap(lambda k: episode_traffic(k, params, spec, full))(keys)
+
+
+def traffic_batch(cfg: Config, indices: Sequence[int] | np.ndarray,
+                  policies: Sequence[str] = POLICIES, dist: Distribution | None = None
+                  ) -> EpisodeTraffic:
+    """Traffic of the given episode indices in one vmapped, jitted call (leading axis E),
+    as numpy arrays.
+
+    Episodes that need the O(N^2) reachability sweep (``needs_full``, see
+    :mod:`mcjax.reachability`) are recomputed with it, in a second call on those alone.
+    """
+    dist = dist or load_distribution(cfg.distribution)
+    spec = TrafficSpec.from_config(cfg, policies)
+    params = make_params(cfg, dist)
+    idx = np.asarray(indices, np.int64)
+    out = jax.tree_util.tree_map(np.asarray, _batch(cfg.run.seed, jnp.asarray(idx), params, spec))
+    redo = np.flatnonzero(out.needs_full)
+    if redo.size:
+        out = jax.tree_util.tree_map(np.array, out)  # writable copies
+        fix = _batch(cfg.run.seed, jnp.asarray(idx[redo]), params, spec, True)
+        fix = jax.tree_util.tree_map(np.asarray, fix)
+
+        def put(a, b):
+            a[redo] = b
+            return a
+
+        out = jax.tree_util.tree_map(put, out, fix)
+    return out
+
+
+def traffic_for_episodes(cfg: Config, indices: Sequence[int], policies: Sequence[str] = POLICIES,
+                         chunk_size: int | None = None, dist: Distribution | None = None):
+    """Yield ``(chunk_indices, EpisodeTraffic)`` chunk by chunk, memory bounded by the chunk.
+
+    Every chunk but possibly the last has the same size, so one compilation serves them; the
+    last chunk is padded to that size and trimmed.
+    """
+    dist = dist or load_distribution(cfg.distribution)
+    size = chunk_size or cfg.run.chunk_size
+    idx = np.asarray(list(indices), np.int64)
+    size = max(1, min(size, len(idx))) if len(idx) else 1
+    for start in range(0, len(idx), size):
+        chunk = idx[start:start + size]
+        padded = np.concatenate([chunk, np.full(size - len(chunk), chunk[-1])])
+        out = traffic_batch(cfg, padded, policies, dist)
+        n = len(chunk)
+        yield chunk, jax.tree_util.tree_map(lambda a: a[:n], out)  # noqa: B023
+
+
+def episode_slice(batch: EpisodeTraffic, i: int) -> EpisodeTraffic:
+    """Episode ``i`` of a numpy batch."""
+    return jax.tree_util.tree_map(lambda a: a[i], batch)
+
+
+def traffic_from_record(cfg: Config, sv_x, sv_v, sv_a, policies: Sequence[str] = POLICIES,
+                        dist: Distribution | None = None) -> EpisodeTraffic:
+    """Traffic of one recorded episode (replay): bounds and occupancies from given SV
+    trajectories f[K+1, S] and accelerations f[K, S]. A sampled I_0 uses episode
+    ``run.seed``'s key, like episode 0 of a study with that seed."""
+    dist = dist or load_distribution(cfg.distribution)
+    spec = TrafficSpec.from_config(cfg, policies)
+    params = make_params(cfg, dist)
+    key = jax.random.fold_in(jax.random.PRNGKey(cfg.run.seed), 0)
+    windows = sampler_window(params, len(spec.x0))
+    b0 = initial_bounds(jax.random.fold_in(key, 1), windows, params.xi, params.cdf,
+                        spec.initial, spec.initial_values, spec.initial_size, spec.sampling)
+    args = [jnp.asarray(np.asarray(a, np.float64)) for a in (sv_x, sv_v, sv_a)]
+    out = derive_traffic(*args, b0, spec, False)
+    if bool(out.needs_full):
+        out = derive_traffic(*args, b0, spec, True)
+    return jax.tree_util.tree_map(np.asarray, out)
