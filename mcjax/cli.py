@@ -85,6 +85,85 @@ def traffic_cmd(path, episodes, sets):
         click.echo(f"  occupancy {pol:>10}: mean width at the horizon end {width.mean():7.2f} m")
 
 
+def _write_table(df, path: str) -> None:
+    """Write a DataFrame as .parquet or .csv atomically (temp file + rename)."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    p = Path(path)
+    if p.suffix not in (".parquet", ".csv"):
+        raise ConfigError(f"--trace-out {path!r}: must end in .parquet or .csv")
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.stem}.", suffix=p.suffix)
+    os.close(fd)
+    try:
+        if p.suffix == ".csv":
+            df.to_csv(tmp, index=False)
+        else:
+            df.to_parquet(tmp, index=False)
+        os.replace(tmp, p)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+@main.command("episode")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False),
+              help="Config or sweep file (a sweep's base config is used).")
+@click.option("--planner", default="proposed", show_default=True)
+@click.option("--seed", type=click.IntRange(min=0), default=None, help="Master seed (run.seed).")
+@click.option("--index", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Episode index: its traffic is fold_in(PRNGKey(seed), index).")
+@click.option("--replay", type=click.Path(dir_okay=False), default=None,
+              help="Drive the SVs by a recorded file (t, sv, x, v[, a]) instead.")
+@set_option
+@click.option("--trace-out", type=click.Path(dir_okay=False), default=None)
+@click.option("--plot", "plot_path", type=click.Path(dir_okay=False), default=None)
+@click.option("--json", "as_json", is_flag=True, help="End with one JSON line of the metrics.")
+def episode_cmd(config_path, planner, seed, index, replay, sets, trace_out, plot_path, as_json):
+    """Run one closed-loop episode, print its metrics, optionally save trace and picture."""
+    import math
+
+    from mcjax.episode import read_replay, run_episode
+    from mcjax.montecarlo import episode_slice, traffic_batch, traffic_from_record
+    from mcjax.planners import get_spec
+
+    ov = _overrides(sets)
+    if seed is not None:
+        ov["run.seed"] = seed
+    cfg = load_config(config_path, ov)
+    try:
+        spec = get_spec(planner)
+    except KeyError as e:
+        raise ConfigError(str(e.args[0])) from None
+    if replay:
+        sv_x, sv_v, sv_a = read_replay(replay, cfg.scenario.dt_s)
+        cfg = cfg.replace(**{"scenario.steps": int(sv_a.shape[0]),
+                             "scenario.sv_x0_m": [float(v) for v in sv_x[0]],
+                             "scenario.sv_v0_mps": [float(v) for v in sv_v[0]]})
+        traffic = traffic_from_record(cfg, sv_x, sv_v, sv_a)
+    else:
+        traffic = episode_slice(traffic_batch(cfg, [index]), 0)
+    res = run_episode(cfg, planner, traffic, trace=bool(trace_out or plot_path))
+    m = res.metrics
+    src = f"replay {replay}" if replay else f"seed {cfg.run.seed}, episode {index}"
+    click.echo(f"{planner} ({cfg.variant} variant), {src}:")
+    for k, v in m.items():
+        click.echo(f"  {k:18s} {v:.4g}" if isinstance(v, float) else f"  {k:18s} {v}")
+    if trace_out:
+        _write_table(res.trace, trace_out)
+    if plot_path:
+        from mcjax.plots import plot_episode, save_figure
+
+        occ = traffic.occupancy[spec.policy] if spec.policy else None
+        title = f"{planner}: {m['approach']}, success={m['success']}"
+        save_figure(plot_episode(res.trace, cfg, title, occ), plot_path)
+    if as_json:
+        clean = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in m.items()}
+        click.echo(json.dumps(clean))
+
+
 @main.group("bench")
 def bench() -> None:
     """Benchmarks: figures measured side by side in one run."""

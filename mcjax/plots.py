@@ -1,0 +1,131 @@
+"""Episode pictures in the style of the paper's Fig. 3-6 (and Fig. 7-8 for IA-BMPC), drawn
+from a per-step trace DataFrame only."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from mcjax.config import Config
+
+__all__ = ["plot_episode", "save_figure"]
+
+
+def save_figure(fig, path: str | Path) -> None:
+    """Write atomically (temp file + rename) so a crash leaves no partial image."""
+    import os
+    import tempfile
+
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.stem}.", suffix=p.suffix)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=130, bbox_inches="tight")
+        os.replace(tmp, p)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def plot_episode(trace: pd.DataFrame, cfg: Config, title: str = "", occupancy=None,
+                 snapshot_k: int | None = None, n_snapshots: int = 6):
+    """Road with EV/SV boxes at snapshot times and their paths, one step's occupancies, and
+    below it EV speed, acceleration (with bounds), lateral position and steering over time.
+
+    occupancy: optional f[K, S, N+1, 2] occupancy boxes of the planner's policy.
+    Returns the matplotlib figure.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
+
+    sc, veh = cfg.scenario, cfg.vehicle
+    w = sc.lane_width_m
+    n_sv = sum(1 for c in trace.columns if c.startswith("sv") and c.endswith("_x"))
+    branch = "sv0_P_opt" in trace.columns
+    nrows = 6 if branch else 5
+    fig = plt.figure(figsize=(11, 2.0 * nrows + 1))
+    gs = fig.add_gridspec(nrows, 1, height_ratios=[2.2] + [1] * (nrows - 1))
+    ax = fig.add_subplot(gs[0])
+    x_all = np.concatenate([trace["ev_x"].to_numpy()] +
+                           [trace[f"sv{s}_x"].to_numpy() for s in range(n_sv)])
+    lo, hi = np.nanmin(x_all) - 10, np.nanmax(x_all) + 10
+    ax.axhline(0, color="k", lw=1.5)
+    ax.axhline(2 * w, color="k", lw=1.5)
+    ax.plot([lo, sc.x_ter_m], [w, w], "k--", lw=1)
+    ax.plot([sc.x_ter_m, sc.x_ter_m], [0, w], "k", lw=2.5)
+    ax.fill_between([sc.x_ter_m, max(hi, sc.x_ter_m + 5)], 0, w, color="0.85")
+    k_all = trace["k"].to_numpy()
+    snaps = np.linspace(0, len(trace) - 1, n_snapshots).round().astype(int)
+    cmap = plt.get_cmap("viridis")
+    colors = {"ev": "tab:red", 0: "tab:blue", 1: "tab:green"}
+    ax.plot(trace["ev_x"], trace["ev_y"], color=colors["ev"], lw=1, label="EV path")
+    for s in range(n_sv):
+        ax.plot(trace[f"sv{s}_x"], np.full(len(trace), 1.5 * w), color=colors.get(s, "0.4"),
+                lw=0.8, alpha=0.6)
+    for j, i in enumerate(snaps):
+        a = 0.25 + 0.75 * j / max(len(snaps) - 1, 1)
+        r = trace.iloc[i]
+        ax.add_patch(Rectangle((r["ev_x"] - veh.length_m / 2, r["ev_y"] - veh.width_m / 2),
+                               veh.length_m, veh.width_m, angle=0.0, color=colors["ev"], alpha=a))
+        for s in range(n_sv):
+            ax.add_patch(Rectangle((r[f"sv{s}_x"] - veh.length_m / 2, 1.5 * w - veh.width_m / 2),
+                                   veh.length_m, veh.width_m, color=colors.get(s, "0.4"), alpha=a))
+        ax.text(r["ev_x"], r["ev_y"] - 1.6, f"{r['t']:.1f}s", fontsize=7, ha="center",
+                color=cmap(j / max(len(snaps) - 1, 1)))
+    if occupancy is not None:
+        k0 = snapshot_k if snapshot_k is not None else int(snaps[len(snaps) // 2])
+        k0 = min(k0, occupancy.shape[0] - 1)
+        y0, y1 = cfg.reachability.occupancy_y_m
+        for s in range(occupancy.shape[1]):
+            for i in range(1, occupancy.shape[2], 4):
+                bl, bh = occupancy[k0, s, i]
+                ax.add_patch(Rectangle((bl, y0), bh - bl, y1 - y0, fill=False,
+                                       ec=colors.get(s, "0.4"), lw=0.6, alpha=0.5))
+        ax.set_title(f"{title}  (occupancies at t = {k0 * sc.dt_s:.2f} s)", fontsize=10)
+    else:
+        ax.set_title(title, fontsize=10)
+    ax.set_xlim(lo, hi)
+    ax.set_ylim(-0.5, 2 * w + 0.5)
+    ax.set_ylabel("y [m]")
+    t = trace["t"]
+    panels = [("ev_v", "v [m/s]"), ("ev_a", "a [m/s²]"), ("ev_y", "y [m]"), ("delta", "δ [rad]")]
+    for r, (col, label) in enumerate(panels, start=1):
+        a = fig.add_subplot(gs[r])
+        a.plot(t, trace[col], color=colors["ev"], lw=1.2)
+        if col == "ev_a":
+            lo_a, hi_a = cfg.nmpc.a_bounds_mps2
+            a.axhline(lo_a, color="k", ls=":", lw=0.8)
+            a.axhline(hi_a, color="k", ls=":", lw=0.8)
+        if col == "ev_v":
+            for s in range(n_sv):
+                a.plot(t, trace[f"sv{s}_v"], color=colors.get(s, "0.4"), lw=0.8, ls="--",
+                       label=f"SV{s}")
+            if "v_ref" in trace:
+                a.plot(t, trace["v_ref"].clip(lower=-1), color="0.5", lw=0.8, label="v_ref")
+            a.legend(fontsize=7, loc="best")
+        if col == "delta":
+            m = cfg.nmpc.delta_max_rad
+            a.axhline(m, color="k", ls=":", lw=0.8)
+            a.axhline(-m, color="k", ls=":", lw=0.8)
+        a.set_ylabel(label)
+        a.grid(alpha=0.3)
+    if branch:
+        a = fig.add_subplot(gs[5])
+        for s in range(n_sv):
+            for mode, ls in (("opt", "-"), ("keep", "--"), ("slow", ":")):
+                c = f"sv{s}_P_{mode}"
+                if c in trace:
+                    a.plot(t, trace[c], ls=ls, color=colors.get(s, "0.4"), label=f"SV{s} {mode}")
+        a.set_ylabel("P(mode)")
+        a.legend(fontsize=6, ncol=3)
+        a.grid(alpha=0.3)
+    fig.axes[-1].set_xlabel("t [s]")
+    del k_all
+    fig.tight_layout()
+    return fig
