@@ -164,6 +164,74 @@ def episode_cmd(config_path, planner, seed, index, replay, sets, trace_out, plot
         click.echo(json.dumps(clean))
 
 
+@main.command("run")
+@click.argument("sweep_path", type=click.Path(dir_okay=False))
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False))
+@click.option("--episodes", type=click.IntRange(min=1), default=None,
+              help="Override the sweep's episodes per point (a quick look).")
+@click.option("--executor", type=click.Choice(["serial", "process", "dask"]), default="process",
+              show_default=True)
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="Process workers (default: the number of cores).")
+@click.option("--scheduler", default=None, help="Address of an existing Dask scheduler.")
+@click.option("--dask-local", type=click.IntRange(min=1), default=None,
+              help="Start a Dask LocalCluster with N workers.")
+@click.option("--resume", is_flag=True, help="Continue a killed run in --out.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing --out.")
+@click.option("--format", "fmt", type=click.Choice(["parquet", "csv"]), default="parquet",
+              show_default=True, help="csv also writes episodes.csv.")
+@click.option("--traces", is_flag=True, help="Also write per-step traces (large).")
+@click.option("--quiet", is_flag=True)
+@set_option
+def run_cmd(sweep_path, out_dir, episodes, executor, workers, scheduler, dask_local, resume,
+            overwrite, fmt, traces, quiet, sets):
+    """Run the study SWEEP_PATH into --out, then print its Table-III summary and draw it."""
+    from pathlib import Path
+
+    from mcjax.io import OutputError
+    from mcjax.report import summary_figure
+    from mcjax.stats import render, table3
+    from mcjax.study import run_study
+    from mcjax.sweep import load_sweep
+
+    if scheduler or dask_local:
+        executor = "dask"
+    sw = load_sweep(sweep_path, episodes, _overrides(sets))
+    try:
+        df = run_study(sw, out_dir, executor, workers, scheduler, dask_local, resume, overwrite,
+                       traces, fmt, quiet)
+    except OutputError as e:
+        raise ConfigError(str(e)) from None
+    click.echo(render(table3(df), "markdown", "3"))
+    summary_figure(df, Path(out_dir) / "summary.png")
+    click.echo(f"wrote {out_dir}/episodes/ ({len(df)} rows), manifest.json, summary.png")
+
+
+@main.command("report")
+@click.argument("out_dir", type=click.Path(file_okay=False))
+@click.option("--format", "fmt", type=click.Choice(["markdown", "latex", "csv"]),
+              default="markdown", show_default=True)
+@click.option("--table", type=click.Choice(["3", "4"]), default="3", show_default=True)
+@click.option("--compare", nargs=2, default=None, metavar="A B",
+              help="Paired differences A - B on the same episodes.")
+def report_cmd(out_dir, fmt, table, compare):
+    """Print a study's Table III (or IV) with confidence intervals."""
+    from mcjax.io import OutputError, load
+    from mcjax.stats import paired, render, table3, table4
+
+    try:
+        df = load(out_dir)
+    except OutputError as e:
+        raise ConfigError(str(e)) from None
+    if df.empty:
+        raise ConfigError(f"{out_dir!r}: no episode rows yet")
+    if compare:
+        click.echo(render(paired(df, *compare), fmt, "paired"))
+        return
+    t = table3(df) if table == "3" else table4(df)
+    click.echo(render(t, fmt, table))
+
+
 @main.group("bench")
 def bench() -> None:
     """Benchmarks: figures measured side by side in one run."""

@@ -145,6 +145,8 @@ def run_episode(cfg: Config, planner: str, traffic, planner_obj=None,
         "nmpc_ms_mean": 1e3 * float(t_mpc.mean()), "nmpc_ms_max": 1e3 * float(t_mpc.max()),
         "step_ms_mean": 1e3 * float((t_dec + t_mpc).mean()),
         "step_ms_max": 1e3 * float((t_dec + t_mpc).max()),
+        "decision_ms_std": 1e3 * float(t_dec.std()), "nmpc_ms_std": 1e3 * float(t_mpc.std()),
+        "step_ms_std": 1e3 * float((t_dec + t_mpc).std()),
         "steps": k_steps,
     })
     df = None

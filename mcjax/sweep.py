@@ -1,0 +1,146 @@
+"""Studies as TOML files: a base config, planners, episodes, a master seed and swept
+parameters (``grid``: cartesian product; ``zip``: paired lists) over dotted keys.
+
+```toml
+name = "my-study"
+planners = ["proposed", "dmpc"]
+episodes = 50
+seed = 0
+[base]                      # any config field
+variant = "paper"
+[grid]                      # every combination
+"decision.d_min_m" = [0.25, 0.5, 1.0]
+[zip]                       # lists of equal length, varied together
+"traffic.lead_acc_window_mps2" = [[0.9, 1.05], [0.5, 0.7]]
+```
+
+Every point's config is built (and validated) before any work starts.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mcjax.config import (
+    Config,
+    ConfigError,
+    apply_overrides,
+    from_dict,
+    read_toml,
+    to_dict,
+)
+from mcjax.planners import PLANNERS
+
+__all__ = ["Sweep", "SweepPoint", "load_sweep"]
+
+_KEYS = {"name", "description", "planners", "episodes", "seed", "base", "grid", "zip"}
+
+
+@dataclass(frozen=True)
+class SweepPoint:
+    index: int
+    params: dict[str, Any]  # dotted key -> value of this point
+    config: Config
+
+
+@dataclass(frozen=True)
+class Sweep:
+    name: str
+    planners: tuple[str, ...]
+    episodes: int
+    seed: int
+    base: dict[str, Any] = field(default_factory=dict)
+    grid: dict[str, list] = field(default_factory=dict)
+    zip: dict[str, list] = field(default_factory=dict)
+    description: str = ""
+
+    def points(self) -> list[SweepPoint]:
+        """All sweep points (grid x zip), each with its validated config."""
+        g_keys = list(self.grid)
+        z_keys = list(self.zip)
+        z_len = len(next(iter(self.zip.values()))) if z_keys else 1
+        out = []
+        for combo in itertools.product(*(self.grid[k] for k in g_keys)):
+            for zi in range(z_len):
+                params = dict(zip(g_keys, combo, strict=True))
+                params.update({k: self.zip[k][zi] for k in z_keys})
+                data = apply_overrides(self.base, {**params, "run.seed": self.seed})
+                out.append(SweepPoint(len(out), _hashable(params), from_dict(data)))
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "description": self.description,
+                "planners": list(self.planners), "episodes": self.episodes, "seed": self.seed,
+                "base": self.base, "grid": self.grid, "zip": self.zip}
+
+
+def _hashable(params: dict[str, Any]) -> dict[str, Any]:
+    return {k: (json.dumps(v) if isinstance(v, (list, dict)) else v) for k, v in params.items()}
+
+
+def from_data(raw: dict[str, Any], source: str = "sweep") -> Sweep:
+    for k in raw:
+        if k not in _KEYS:
+            raise ConfigError(f"{k} = {raw[k]!r}: unknown sweep key (known: {sorted(_KEYS)})")
+    planners = raw.get("planners", ["proposed", "dmpc", "rmpc"])
+    if not isinstance(planners, list) or not planners:
+        raise ConfigError(f"planners = {planners!r}: must be a non-empty list")
+    for p in planners:
+        if p not in PLANNERS:
+            raise ConfigError(f"planners = {p!r}: unknown planner (known: {', '.join(PLANNERS)})")
+    episodes = raw.get("episodes", 10)
+    if not isinstance(episodes, int) or isinstance(episodes, bool) or episodes < 1:
+        raise ConfigError(f"episodes = {episodes!r}: must be an integer >= 1")
+    seed = raw.get("seed", 0)
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ConfigError(f"seed = {seed!r}: must be an integer >= 0")
+    base = raw.get("base", {})
+    if not isinstance(base, dict):
+        raise ConfigError(f"base = {base!r}: must be a table")
+    for table in ("grid", "zip"):
+        t = raw.get(table, {})
+        if not isinstance(t, dict):
+            raise ConfigError(f"{table} = {t!r}: must be a table of dotted keys")
+        for k, v in t.items():
+            if not isinstance(v, list) or not v:
+                raise ConfigError(f"{table}.{k} = {v!r}: must be a non-empty list of values")
+    z = raw.get("zip", {})
+    lens = {len(v) for v in z.values()}
+    if len(lens) > 1:
+        raise ConfigError(f"zip = {z!r}: all lists must have the same length")
+    sw = Sweep(name=str(raw.get("name", Path(source).stem)), planners=tuple(planners),
+               episodes=episodes, seed=seed, base=base, grid=raw.get("grid", {}), zip=z,
+               description=str(raw.get("description", "")))
+    for key in (*sw.grid, *sw.zip):  # a bare sweep key must be a config field
+        _flat_keys = _config_keys()
+        if key not in _flat_keys:
+            raise ConfigError(f"{key}: unknown config key in grid/zip")
+    sw.points()  # validates every point now, before any work starts
+    return sw
+
+
+def _config_keys() -> set[str]:
+    def walk(d, prefix=""):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                yield from walk(v, f"{prefix}{k}.")
+            else:
+                yield f"{prefix}{k}"
+
+    return set(walk(to_dict(Config())))
+
+
+def load_sweep(path: str | Path, episodes: int | None = None,
+               overrides: dict[str, Any] | None = None) -> Sweep:
+    """Read and validate a sweep file; ``episodes`` and dotted ``overrides`` of the base
+    config (e.g. from ``--set``) apply on top."""
+    raw = read_toml(path)
+    if episodes is not None:
+        raw["episodes"] = episodes
+    if overrides:
+        raw["base"] = apply_overrides(raw.get("base", {}), overrides)
+    return from_data(raw, str(path))
