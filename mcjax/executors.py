@@ -55,6 +55,11 @@ def failure_row(task: dict, reason: str) -> dict:
 
 def run_task(task: dict) -> dict:
     """Run one episode task; never raises. Returns {"row": ..., "trace": DataFrame | None}."""
+    if task.get("die"):  # fault-injection hook for tests: the worker process dies
+        import os
+        import signal
+
+        os.kill(os.getpid(), signal.SIGKILL)
     try:
         from mcjax.episode import run_episode
 
@@ -105,42 +110,53 @@ class ProcessExecutor:
                                    initializer=init_worker, initargs=(self.prebuild,))
 
     def run(self, tasks: Iterable[dict], on_result: Callable[[dict], None]) -> None:
+        """Run all tasks; when a worker dies, the tasks that were in flight are rerun one at a
+        time, so the one that kills its worker is identified: it is retried once more alone
+        and then recorded as failed, the others complete normally."""
         pending: Iterator[dict] = iter(tasks)
-        retry: list[dict] = []
+        suspects: list[dict] = []
         inflight: dict = {}
         window = 2 * self.workers
-        attempts: dict[tuple, int] = {}
+        deaths: dict[tuple, int] = {}
         while True:
-            while len(inflight) < window:
-                t = retry.pop() if retry else next(pending, None)
+            solo = bool(suspects)
+            while not solo and len(inflight) < window:
+                t = next(pending, None)
                 if t is None:
                     break
+                inflight[self._pool.submit(run_task, t)] = t
+            if solo and not inflight:
+                t = suspects.pop(0)
                 inflight[self._pool.submit(run_task, t)] = t
             if not inflight:
                 return
             done, _ = wait(list(inflight), return_when=FIRST_COMPLETED)
             broken = False
             for f in done:
-                t = inflight.pop(f)
                 try:
-                    on_result(f.result())
+                    res = f.result()
                 except BrokenProcessPool:
                     broken = True
-                    inflight[f] = t  # handled below with the rest
-            if broken:
-                lost = list(inflight.values())
-                inflight.clear()
-                self._pool.shutdown(wait=False, cancel_futures=True)
-                self._pool = self._new_pool()
-                for t in lost:
-                    k = (t["point"], t["planner"], t["episode"])
-                    attempts[k] = attempts.get(k, 0) + 1
-                    if attempts[k] > self.max_retries:
-                        on_result({"row": failure_row(t, "worker process died (retried "
-                                                          f"{self.max_retries}x)"),
-                                   "trace": None})
-                    else:
-                        retry.append(t)
+                    continue
+                on_result(res)
+                inflight.pop(f)
+            if not broken:
+                continue
+            lost = list(inflight.values())
+            inflight.clear()
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = self._new_pool()
+            if len(lost) == 1 and solo:  # died alone: this task kills its worker
+                t = lost[0]
+                k = (t["point"], t["planner"], t["episode"])
+                deaths[k] = deaths.get(k, 0) + 1
+                if deaths[k] > self.max_retries:
+                    on_result({"row": failure_row(t, "worker process died (retried "
+                                                     f"{self.max_retries}x)"), "trace": None})
+                else:
+                    suspects.insert(0, t)
+            else:
+                suspects.extend(lost)
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)

@@ -93,6 +93,8 @@ class OutputDir:
                                   "to resume")
             if overwrite and not resume:
                 self._clear()
+            for stale in self.root.rglob(".*.tmp"):  # a write interrupted by a kill
+                stale.unlink()
         try:
             self.root.mkdir(parents=True, exist_ok=True)
             probe = self.root / ".write-probe"
@@ -175,13 +177,14 @@ class OutputDir:
             for p in old:
                 p.unlink()
             os.replace(d / "part-0000000000.parquet.new", d / "part-0000000000.parquet")
-        return df
+        return load(self.root)
 
     def write_csv(self, df: pd.DataFrame) -> None:
         atomic_write(self.root / "episodes.csv", lambda t: df.to_csv(t, index=False))
 
     def write_trace(self, planner: str, point: int, episode: int, trace: pd.DataFrame) -> None:
-        path = self.steps_dir / f"planner={planner}" / f"point={point}" / f"episode={episode}.parquet"
+        d = self.steps_dir / f"planner={planner}" / f"point={point}"
+        path = d / f"episode={episode}.parquet"
         atomic_write(path, lambda t: trace.to_parquet(t, index=False))
 
 

@@ -108,7 +108,7 @@ def table4(df: pd.DataFrame) -> pd.DataFrame:
         rows.append(r)
     out = pd.DataFrame(rows)
     if len(out) and "proposed" in set(out["planner"]):
-        for pt, g in out.groupby("point"):
+        for _pt, g in out.groupby("point"):
             ref = g.loc[g["planner"] == "proposed", "step_ms_mean"]
             if len(ref):
                 out.loc[g.index, "ratio_to_proposed"] = g["step_ms_mean"] / float(ref.iloc[0])

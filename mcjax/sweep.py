@@ -119,7 +119,13 @@ def from_data(raw: dict[str, Any], source: str = "sweep") -> Sweep:
         _flat_keys = _config_keys()
         if key not in _flat_keys:
             raise ConfigError(f"{key}: unknown config key in grid/zip")
-    sw.points()  # validates every point now, before any work starts
+    from mcjax.distribution import load_distribution
+
+    seen = set()
+    for pt in sw.points():  # validates every point now, before any work starts
+        if pt.config.distribution not in seen:  # and every distribution file it names
+            load_distribution(pt.config.distribution)
+            seen.add(pt.config.distribution)
     return sw
 
 

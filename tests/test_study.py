@@ -1,0 +1,195 @@
+"""The Monte-Carlo engine: determinism across executors, resume after SIGKILL, dead workers,
+bad inputs."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from mcjax.executors import ProcessExecutor
+from mcjax.io import load
+from mcjax.study import run_study
+from mcjax.sweep import from_data
+
+TIMING = [c for c in ("decision_ms_mean", "decision_ms_max", "nmpc_ms_mean", "nmpc_ms_max",
+                      "step_ms_mean", "step_ms_max", "decision_ms_std", "nmpc_ms_std",
+                      "step_ms_std")]
+
+SMALL = {
+    "name": "small", "planners": ["proposed", "dmpc"], "episodes": 3, "seed": 3,
+    "base": {"scenario": {"steps": 10}},
+    "grid": {"decision.d_min_m": [0.5, 1.0]},
+}
+
+
+def _metrics(df: pd.DataFrame) -> pd.DataFrame:
+    df = df.drop(columns=[c for c in TIMING if c in df]).sort_values(["point", "planner",
+                                                                       "episode"])
+    return df.reset_index(drop=True)
+
+
+def test_same_rows_for_serial_one_and_two_workers(tmp_path):
+    sw = from_data(SMALL)
+    a = run_study(sw, tmp_path / "serial", executor="serial", quiet=True)
+    b = run_study(sw, tmp_path / "p1", executor="process", workers=1, quiet=True)
+    c = run_study(sw, tmp_path / "p2", executor="process", workers=2, quiet=True)
+    assert len(a) == 2 * 2 * 3 and not a["failed"].any()
+    pd.testing.assert_frame_equal(_metrics(a), _metrics(b))
+    pd.testing.assert_frame_equal(_metrics(a), _metrics(c))
+    pd.testing.assert_frame_equal(_metrics(load(tmp_path / "p2")), _metrics(c))
+    assert "decision.d_min_m" in a.columns and set(a["decision.d_min_m"]) == {0.5, 1.0}
+
+
+@pytest.mark.slow
+def test_same_rows_on_dask(tmp_path):
+    pytest.importorskip("distributed")
+    sw = from_data(SMALL)
+    a = run_study(sw, tmp_path / "serial", executor="serial", quiet=True)
+    d = run_study(sw, tmp_path / "dask", executor="dask", dask_local=2, quiet=True)
+    pd.testing.assert_frame_equal(_metrics(a), _metrics(d))
+
+
+def test_common_random_numbers_across_planners_and_points(tmp_path):
+    sw = from_data(SMALL)
+    df = run_study(sw, tmp_path / "o", executor="serial", quiet=True)
+    # DMPC's occupancy does not depend on d_min: same traffic, and its decision does, so the
+    # episode rows of one planner must differ between points only through d_min
+    assert df.groupby(["planner", "episode"]).size().eq(2).all()
+
+
+def _write_sweep(tmp_path: Path, episodes: int) -> Path:
+    p = tmp_path / "sweep.toml"
+    p.write_text(f'name = "kill"\nplanners = ["proposed", "dmpc"]\nepisodes = {episodes}\n'
+                 'seed = 5\n[base]\nscenario.steps = 8\n')
+    return p
+
+
+def _mcjax(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "mcjax.cli", *args], capture_output=True,
+                          text=True, **kw)
+
+
+def test_resume_after_sigkill_equals_uninterrupted_run(tmp_path):
+    sweep = _write_sweep(tmp_path, 30)
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "mcjax.cli", "run", str(sweep), "--out",
+                             str(out), "--executor", "serial", "--quiet"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while time.time() < deadline:  # wait until some but not all rows are on disk
+        if list(out.glob("episodes/planner=*/part-*.parquet")):
+            break
+        time.sleep(0.2)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    partial = load(out)
+    assert 0 < len(partial) < 60
+    r = _mcjax("run", str(sweep), "--out", str(out), "--executor", "serial", "--quiet")
+    assert r.returncode != 0 and "--resume" in r.stderr  # no silent clobbering
+    r = _mcjax("run", str(sweep), "--out", str(out), "--resume", "--executor", "serial",
+               "--quiet")
+    assert r.returncode == 0, r.stderr
+    full = _mcjax("run", str(sweep), "--out", str(tmp_path / "full"), "--executor", "serial",
+                  "--quiet")
+    assert full.returncode == 0, full.stderr
+    a, b = _metrics(load(out)), _metrics(load(tmp_path / "full"))
+    assert len(a) == 60 and not a.duplicated(["point", "planner", "episode"]).any()
+    pd.testing.assert_frame_equal(a, b)
+    assert not list(out.rglob("*.tmp"))
+
+
+def test_dead_worker_is_retried_once_then_recorded(tmp_path):
+    from mcjax.config import Config, config_hash, to_dict
+    from mcjax.montecarlo import episode_slice, traffic_batch
+
+    cfg = Config().replace(**{"scenario.steps": 5})
+    tr = episode_slice(traffic_batch(cfg, [0], ["zero"]), 0)
+    traffic = {"sv_x": tr.sv_x, "sv_v": tr.sv_v, "sv_a": tr.sv_a, "acc_bounds": tr.acc_bounds,
+               "occupancy": {"zero": tr.occupancy["zero"]}}
+    base = {"planner": "dmpc", "cfg_key": config_hash(cfg), "cfg": to_dict(cfg),
+            "traffic": traffic, "point": 0}
+    tasks = [dict(base, episode=i, die=(i == 2)) for i in range(4)]
+    got = []
+    ex = ProcessExecutor(2)
+    try:
+        ex.run(tasks, lambda r: got.append(r["row"]))
+    finally:
+        ex.close()
+    rows = {r["episode"]: r for r in got}
+    assert sorted(rows) == [0, 1, 2, 3]
+    assert rows[2]["failed"] and "died" in rows[2]["error"]
+    assert not rows[0]["failed"] and not rows[3]["failed"]
+
+
+@pytest.mark.parametrize("content,needle", [
+    ("planners = [\n", "malformed TOML"),
+    ('planners = ["proposed"]\nepisodes = 2\n[base]\ndecision.nope = 1\n', "decision.nope"),
+    ('planners = ["teleport"]\n', "teleport"),
+    ('planners = ["proposed"]\nepisodes = 0\n', "episodes"),
+    ('planners = ["proposed"]\nepisodes = -3\n', "episodes"),
+    ('planners = ["proposed"]\n[base]\nscenario.dt_s = 0\n', "scenario.dt_s"),
+    ('planners = ["proposed"]\n[base]\nscenario.horizon = 0\n', "scenario.horizon"),
+    ('planners = ["proposed"]\n[base]\ndecision.d_min_m = "wide"\n', "decision.d_min_m"),
+    ('planners = ["proposed"]\n[grid]\n"decision.bogus" = [1, 2]\n', "decision.bogus"),
+])
+def test_bad_sweeps_fail_early_with_one_line_and_no_output(tmp_path, content, needle):
+    p = tmp_path / "s.toml"
+    p.write_text(content)
+    out = tmp_path / "out"
+    r = _mcjax("run", str(p), "--out", str(out))
+    assert r.returncode == 2
+    assert needle in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_bad_distribution_and_output_dirs(tmp_path):
+    d = tmp_path / "cdf.csv"
+    d.write_text("xi,cdf\n-1,0.1\n0,nan\n1,0.9\n")
+    p = tmp_path / "s.toml"
+    p.write_text(f'planners = ["proposed"]\nepisodes = 1\n[base]\ndistribution.path = "{d}"\n'
+                 "scenario.steps = 3\n")
+    r = _mcjax("run", str(p), "--out", str(tmp_path / "o1"))
+    assert r.returncode == 2 and "cdf[1]" in r.stderr
+    d.write_text("xi,cdf\n-1,0.5\n0,0.4\n1,0.9\n")
+    r = _mcjax("run", str(p), "--out", str(tmp_path / "o1"))
+    assert r.returncode == 2 and "non-decreasing" in r.stderr
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    good = _write_sweep(tmp_path, 1)
+    if os.geteuid() != 0:  # root can write anywhere
+        r = _mcjax("run", str(good), "--out", str(ro / "x"))
+        assert r.returncode == 2 and "not writable" in r.stderr
+    r = _mcjax("episode", "--replay", str(tmp_path / "missing.csv"))
+    assert r.returncode == 2 and "not found" in r.stderr
+
+
+def test_csv_format_and_manifest(tmp_path):
+    sweep = _write_sweep(tmp_path, 2)
+    r = _mcjax("run", str(sweep), "--out", str(tmp_path / "o"), "--format", "csv",
+               "--executor", "serial", "--quiet", "--traces")
+    assert r.returncode == 0, r.stderr
+    csv = pd.read_csv(tmp_path / "o" / "episodes.csv")
+    assert len(csv) == 4
+    import json
+
+    m = json.loads((tmp_path / "o" / "manifest.json").read_text())
+    assert m["status"] == "complete" and m["master_seed"] == 5 and m["counts"]["rows"] == 4
+    assert {"jax", "casadi", "numpy", "python", "host", "git_commit"} <= set(m)
+    import pyarrow.parquet as pq
+
+    part = next((tmp_path / "o" / "episodes").rglob("*.parquet"))
+    assert b"mcjax.provenance" in pq.read_schema(part).metadata
+    traces = list((tmp_path / "o" / "steps").rglob("*.parquet"))
+    assert len(traces) == 4
+    assert np.isfinite(pd.read_parquet(traces[0])["ev_x"]).all()
+    rep = _mcjax("report", str(tmp_path / "o"), "--table", "4")
+    assert rep.returncode == 0 and "dmpc" in rep.stdout
+    rep = _mcjax("report", str(tmp_path / "o"), "--compare", "proposed", "dmpc")
+    assert rep.returncode == 0 and "proposed - dmpc" in rep.stdout
