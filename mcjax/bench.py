@@ -105,3 +105,68 @@ def bench_traffic(cfg: Config, episodes: int = 10_000, loop_episodes: int = 20,
         "looped_episode_steps_per_s": round(looped),
         "speedup": round(batched / looped, 1),
     }
+
+
+def bench_step(cfg: Config, planners=("proposed", "dmpc", "rmpc", "ia-bmpc"),
+               episodes: int = 2) -> dict:
+    """Per-step wall time of the decision layer, the NMPC and their sum, with IPOPT
+    iterations, per planner; plus the proposed planner with a cold-started NMPC."""
+    from mcjax.episode import run_episode
+    from mcjax.montecarlo import episode_slice, traffic_batch
+    from mcjax.planners import PLANNERS
+
+    batch = traffic_batch(cfg, np.arange(episodes))
+    runs = [(p, cfg, p) for p in planners if p in PLANNERS]
+    cold = cfg.replace(**{"nmpc.warm_start": "none"})
+    runs.append(("proposed (cold NMPC)", cold, "proposed"))
+    out = {}
+    for label, c, p in runs:
+        dec, mpc, it = [], [], []
+        try:
+            for i in range(episodes):
+                r = run_episode(c, p, episode_slice(batch, i), trace=True)
+                dec += list(r.trace["t_decision_ms"].dropna())
+                mpc += list(r.trace["t_nmpc_ms"].dropna())
+                it += list(r.trace["nmpc_iter"].dropna())
+        except (ImportError, NotImplementedError) as e:
+            out[label] = {"error": str(e)}
+            continue
+        d, m = np.array(dec), np.array(mpc)
+        t = d + m
+        out[label] = {
+            "decision_ms": {"median": float(np.median(d)), "p95": float(np.percentile(d, 95))},
+            "nmpc_ms": {"median": float(np.median(m)), "p95": float(np.percentile(m, 95))},
+            "total_ms": {"median": float(np.median(t)), "p95": float(np.percentile(t, 95))},
+            "iterations": {"median": float(np.median(it)), "mean": float(np.mean(it))},
+            "steps": int(len(t)),
+        }
+    return out
+
+
+def bench_sweep(episodes: int = 12, dask: bool = True) -> dict:
+    """The same small sweep with 1 and 2 process workers (and Dask LocalCluster with 2)."""
+    import tempfile
+
+    from mcjax.study import run_study
+    from mcjax.sweep import from_data
+
+    sw = from_data({"name": "bench", "planners": ["proposed", "dmpc", "rmpc"],
+                    "episodes": episodes, "seed": 11})
+    n = len(sw.planners) * episodes
+    res = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        setups = [("process_1", "process", 1, None), ("process_2", "process", 2, None)]
+        if dask:
+            setups.append(("dask_2", "dask", None, 2))
+        for label, ex, w, dl in setups:
+            t0 = time.perf_counter()
+            run_study(sw, f"{tmp}/{label}", executor=ex, workers=w, dask_local=dl, quiet=True)
+            dt = time.perf_counter() - t0
+            res[label] = {"episodes": n, "wall_s": round(dt, 2),
+                          "episodes_per_s": round(n / dt, 2)}
+    base = res["process_1"]["episodes_per_s"]
+    res["speedup_2_workers"] = round(res["process_2"]["episodes_per_s"] / base, 2)
+    if "dask_2" in res:
+        res["dask_vs_process_2"] = round(res["dask_2"]["episodes_per_s"]
+                                         / res["process_2"]["episodes_per_s"], 2)
+    return res

@@ -261,5 +261,52 @@ def bench_traffic_cmd(episodes, loop_episodes, as_json, sets):
         click.echo(json.dumps(r))
 
 
+@bench.command("step")
+@click.option("--episodes", type=click.IntRange(min=1), default=2, show_default=True)
+@click.option("--planner", "planners", multiple=True,
+              default=("proposed", "dmpc", "rmpc", "ia-bmpc"), show_default=True)
+@click.option("--json", "as_json", is_flag=True, help="End with one JSON line of the figures.")
+@set_option
+def bench_step_cmd(episodes, planners, as_json, sets):
+    """Median / p95 wall time per closed-loop step: decision, NMPC, total; iterations."""
+    from mcjax.bench import bench_step
+
+    cfg = load_config(None, _overrides(sets))
+    r = bench_step(cfg, planners, episodes)
+    click.echo(f"per-step wall time [ms], {episodes} episodes per planner ({cfg.variant} variant)")
+    click.echo(f"  {'planner':22s} {'decision med/p95':>18s} {'NMPC med/p95':>16s} "
+               f"{'total med/p95':>16s} {'iter med':>9s}")
+    for label, v in r.items():
+        if "error" in v:
+            click.echo(f"  {label:22s} unavailable: {v['error']}")
+            continue
+        d, m, t = v["decision_ms"], v["nmpc_ms"], v["total_ms"]
+        click.echo(f"  {label:22s} {d['median']:8.3f} / {d['p95']:7.3f} "
+                   f"{m['median']:7.2f} / {m['p95']:6.2f} {t['median']:7.2f} / {t['p95']:6.2f} "
+                   f"{v['iterations']['median']:9.0f}")
+    if as_json:
+        click.echo(json.dumps(r))
+
+
+@bench.command("sweep")
+@click.option("--episodes", type=click.IntRange(min=1), default=12, show_default=True)
+@click.option("--no-dask", is_flag=True)
+@click.option("--json", "as_json", is_flag=True, help="End with one JSON line of the figures.")
+def bench_sweep_cmd(episodes, no_dask, as_json):
+    """The same small sweep with 1 and 2 workers (and Dask with 2): episodes/s, speed-ups."""
+    from mcjax.bench import bench_sweep
+
+    r = bench_sweep(episodes, not no_dask)
+    for k, v in r.items():
+        if isinstance(v, dict):
+            click.echo(f"  {k:12s} {v['episodes_per_s']:8.2f} episodes/s ({v['wall_s']} s, "
+                       f"{v['episodes']} episodes)")
+    click.echo(f"  2 workers vs 1: {r['speedup_2_workers']:.2f}x")
+    if "dask_vs_process_2" in r:
+        click.echo(f"  dask(2) vs process(2): {r['dask_vs_process_2']:.2f}x")
+    if as_json:
+        click.echo(json.dumps(r))
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()
