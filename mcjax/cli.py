@@ -240,10 +240,19 @@ def bench() -> None:
 @bench.command("traffic")
 @click.option("--episodes", type=click.IntRange(min=1), default=10_000, show_default=True)
 @click.option("--loop-episodes", type=click.IntRange(min=1), default=20, show_default=True)
+@click.option("--devices", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Split the batch over N host CPU devices (one thread each).")
 @click.option("--json", "as_json", is_flag=True, help="End with one JSON line of the figures.")
 @set_option
-def bench_traffic_cmd(episodes, loop_episodes, as_json, sets):
+def bench_traffic_cmd(episodes, loop_episodes, devices, as_json, sets):
     """Batched traffic phase (sampling + bounds + 3 occupancy policies) vs a numpy loop."""
+    if devices > 1:
+        if "jax" in sys.modules:
+            _fail("--devices must be set before JAX is imported")
+        import os
+
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                                   f" --xla_force_host_platform_device_count={devices}")
     from mcjax.bench import bench_traffic
 
     cfg = load_config(None, _overrides(sets))

@@ -148,6 +148,22 @@ def _batch(seed, indices, params: TrafficParams, spec: TrafficSpec,
     return jax.vmap(lambda k: episode_traffic(k, params, spec, full))(keys)
 
 
+def _sharded(idx: np.ndarray):
+    """Episode indices as a device array, split over the host devices when there are several
+    (``XLA_FLAGS=--xla_force_host_platform_device_count=N``; ``mcjax bench traffic
+    --devices N``). The batch is padded with copies of its last index to a multiple of the
+    device count; padding rows are dropped by the caller. Per-episode keys make the result
+    independent of the split."""
+    n_dev = jax.local_device_count()
+    if n_dev == 1 or idx.size < n_dev:
+        return jnp.asarray(idx)
+    pad = (-idx.size) % n_dev
+    full = np.concatenate([idx, np.full(pad, idx[-1])]) if pad else idx
+    mesh = jax.sharding.Mesh(np.array(jax.local_devices()), ("episodes",))
+    spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("episodes"))
+    return jax.device_put(jnp.asarray(full), spec)
+
+
 def traffic_batch(cfg: Config, indices: Sequence[int] | np.ndarray,
                   policies: Sequence[str] = POLICIES, dist: Distribution | None = None
                   ) -> EpisodeTraffic:
@@ -161,7 +177,9 @@ def traffic_batch(cfg: Config, indices: Sequence[int] | np.ndarray,
     spec = TrafficSpec.from_config(cfg, policies)
     params = make_params(cfg, dist)
     idx = np.asarray(indices, np.int64)
-    out = jax.tree_util.tree_map(np.asarray, _batch(cfg.run.seed, jnp.asarray(idx), params, spec))
+    out = jax.tree_util.tree_map(np.asarray, _batch(cfg.run.seed, _sharded(idx), params, spec))
+    if out.sv_x.shape[0] != idx.size:  # padded for the devices
+        out = jax.tree_util.tree_map(lambda a: a[: idx.size], out)
     redo = np.flatnonzero(out.needs_full)
     if redo.size:
         out = jax.tree_util.tree_map(np.array, out)  # writable copies

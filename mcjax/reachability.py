@@ -144,12 +144,11 @@ def reach_interval(p0, v0, a_lo, a_hi, dt: float, n: int, v_max, clip_from: int 
     hi, e_hi, n_hi = _extreme(p0, v0, a_hi, a_lo, dt, n, v_max, 0.0, clip_from, full, True)
     lo, e_lo, n_lo = _extreme(p0, v0, a_lo, a_hi, dt, n, 0.0, v_max, clip_from, full, False)
     empty = e_hi | e_lo
-    # Empty set: fall back to the unconstrained model (a documented superset), see above.
-    t = dt * jnp.arange(n + 1)
-    free_lo = p0 + v0 * t + 0.5 * a_lo * t * t
-    free_hi = p0 + v0 * t + 0.5 * a_hi * t * t
-    lo = jnp.where(empty, free_lo, lo)
-    hi = jnp.where(empty, free_hi, hi)
+    if full:  # the O(N) path is never empty (it flags such cases as needs_full)
+        # Empty set: fall back to the unconstrained model (a documented superset), see above.
+        t = dt * jnp.arange(n + 1)
+        lo = jnp.where(empty, p0 + v0 * t + 0.5 * a_lo * t * t, lo)
+        hi = jnp.where(empty, p0 + v0 * t + 0.5 * a_hi * t * t, hi)
     lo = jnp.where(p0 >= 0, lo, jnp.maximum(lo, 0.0))
     return jnp.stack([lo, hi], axis=-1), empty, n_hi | n_lo
 
