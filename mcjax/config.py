@@ -249,7 +249,9 @@ class NMPCConfig:
     lane_margin_m: float = 1.0  # lower y bound = lane edge + margin
     lane2_lock_m: float = 0.75  # |y - 6| <= this: the EV may no longer return to lane 1
     d_min_m: float = 0.1  # clearance of the dual collision constraints
-    solver: Literal["ipopt", "fatrop"] = "ipopt"
+    # fatrop (shipped with casadi) by measurement: the same solutions as IPOPT (trajectories
+    # within 1e-4 m over 30 episodes) in about half the time; IPOPT for variant = "code".
+    solver: Literal["ipopt", "fatrop"] = "fatrop"
     linear_solver: str = "mumps"
     warm_start: Literal["none", "shift"] = "shift"
     max_iter: int = 3000
@@ -345,6 +347,7 @@ VARIANT_PRESETS: dict[str, dict[str, Any]] = {
         "decision.cost_integral": "trapezoid",  # row 7
         "reachability.method": "coarse_spline",  # row 9
         "reachability.occupancy_y_m": (4.2, 8.0),  # row 10
+        "nmpc.solver": "ipopt",  # the authors' solver (with MUMPS here: MA57 is unavailable)
         "nmpc.warm_start": "none",  # cold start from zeros
         "nmpc.on_failure": "use_iterate",  # failure not detected, last iterate used
         "nmpc.advance": "prediction",  # next EV state = column 1 of the NMPC prediction

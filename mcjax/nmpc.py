@@ -12,6 +12,12 @@ axis-aligned box {H p <= h}, H = [I; -I]:
 
 Warm start (``nmpc.warm_start = "shift"``): the previous primal solution and multipliers
 shifted by one step. ``"none"`` starts from zeros every call, as the authors' code does.
+
+Solvers: IPOPT, or fatrop (``nmpc.solver``), which exploits the stage structure: the decision
+vector is laid out stage by stage [x_0, u_0, x_1, ..., x_Np] with the multipliers as stage
+controls, and each stage's constraints are its dynamics gap followed by its path constraints
+(the collision constraint of x_{k+1} written through the RK4 map, so it depends on stage-k
+variables only).
 """
 
 from __future__ import annotations
@@ -71,30 +77,42 @@ class NMPC:
         f = ev_step_casadi(dt, veh.lf_m, veh.lr_m)
         y_lo, y_hi = cfg.reachability.occupancy_y_m
 
-        U = ca.SX.sym("U", 2, n)
-        X = ca.SX.sym("X", 5, n)
-        L = ca.SX.sym("L", 4, n * s)
-        x0 = ca.SX.sym("x0", 5)
+        # Stage-wise layout (what fatrop needs; IPOPT does not mind): w = [x_0, u_0, x_1, u_1,
+        # ..., x_Np] with u_k = [delta_k, eta_k, lambda^0_k, ..., lambda^{S-1}_k]; constraints
+        # per stage: the dynamics gap x_{k+1} - F(x_k, u_k), then stage k's path constraints
+        # (collision of x_{k+1}, written through the RK4 map for fatrop so that it depends on
+        # stage-k variables only). x_0 is pinned to the parameter by its bounds.
+        nu = 2 + 4 * s
+        xs = [ca.SX.sym(f"x{k}", 5) for k in range(n + 1)]
+        us = [ca.SX.sym(f"u{k}", nu) for k in range(n)]
         ref = ca.SX.sym("ref", 2)  # (y_ref, v_ref)
         box = ca.SX.sym("box", 2, n * s)  # [x_lo; x_hi] per (s, k), column s*n + k
         q1, q2, q3, q4 = c.q
-        cost = q1 * ca.sumsqr(U[0, :]) + q2 * ca.sumsqr(U[1, :])
-        cost += q3 * (X[1, n - 1] - ref[0]) ** 2 + q4 * (X[3, n - 1] - ref[1]) ** 2
-        g, lbg, ubg = [], [], []
-        prev = x0
+        cost = sum(q1 * u[0] ** 2 + q2 * u[1] ** 2 for u in us)
+        cost += q3 * (xs[n][1] - ref[0]) ** 2 + q4 * (xs[n][3] - ref[1]) ** 2
+        via_map = c.solver == "fatrop"
+        g, lbg, ubg, eq, blocks = [], [], [], [], []
         for k in range(n):
-            g.append(X[:, k] - f(prev, U[:, k]))
+            start = len(lbg)
+            nxt = f(xs[k], us[k][:2])
+            g.append(xs[k + 1] - nxt)
             lbg += [0.0] * 5
             ubg += [0.0] * 5
+            eq += [True] * 5
+            pk = nxt if via_map else xs[k + 1]
             for j in range(s):
                 col = j * n + k
-                g += dual_collision(ca, X[0, k], X[1, k], L[:, col], box[0, col], box[1, col],
-                                    y_lo, y_hi, c.d_min_m)
+                g += dual_collision(ca, pk[0], pk[1], us[k][2 + 4 * j: 6 + 4 * j], box[0, col],
+                                    box[1, col], y_lo, y_hi, c.d_min_m)
                 lbg += [0.0, 0.0]
                 ubg += [ca.inf, ca.inf]
-            prev = X[:, k]
-        w = ca.vertcat(ca.vec(U), ca.vec(X), ca.vec(L))
-        p = ca.vertcat(x0, ref, ca.vec(box))
+                eq += [False, False]
+            blocks.append(slice(start, len(lbg)))
+        parts = []
+        for k in range(n):
+            parts += [xs[k], us[k]]
+        w = ca.vertcat(*parts, xs[n])
+        p = ca.vertcat(ref, ca.vec(box))
         nlp = {"x": w, "p": p, "f": cost, "g": ca.vertcat(*g)}
         opts = {"print_time": False, "error_on_fail": False}
         if c.solver == "ipopt":
@@ -107,24 +125,33 @@ class NMPC:
                                       "mu_strategy": "adaptive"})
             self.solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
         else:
-            raise NotImplementedError("nmpc.solver = 'fatrop' is not available yet")
+            opts.update({"structure_detection": "manual", "N": n,
+                         "nx": [5] * (n + 1), "nu": [nu] * n + [0],
+                         "ng": [2 * s] * n + [0], "equality": eq,
+                         "fatrop": {"print_level": 0, "max_iter": c.max_iter, "tol": c.tol,
+                                    **({"mu_init": 1e-4, "bound_push": 1e-6}
+                                       if c.warm_start == "shift" else {})}})
+            self.solver = ca.nlpsol("nmpc", "fatrop", nlp, opts)
         self.lbg, self.ubg = np.array(lbg), np.array(ubg)
+        self._blocks = blocks
         self.nw = w.shape[0]
-        self._iu = slice(0, 2 * n)
-        self._ix = slice(2 * n, 7 * n)
-        self._il = slice(7 * n, self.nw)
-        # variable bounds; the y lower bound (lane rule) is set per call
+        stage = 5 + nu
+        self._stage = stage
+        base = np.arange(n) * stage
+        # index arrays into w
+        self._ix0 = np.arange(5)
+        self._iu = (base[:, None] + 5 + np.arange(2)).ravel()  # delta, eta per step
+        self._ix = ((base + stage)[:, None] + np.arange(5)).ravel()  # x_1..x_Np
+        self._il = (base[:, None] + 7 + np.arange(4 * s)).ravel()
         lbx = np.full(self.nw, -np.inf)
         ubx = np.full(self.nw, np.inf)
-        lbu = np.tile([-c.delta_max_rad, -np.inf], n)
-        ubu = np.tile([c.delta_max_rad, np.inf], n)
-        lbx[self._iu], ubx[self._iu] = lbu, ubu
+        lbx[self._iu[0::2]], ubx[self._iu[0::2]] = -c.delta_max_rad, c.delta_max_rad
         lx = np.tile([-np.inf, -np.inf, -np.inf, c.v_bounds_mps[0], c.a_bounds_mps2[0]], n)
         ux = np.tile([np.inf, c.y_max_m, np.inf, c.v_bounds_mps[1], c.a_bounds_mps2[1]], n)
         lbx[self._ix], ubx[self._ix] = lx, ux
         lbx[self._il] = 0.0
         self.lbx, self.ubx = lbx, ubx
-        self._y_idx = np.arange(2 * n + 1, 7 * n, 5)
+        self._y_idx = self._ix[1::5]
         self.lane2_y = cfg.scenario.lane_center_m(1)
         self._prev: dict | None = None
 
@@ -140,51 +167,52 @@ class NMPC:
         return (w if near else 0.0) + c.lane_margin_m
 
     def _initial_guess(self, x0: np.ndarray):
-        if self.cfg.nmpc.warm_start == "none" or self._prev is None:
-            if self.cfg.nmpc.warm_start == "none":
-                return np.zeros(self.nw), None, None
-            # first call of an episode: roll the current state forward with zero input
-            xs, x = [], np.asarray(x0, float)
-            veh = self.cfg.vehicle
-            for _ in range(self.np_):
-                x = ev_step(x, np.zeros(2), self.cfg.scenario.dt_s, veh.lf_m, veh.lr_m)
-                xs.append(x)
-            w0 = np.zeros(self.nw)
-            w0[self._ix] = np.array(xs).ravel()
-            return w0, None, None
-        prev = self._prev
-        return prev["w"], prev["lam_x"], prev["lam_g"]
+        """(w0, lam_x0, lam_g0): zeros (``warm_start = "none"``, as the authors), the shifted
+        previous solution, or on an episode's first call the state rolled forward with zero
+        input."""
+        if self.cfg.nmpc.warm_start == "none":
+            return np.zeros(self.nw), None, None
+        if self._prev is not None:
+            prev = self._prev
+            return prev["w"], prev["lam_x"], prev["lam_g"]
+        xs, x = [], np.asarray(x0, float)
+        veh = self.cfg.vehicle
+        for _ in range(self.np_):
+            x = ev_step(x, np.zeros(2), self.cfg.scenario.dt_s, veh.lf_m, veh.lr_m)
+            xs.append(x)
+        w0 = np.zeros(self.nw)
+        w0[self._ix0] = x0
+        w0[self._ix] = np.array(xs).ravel()
+        return w0, None, None
 
     def _shift(self, w, lam_x, lam_g):
-        """Shift a solution by one step (the last step repeated)."""
-        n, s = self.np_, self.n_svs
+        """Shift a solution by one stage (the last stage's controls repeated)."""
+        n, st = self.np_, self._stage
 
-        def sh(v, rows):
-            m = v.reshape(n, rows) if rows else v
-            return np.concatenate([m[1:], m[-1:]], axis=0).ravel()
-
-        def shift_vec(v):
+        def shift_w(v):
             out = v.copy()
-            out[self._iu] = sh(v[self._iu], 2)
-            out[self._ix] = sh(v[self._ix], 5)
-            lam = v[self._il].reshape(s, n, 4)  # column s*n + k, 4 rows each
-            out[self._il] = np.concatenate([lam[:, 1:], lam[:, -1:]], axis=1).ravel()
+            stages = v[: n * st].reshape(n, st)
+            moved = np.concatenate([stages[1:], stages[-1:]], axis=0)
+            moved[-1, :5] = v[n * st:]  # x_{Np-1} <- x_Np
+            out[: n * st] = moved.ravel()
             return out
 
-        per = 5 + 2 * s
-        g = lam_g.reshape(n, per)
-        g = np.concatenate([g[1:], g[-1:]], axis=0).ravel()
-        return shift_vec(w), shift_vec(lam_x), g
+        blocks = [lam_g[b] for b in self._blocks]
+        g = np.concatenate(blocks[1:] + blocks[-1:])
+        return shift_w(w), shift_w(lam_x), g
 
     def solve(self, x0: np.ndarray, y_ref: float, v_ref: float, boxes: np.ndarray) -> NMPCResult:
         """boxes: f[S, Np, 2] longitudinal occupancy boxes at fine steps 1..Np."""
         n = self.np_
-        p = np.concatenate([np.asarray(x0, float), [y_ref, v_ref],
-                            np.asarray(boxes, float).reshape(-1, 2).ravel()])
-        lbx = self.lbx.copy()
+        x0 = np.asarray(x0, float)
+        p = np.concatenate([[y_ref, v_ref], np.asarray(boxes, float).reshape(-1, 2).ravel()])
+        lbx, ubx = self.lbx.copy(), self.ubx.copy()
+        lbx[self._ix0] = ubx[self._ix0] = x0
         lbx[self._y_idx] = self.lane_low(float(x0[1]))
         w0, lam_x0, lam_g0 = self._initial_guess(x0)
-        args = {"x0": w0, "p": p, "lbx": lbx, "ubx": self.ubx, "lbg": self.lbg, "ubg": self.ubg}
+        w0 = w0.copy()
+        w0[self._ix0] = x0
+        args = {"x0": w0, "p": p, "lbx": lbx, "ubx": ubx, "lbg": self.lbg, "ubg": self.ubg}
         if lam_x0 is not None:
             args["lam_x0"], args["lam_g0"] = lam_x0, lam_g0
         t0 = time.perf_counter()
@@ -194,17 +222,17 @@ class NMPC:
         w = np.asarray(sol["x"]).ravel()
         u = w[self._iu].reshape(n, 2).T
         xs = w[self._ix].reshape(n, 5).T
-        x_pred = np.concatenate([np.asarray(x0, float)[:, None], xs], axis=1)
-        ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(w)))
+        x_pred = np.concatenate([x0[:, None], xs], axis=1)
+        finite = bool(np.all(np.isfinite(w)))
+        ok = bool(st.get("success", False)) and finite
         res = NMPCResult(u[:, 0].copy(), x_pred, u, ok, str(st.get("return_status", "")),
                          int(st.get("iter_count", -1)), wall)
-        if ok or self.cfg.nmpc.on_failure == "use_iterate":
-            if np.all(np.isfinite(w)) and self.cfg.nmpc.warm_start == "shift":
+        if ok or (finite and self.cfg.nmpc.on_failure == "use_iterate"):
+            if self.cfg.nmpc.warm_start == "shift":
                 self._prev = dict(zip(("w", "lam_x", "lam_g"), self._shift(
                     w, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()),
                     strict=True))
-            if np.all(np.isfinite(w)):
-                return res
+            return res
         return self._fallback(res, x0)
 
     def _fallback(self, res: NMPCResult, x0: np.ndarray) -> NMPCResult:
