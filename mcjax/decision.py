@@ -180,7 +180,7 @@ class DecisionLayer:
             self._osqp = osqp.OSQP()
             self._osqp.setup(sp.csc_matrix([[p]]), np.array([q]),
                              sp.csc_matrix(self.model.alpha.reshape(-1, 1)), lo_v, up_v,
-                             verbose=False, eps_abs=1e-9, eps_rel=1e-9, polish=True,
+                             verbose=False, eps_abs=1e-10, eps_rel=1e-10, polish=False,
                              max_iter=20000)
         else:
             self._osqp.update(q=np.array([q]), l=lo_v, u=up_v)
