@@ -148,6 +148,10 @@ def render(t: pd.DataFrame, fmt: str = "markdown", kind: str = "3") -> str:
     """Format a table3/table4/paired frame as markdown, LaTeX or CSV."""
     if fmt == "csv":
         return t.to_csv(index=False)
+    params = [c for c in t.columns if "." in c]
+    if params and kind in ("3", "4"):  # show the sweep parameters beside the point
+        t = t.assign(point=[f"{p} ({', '.join(f'{k.split(chr(46))[-1]}={r[k]}' for k in params)})"
+                            for p, (_, r) in zip(t["point"], t.iterrows(), strict=True)])
     if kind == "3":
         head = ["point", "planner", "success (95% CI)", "ahead", "between", "after",
                 "min d_sv0 mean±std", "min d_sv1 mean±std", "max|a| mean±std"]
