@@ -87,25 +87,17 @@ def traffic_cmd(path, episodes, sets):
 
 def _write_table(df, path: str) -> None:
     """Write a DataFrame as .parquet or .csv atomically (temp file + rename)."""
-    import os
-    import tempfile
     from pathlib import Path
+
+    from mcjax.io import atomic_write
 
     p = Path(path)
     if p.suffix not in (".parquet", ".csv"):
         raise ConfigError(f"--trace-out {path!r}: must end in .parquet or .csv")
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.stem}.", suffix=p.suffix)
-    os.close(fd)
-    try:
-        if p.suffix == ".csv":
-            df.to_csv(tmp, index=False)
-        else:
-            df.to_parquet(tmp, index=False)
-        os.replace(tmp, p)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    if p.suffix == ".csv":
+        atomic_write(p, lambda t: df.to_csv(t, index=False))
+    else:
+        atomic_write(p, lambda t: df.to_parquet(t, index=False))
 
 
 @main.command("episode")

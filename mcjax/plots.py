@@ -14,20 +14,11 @@ __all__ = ["plot_episode", "save_figure"]
 
 
 def save_figure(fig, path: str | Path) -> None:
-    """Write atomically (temp file + rename) so a crash leaves no partial image."""
-    import os
-    import tempfile
+    """Write a figure atomically (temp file + rename): a crash leaves no partial image."""
+    from mcjax.io import atomic_write
 
     p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.stem}.", suffix=p.suffix)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=130, bbox_inches="tight")
-        os.replace(tmp, p)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    atomic_write(p, lambda t: fig.savefig(t, dpi=130, bbox_inches="tight", format=p.suffix[1:]))
 
 
 def plot_episode(trace: pd.DataFrame, cfg: Config, title: str = "", occupancy=None,
