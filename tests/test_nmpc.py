@@ -1,0 +1,302 @@
+"""Motion-planning NMPC (Eq. 11, spec §5): solutions checked independently of CasADi on
+real closed-loop steps, warm vs cold start, and the failure paths."""
+
+import numpy as np
+import pytest
+
+from mcjax.config import Config
+from mcjax.dynamics import ev_step
+from mcjax.episode import run_episode
+from mcjax.montecarlo import episode_slice, traffic_batch
+from mcjax.nmpc import NMPC, dual_collision, emergency_input
+from mcjax.planners import build_planner, get_spec
+
+CFG = Config()
+DT, LF, LR = CFG.scenario.dt_s, CFG.vehicle.lf_m, CFG.vehicle.lr_m
+NP = CFG.nmpc.horizon
+PLANNERS = ("proposed", "dmpc", "rmpc")
+
+
+def _available_solvers():
+    out = []
+    for solver in ("ipopt", "fatrop"):
+        try:
+            NMPC(CFG.replace(**{"nmpc.solver": solver}), 1)
+        except NotImplementedError:
+            continue
+        out.append(solver)
+    return out
+
+
+SOLVERS = _available_solvers()
+
+
+def _cfg(solver, **kw):
+    return CFG.replace(**{"nmpc.solver": solver, **{f"nmpc.{k}": v for k, v in kw.items()}})
+
+
+@pytest.fixture(scope="module")
+def traffic():
+    return episode_slice(traffic_batch(CFG, [0]), 0)
+
+
+@pytest.fixture(scope="module", params=SOLVERS)
+def closed_loops(request, traffic):
+    """Per planner, the 51 steps of episode 0: (x_ev, occupancy f[S, N+1, 2], StepPlan),
+    with the default (warm-started) NMPC and the given solver."""
+    cfg = _cfg(request.param)
+    out = {"solver": request.param}
+    for name in PLANNERS:
+        planner = build_planner(cfg, name, 2)
+        planner.reset()
+        occ_all = traffic.occupancy[get_spec(name).policy]
+        x = np.array(CFG.scenario.ev_init, float)
+        steps = []
+        for k in range(CFG.scenario.steps):
+            plan = planner.plan(x, traffic.sv_x[k], traffic.sv_v[k], occ_all[k])
+            steps.append((x, occ_all[k], plan))
+            x = ev_step(x, plan.u0, DT, LF, LR)
+        out[name] = steps
+    return out
+
+
+def _point_box_distance(px, py, x_lo, x_hi, y_lo, y_hi):
+    ex = np.maximum.reduce([x_lo - px, np.zeros_like(px), px - x_hi])
+    ey = np.maximum.reduce([y_lo - py, np.zeros_like(py), py - y_hi])
+    return np.hypot(ex, ey)
+
+
+def _check_solution(cfg, x0, res, boxes):
+    """Every constraint of Eq. 11, evaluated with numpy only. boxes: f[S, Np, 2]."""
+    c = cfg.nmpc
+    X, U = res.x_pred, res.u_pred
+    assert X.shape == (5, NP + 1) and U.shape == (2, NP)
+    np.testing.assert_array_equal(X[:, 0], x0)
+    np.testing.assert_array_equal(res.u0, U[:, 0])
+    for k in range(NP):  # Eq. 11b: one RK4 step with the input held
+        np.testing.assert_allclose(X[:, k + 1], ev_step(X[:, k], U[:, k], DT, LF, LR),
+                                   rtol=0, atol=1e-6)
+    tol = 1e-6
+    assert np.all(np.abs(U[0]) <= c.delta_max_rad + tol)
+    y, v, a = X[1, 1:], X[3, 1:], X[4, 1:]
+    assert np.all((v >= c.v_bounds_mps[0] - tol) & (v <= c.v_bounds_mps[1] + tol))
+    assert np.all((a >= c.a_bounds_mps2[0] - tol) & (a <= c.a_bounds_mps2[1] + tol))
+    lane_low = 5.0 if abs(x0[1] - 6.0) <= 0.75 else 1.0
+    assert np.all((y <= c.y_max_m + tol) & (y >= lane_low - tol))
+    y_lo, y_hi = cfg.reachability.occupancy_y_m
+    dist = np.array([_point_box_distance(X[0, 1:], y, b[:, 0], b[:, 1], y_lo, y_hi)
+                     for b in boxes])
+    assert np.all(dist >= c.d_min_m - 1e-6)
+    return dist
+
+
+@pytest.mark.parametrize("name", PLANNERS)
+def test_solutions_satisfy_every_constraint(closed_loops, name):
+    solved = 0
+    for x0, occ, plan in closed_loops[name]:
+        res = plan.nmpc
+        if not res.success:
+            assert res.fallback in ("shift_previous", "emergency_brake")
+            continue
+        solved += 1
+        _check_solution(CFG, x0, res, occ[:, 1:NP + 1])
+    assert solved >= 45
+
+
+def _follow_boxes(gap, v_sv):
+    """One SV in lane 2, ``gap`` m ahead of an EV at x = 900, driving at ``v_sv``."""
+    t = DT * np.arange(1, NP + 1)
+    return np.stack([900.0 + gap + v_sv * t - 4.3, 900.0 + gap + v_sv * t + 4.3], axis=-1)[None]
+
+
+X_LANE2 = np.array([900.0, 6.0, 0.0, 30.0, 0.0])
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_active_collision_constraint(solver):
+    """EV in lane 2 at 30 m/s behind an SV at 20 m/s whose box covers the lane: it must
+    brake and the point-to-box distance becomes active at d_min."""
+    nmpc = NMPC(_cfg(solver, warm_start="none"), 1)
+    boxes = _follow_boxes(26.0, 20.0)
+    res = nmpc.solve(X_LANE2, 6.0, 30.0, boxes)
+    assert res.success
+    dist = _check_solution(CFG, X_LANE2, res, boxes)
+    assert dist.min() == pytest.approx(CFG.nmpc.d_min_m, abs=1e-4)
+    assert np.all(res.x_pred[1, 1:] >= 5.0 - 1e-6)  # near lane 2's centre: no return
+    assert res.x_pred[4, 1:].min() < 0  # it brakes
+
+
+@pytest.mark.xfail(strict=True, reason="robustness: from the default initial guesses (zeros, "
+                   "or the zero-input rollout through the SV box) IPOPT and fatrop stop at a "
+                   "point of local infeasibility of this feasible problem (full braking keeps "
+                   "2.5 m); started from the braking plan it solves in 13 iterations")
+@pytest.mark.parametrize("warm_start", ["none", "shift"])
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_feasible_braking_problem_is_solved(solver, warm_start):
+    boxes = _follow_boxes(18.0, 20.0)
+    x, brake = X_LANE2.copy(), []
+    for k in range(NP):  # a feasible plan: full braking
+        x = ev_step(x, np.array([0.0, -20.0 if k == 0 else 0.0]), DT, LF, LR)
+        brake.append(x[0])
+    assert np.min(boxes[0, :, 0] - np.array(brake)) > 2.0
+    res = NMPC(_cfg(solver, warm_start=warm_start), 1).solve(X_LANE2, 6.0, 30.0, boxes)
+    assert res.success, res.status
+
+
+def test_dual_constraint_is_the_exact_point_to_box_distance():
+    rng = np.random.default_rng(20)
+    box = (900.0, 908.6, 4.2, 7.8)
+    for _ in range(200):
+        px, py = rng.uniform(880, 930), rng.uniform(0, 12)
+        d = _point_box_distance(px, py, *box)
+        if d == 0:
+            continue
+        # the optimal multiplier is the outward unit direction split over the faces
+        ex = max(box[0] - px, 0, px - box[1])
+        ey = max(box[2] - py, 0, py - box[3])
+        lam = np.array([ex * (px > box[1]), ex * (px < box[0]),
+                        ey * (py > box[3]), ey * (py < box[2])]) / d
+        g_dist, g_norm = dual_collision(np, px, py, lam, *box, 0.0)
+        assert g_dist == pytest.approx(d, abs=1e-12) and g_norm == pytest.approx(0, abs=1e-12)
+        # and no feasible multiplier certifies more than the distance
+        for _ in range(20):
+            other = rng.exponential(1.0, 4)
+            other /= max(1.0, np.hypot(other[0] - other[1], other[2] - other[3]))
+            assert dual_collision(np, px, py, other, *box, 0.0)[0] <= d + 1e-12
+
+
+@pytest.mark.parametrize("k", [5, 15, 30])
+def test_warm_and_cold_start_reach_the_same_solution(closed_loops, k):
+    x0, occ, plan = closed_loops["proposed"][k]
+    warm = plan.nmpc
+    assert warm.success
+    cold = NMPC(_cfg(closed_loops["solver"], warm_start="none"), 2)
+    cold = cold.solve(x0, plan.info["y_ref"], plan.info["v_ref"], occ[:, 1:NP + 1])
+    assert cold.success
+    np.testing.assert_allclose(warm.x_pred, cold.x_pred, rtol=0, atol=1e-4)
+    np.testing.assert_allclose(warm.u_pred, cold.u_pred, rtol=0, atol=1e-4)
+    assert warm.iterations < cold.iterations
+
+
+def _boxes():
+    t = DT * np.arange(1, NP + 1)
+    return np.stack([np.stack([812.5 + 30 * t - 4.3, 812.5 + 30 * t + 4.3], -1),
+                     np.stack([772.5 + 30 * t - 4.3, 772.5 + 30 * t + 4.3], -1)])
+
+
+X0 = np.array(CFG.scenario.ev_init, float)
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_max_iter_failure_is_recorded_with_an_emergency_brake(solver):
+    res = NMPC(_cfg(solver, max_iter=1), 2).solve(X0, 6.0, 30.0, _boxes())
+    assert not res.success and res.status not in ("", "Solve_Succeeded", "0")
+    assert res.fallback == "emergency_brake"
+    np.testing.assert_allclose(res.u0, emergency_input(X0, CFG))
+    for k in range(NP):  # the predicted states are the brake held over the horizon
+        np.testing.assert_allclose(res.x_pred[:, k + 1],
+                                   ev_step(res.x_pred[:, k], res.u0, DT, LF, LR), atol=1e-12)
+    assert res.x_pred[4, 1] == pytest.approx(CFG.nmpc.a_bounds_mps2[0], abs=1e-12)
+
+
+@pytest.mark.xfail(strict=True, reason="package bug: after an emergency brake u_pred is "
+                   "still the failed iterate, not the held brake that x_pred was rolled out with")
+def test_emergency_plan_is_consistent():
+    res = NMPC(CFG.replace(**{"nmpc.max_iter": 1}), 2).solve(X0, 6.0, 30.0, _boxes())
+    assert res.fallback == "emergency_brake"
+    np.testing.assert_allclose(res.u_pred, np.tile(res.u0[:, None], (1, NP)))
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_use_iterate_keeps_the_failed_iterate(solver):
+    cfg = _cfg(solver, max_iter=1, on_failure="use_iterate")
+    res = NMPC(cfg, 2).solve(X0, 6.0, 30.0, _boxes())
+    assert not res.success and res.fallback == ""
+    assert np.all(np.isfinite(res.x_pred))
+
+
+class _NaNSolver:
+    """Wraps the CasADi solver and returns a NaN primal solution."""
+
+    def __init__(self, real):
+        self.real = real
+
+    def __call__(self, **kw):
+        sol = dict(self.real(**kw))
+        sol["x"] = sol["x"] * np.nan
+        return sol
+
+    def stats(self):
+        return self.real.stats()
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_nan_solution_falls_back_to_the_shifted_previous_plan(solver):
+    nmpc = NMPC(_cfg(solver), 2)
+    first = nmpc.solve(X0, 6.0, 30.0, _boxes())
+    assert first.success and first.fallback == ""
+    nmpc.solver = _NaNSolver(nmpc.solver)
+    x1 = ev_step(X0, first.u0, DT, LF, LR)
+    for shift in (1, 2):  # consecutive failures keep walking along the old plan
+        res = nmpc.solve(x1, 6.0, 30.0, _boxes())
+        assert not res.success and res.fallback == "shift_previous"
+        np.testing.assert_allclose(res.u0, first.u_pred[:, shift])
+        np.testing.assert_allclose(res.u_pred[:, :NP - shift], first.u_pred[:, shift:])
+        assert np.all(np.isfinite(res.x_pred))
+        for k in range(NP):
+            np.testing.assert_allclose(res.x_pred[:, k + 1],
+                                       ev_step(res.x_pred[:, k], res.u_pred[:, k], DT, LF, LR),
+                                       atol=1e-12)
+        x1 = ev_step(x1, res.u0, DT, LF, LR)
+
+
+class _RaisingSolver:
+    def __call__(self, **kw):
+        raise RuntimeError("Error in Function::call for 'nmpc' [IpoptInterface]")
+
+    def stats(self):
+        return {}
+
+
+@pytest.mark.xfail(strict=True, raises=RuntimeError,
+                   reason="package gap: NMPC.solve does not catch an exception of the CasADi "
+                   "call; it propagates out of run_episode")
+def test_raising_solver_is_recorded_as_a_failure():
+    nmpc = NMPC(CFG, 2)
+    nmpc.solver = _RaisingSolver()
+    res = nmpc.solve(X0, 6.0, 30.0, _boxes())
+    assert not res.success and res.fallback == "emergency_brake"
+
+
+def test_failures_in_an_episode_are_counted_and_do_not_raise(traffic):
+    cfg = CFG.replace(**{"nmpc.max_iter": 1})
+    r = run_episode(cfg, "proposed", traffic, trace=True)
+    steps = cfg.scenario.steps
+    assert r.metrics["nmpc_failures"] == steps and r.metrics["fallbacks"] == steps
+    tr = r.trace.iloc[:steps]
+    assert not tr["nmpc_success"].any()
+    assert set(tr["fallback"]) == {"emergency_brake"}
+    assert tr["nmpc_status"].nunique() == 1 and tr["nmpc_status"].iloc[0] != ""
+
+
+@pytest.mark.xfail(strict=True, reason="package bug: the emergency brake holds a = a_min "
+                   "forever, so repeated NMPC failures drive the EV backwards (v < 0)")
+def test_emergency_brake_stops_the_ev(traffic):
+    r = run_episode(CFG.replace(**{"nmpc.max_iter": 1}), "proposed", traffic, trace=True)
+    assert r.trace["ev_v"].min() >= 0.0
+
+
+@pytest.mark.parametrize("a0", [-5.0, -1.0, 0.0, 2.5])
+def test_emergency_input_reaches_a_min_after_one_step(a0):
+    x0 = np.array([900.0, 3.0, 0.02, 25.0, a0])
+    u = emergency_input(x0, CFG)
+    assert u[0] == 0.0
+    x1 = ev_step(x0, u, DT, LF, LR)
+    assert x1[4] == pytest.approx(CFG.nmpc.a_bounds_mps2[0], abs=1e-12)
+
+
+def test_lane_low_rule():
+    nmpc = NMPC(CFG, 2)
+    assert nmpc.lane_low(2.0) == 1.0 and nmpc.lane_low(5.24) == 1.0
+    assert nmpc.lane_low(5.25) == 5.0 and nmpc.lane_low(6.0) == 5.0
+    assert nmpc.lane_low(6.75) == 5.0 and nmpc.lane_low(6.76) == 1.0
