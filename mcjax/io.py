@@ -36,6 +36,15 @@ class OutputError(RuntimeError):
     """A problem with the output directory (exists, unwritable, not a study)."""
 
 
+def _umask() -> int:
+    m = os.umask(0)
+    os.umask(m)
+    return m
+
+
+_UMASK = _umask()
+
+
 def atomic_write(path: Path, write) -> None:
     """Call ``write(tmp_path)`` then rename onto ``path``; nothing partial is left behind."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -43,6 +52,7 @@ def atomic_write(path: Path, write) -> None:
     os.close(fd)
     try:
         write(tmp)
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp creates 0600; give the usual permissions
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
