@@ -132,15 +132,29 @@ class DecisionLayer:
         return float(-(self._g1 @ delta) / self._g1_sq)
 
     def solve_ref(self, s0: np.ndarray, lo: np.ndarray, up: np.ndarray) -> tuple[float, bool]:
-        """The QP of Eq. 10 for one maneuver; ``lo``/``up`` f[N] position bounds (box edges)."""
+        """The QP of Eq. 10 for one maneuver; ``lo``/``up`` f[N] position bounds (box edges).
+
+        Returns (v_ref, infeasible). Every solver treats infeasibility the same way: the
+        v-independent first step is a check (flagged, not solved), and an empty interval of v
+        gets the minimal-violation speed.
+        """
         beta = self.model.pos_rows @ s0
         lo_c, up_c = lo + self.margin, up - self.margin
         v_star = self._v_star(s0)
         if self.solver == "closed_form":
             return solve_interval_qp(self.model.alpha, beta, lo_c, up_c, v_star)
+        dep = self.model.alpha > 1e-12
+        const_bad = bool(np.any(beta[~dep] < lo_c[~dep]) or np.any(beta[~dep] > up_c[~dep]))
+        a, lo_v, up_v = self.model.alpha[dep], lo_c[dep] - beta[dep], up_c[dep] - beta[dep]
+        if np.any(lo_v > up_v):  # a row alone is empty: no solver call needed
+            return _min_violation(a, lo_v, up_v), True
         if self.solver == "osqp":
-            return self._solve_osqp(beta, lo_c, up_c, s0)
-        return self._solve_qpsolvers(beta, lo_c, up_c, s0)
+            v = self._solve_osqp(a, lo_v, up_v, s0)
+        else:
+            v = self._solve_qpsolvers(a, lo_v, up_v, s0)
+        if v is None:
+            return _min_violation(a, lo_v, up_v), True
+        return v, const_bad
 
     def _qp_cost(self, s0):
         """P, q of the QP objective (1/2 P v^2 + q v)."""
@@ -149,45 +163,36 @@ class DecisionLayer:
         delta = self.model.vel_rows @ s0
         return 2.0 * self._g1_sq, 2.0 * float(self._g1 @ delta)
 
-    def _solve_qpsolvers(self, beta, lo_c, up_c, s0):
+    def _solve_qpsolvers(self, a, lo_v, up_v, s0) -> float | None:
+        """lo_v <= a v <= up_v (rows with alpha > 0) with any qpsolvers solver."""
         import qpsolvers
 
         p, q = self._qp_cost(s0)
-        a = self.model.alpha
-        rows, rhs = [], []
-        for i in range(self.n):
-            if np.isfinite(up_c[i]):
-                rows.append(a[i])
-                rhs.append(up_c[i] - beta[i])
-            if np.isfinite(lo_c[i]):
-                rows.append(-a[i])
-                rhs.append(beta[i] - lo_c[i])
-        g = np.array(rows, float).reshape(-1, 1) if rows else None
-        h = np.array(rhs, float) if rows else None
-        x = qpsolvers.solve_qp(np.array([[p]]), np.array([q]), g, h, solver=self.solver)
-        if x is None:
-            return _fallback(self.model.alpha, beta, lo_c, up_c)
-        return float(x[0]), False
+        fin_u, fin_l = np.isfinite(up_v), np.isfinite(lo_v)
+        g = np.concatenate([a[fin_u], -a[fin_l]]).reshape(-1, 1)
+        h = np.concatenate([up_v[fin_u], -lo_v[fin_l]])
+        x = qpsolvers.solve_qp(np.array([[p]]), np.array([q]), g if h.size else None,
+                               h if h.size else None, solver=self.solver)
+        return None if x is None else float(x[0])
 
-    def _solve_osqp(self, beta, lo_c, up_c, s0):
+    def _solve_osqp(self, a, lo_v, up_v, s0) -> float | None:
+        """The same QP with OSQP, set up once per worker and then only updated."""
         import osqp
         import scipy.sparse as sp
 
         p, q = self._qp_cost(s0)
-        lo_v = np.where(np.isfinite(lo_c), lo_c - beta, -np.inf)
-        up_v = np.where(np.isfinite(up_c), up_c - beta, np.inf)
         if self._osqp is None:  # set up once, then only updated (and warm-started)
             self._osqp = osqp.OSQP()
             self._osqp.setup(sp.csc_matrix([[p]]), np.array([q]),
-                             sp.csc_matrix(self.model.alpha.reshape(-1, 1)), lo_v, up_v,
+                             sp.csc_matrix(a.reshape(-1, 1)), lo_v, up_v,
                              verbose=False, eps_abs=1e-10, eps_rel=1e-10, polish=False,
                              max_iter=20000)
         else:
             self._osqp.update(q=np.array([q]), l=lo_v, u=up_v)
         res = self._osqp.solve()
         if res.info.status_val not in (1, 2):  # solved / solved inaccurate
-            return _fallback(self.model.alpha, beta, lo_c, up_c)
-        return float(res.x[0]), False
+            return None
+        return float(res.x[0])
 
     # ------------------------------------------------------------------ Algorithm 1
     def decide(self, x_ev: np.ndarray, sv_x: np.ndarray, occ: np.ndarray,
@@ -254,7 +259,3 @@ class DecisionLayer:
                      + wv * (v_ref - v_x) ** 2 + wl * (y_ref - y) ** 2
                      + self.cfg.decision.cost_eps)
 
-
-def _fallback(alpha, beta, lo_c, up_c) -> tuple[float, bool]:
-    dep = alpha > 1e-12
-    return _min_violation(alpha[dep], lo_c[dep] - beta[dep], up_c[dep] - beta[dep]), True

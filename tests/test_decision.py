@@ -186,9 +186,6 @@ def test_qp_solvers_agree_with_the_closed_form(objective):
     assert osqp_flag_mismatch <= 5
 
 
-@pytest.mark.xfail(strict=True, reason="package bug: with qp_solver = daqp/osqp a failed "
-                   "first-step check returns the minimal-violation fallback (an arbitrary "
-                   "point of [L, U], here L or 0) instead of clip(v*, L, U)")
 @pytest.mark.parametrize("solver", ["daqp", "osqp"])
 def test_solver_fallback_on_first_step_failure(solver):
     cfg = Config().replace(**{"decision.qp_objective": "current"})
@@ -201,9 +198,6 @@ def test_solver_fallback_on_first_step_failure(solver):
     assert got == pytest.approx(want)
 
 
-@pytest.mark.xfail(strict=True, reason="package bug: OSQP.update rejects a row with l > u "
-                   "(an interval narrower than 2 d_min), solve() then returns the previous "
-                   "problem's solution, reported as feasible")
 def test_osqp_does_not_return_a_stale_solution():
     cfg = Config().replace(**{"decision.qp_objective": "current"})
     layer = DecisionLayer(cfg.replace(**{"decision.qp_solver": "osqp"}))
