@@ -329,10 +329,25 @@ class Config:
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     run: RunConfig = field(default_factory=RunConfig)
 
+    def __post_init__(self) -> None:
+        # Direct construction, Config(variant="code"), applies the preset to every preset key
+        # still at its paper default (from_dict applies it itself, explicit keys winning).
+        if self.variant != "paper" and not _BUILDING:
+            paper = _flatten(to_dict(Config()))
+            mine = _flatten(to_dict(self))
+            todo = {k: v for k, v in VARIANT_PRESETS[self.variant].items()
+                    if mine[k] == paper[k]}
+            if todo:
+                fixed = from_dict(apply_overrides(to_dict(self), todo))
+                for f in dataclasses.fields(self):
+                    object.__setattr__(self, f.name, getattr(fixed, f.name))
+
     def replace(self, **dotted: Any) -> Config:
         """A copy with dotted keys replaced, e.g. ``cfg.replace(**{"decision.d_min_m": 1})``."""
         return from_dict(apply_overrides(explicit_dict(self), dotted))
 
+
+_BUILDING = False  # True while from_dict builds a Config (the preset is already applied)
 
 # The spec's §9 table: what ``variant = "code"`` sets (the authors' implementation choices).
 # ``paper`` is the dataclass defaults.
@@ -457,7 +472,12 @@ def from_dict(data: dict[str, Any]) -> Config:
         _set_dotted(merged, k, list(v) if isinstance(v, tuple) else v)
     for k, v in _flatten(data).items():
         _set_dotted(merged, k, v)
-    return _build(Config, merged, "")
+    global _BUILDING
+    _BUILDING = True
+    try:
+        return _build(Config, merged, "")
+    finally:
+        _BUILDING = False
 
 
 def parse_override(text: str) -> tuple[str, Any]:

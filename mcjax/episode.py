@@ -209,7 +209,7 @@ def read_replay(path: str | Path, dt: float) -> tuple[np.ndarray, np.ndarray, np
             i = int(np.flatnonzero(bad.to_numpy())[0])
             raise ReplayError(f"replay file {str(p)!r}: {c} at row {i + 2} = {df[c].iloc[i]!r}: "
                               "must be a finite number")
-    svs = sorted(df["sv"].unique())
+    svs = sorted(int(v) for v in df["sv"].unique())
     if svs != list(range(len(svs))):
         raise ReplayError(f"replay file {str(p)!r}: sv = {svs}: must be 0..S-1")
     groups = [df[df["sv"] == s].sort_values("t") for s in svs]

@@ -55,11 +55,36 @@ def dual_collision(ca, px, py, lam, x_lo, x_hi, y_lo, y_hi, d_min):
     return [dist - d_min, 1 - norm2]
 
 
+def dual_guess(px: float, py: float, x_lo: float, x_hi: float, y_lo: float, y_hi: float
+               ) -> np.ndarray:
+    """Multipliers lambda f[4] of :func:`dual_collision` that are optimal for a point outside
+    the box: the outward unit normal at the nearest box point, split into the rows
+    (x - x_hi, x_lo - x, y - y_hi, y_lo - y). A good initial guess for the NLP."""
+    dx = max(px - x_hi, 0.0) - max(x_lo - px, 0.0)
+    dy = max(py - y_hi, 0.0) - max(y_lo - py, 0.0)
+    norm = float(np.hypot(dx, dy))
+    if norm == 0.0:  # inside: push out through the nearest face
+        gaps = [x_hi - px, px - x_lo, y_hi - py, py - y_lo]
+        lam = np.zeros(4)
+        lam[int(np.argmin(gaps))] = 1.0
+        return lam
+    return np.array([max(dx, 0.0), max(-dx, 0.0), max(dy, 0.0), max(-dy, 0.0)]) / norm
+
+
 def emergency_input(x0: np.ndarray, cfg: Config) -> np.ndarray:
     """Documented last resort when no plan exists: straight wheels and the jerk that brings
-    the acceleration to the NMPC's lower bound within one step."""
+    the acceleration to the NMPC's lower bound within one step, limited so that the speed
+    does not go below 0 at the next step (v + T a + T^2/2 eta >= 0): the EV stops, it does
+    not reverse."""
+    dt = cfg.scenario.dt_s
     a_min = cfg.nmpc.a_bounds_mps2[0]
-    return np.array([0.0, (a_min - float(x0[4])) / cfg.scenario.dt_s])
+    v, a = float(x0[3]), float(x0[4])
+    brake = (a_min - a) / dt
+    no_reverse = -2.0 * (v + dt * a) / (dt * dt)
+    return np.array([0.0, max(brake, no_reverse)])
+
+
+RETRY_MAX_ITER = 200  # iterations of the retry from the braking plan
 
 
 class NMPC:
@@ -114,24 +139,11 @@ class NMPC:
         w = ca.vertcat(*parts, xs[n])
         p = ca.vertcat(ref, ca.vec(box))
         nlp = {"x": w, "p": p, "f": cost, "g": ca.vertcat(*g)}
-        opts = {"print_time": False, "error_on_fail": False}
-        if c.solver == "ipopt":
-            opts["ipopt"] = {"print_level": 0, "linear_solver": c.linear_solver,
-                             "max_iter": c.max_iter, "tol": c.tol, "sb": "yes"}
-            if c.warm_start == "shift":
-                opts["ipopt"].update({"warm_start_init_point": "yes", "mu_init": 1e-4,
-                                      "warm_start_bound_push": 1e-6,
-                                      "warm_start_mult_bound_push": 1e-6,
-                                      "mu_strategy": "adaptive"})
-            self.solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
-        else:
-            opts.update({"structure_detection": "manual", "N": n,
-                         "nx": [5] * (n + 1), "nu": [nu] * n + [0],
-                         "ng": [2 * s] * n + [0], "equality": eq,
-                         "fatrop": {"print_level": 0, "max_iter": c.max_iter, "tol": c.tol,
-                                    **({"mu_init": 1e-4, "bound_push": 1e-6}
-                                       if c.warm_start == "shift" else {})}})
-            self.solver = ca.nlpsol("nmpc", "fatrop", nlp, opts)
+        self._nlp = nlp
+        self._layout = {"N": n, "nx": [5] * (n + 1), "nu": [nu] * n + [0],
+                        "ng": [2 * s] * n + [0], "equality": eq}
+        self.solver = self._make_solver(warm=c.warm_start == "shift")
+        self._cold_solver = None  # built on the first retry (cold options)
         self.lbg, self.ubg = np.array(lbg), np.array(ubg)
         self._blocks = blocks
         self.nw = w.shape[0]
@@ -154,6 +166,27 @@ class NMPC:
         self._y_idx = self._ix[1::5]
         self.lane2_y = cfg.scenario.lane_center_m(1)
         self._prev: dict | None = None
+
+    def _make_solver(self, warm: bool, max_iter: int | None = None):
+        """The nlpsol object; ``warm`` adds the warm-start options (small initial barrier)."""
+        import casadi as ca
+
+        c = self.cfg.nmpc
+        max_iter = max_iter or c.max_iter
+        opts: dict = {"print_time": False, "error_on_fail": False}
+        if c.solver == "ipopt":
+            opts["ipopt"] = {"print_level": 0, "linear_solver": c.linear_solver,
+                             "max_iter": max_iter, "tol": c.tol, "sb": "yes"}
+            if warm:
+                opts["ipopt"].update({"warm_start_init_point": "yes", "mu_init": 1e-4,
+                                      "warm_start_bound_push": 1e-6,
+                                      "warm_start_mult_bound_push": 1e-6,
+                                      "mu_strategy": "adaptive"})
+            return ca.nlpsol("nmpc", "ipopt", self._nlp, opts)
+        opts.update({"structure_detection": "manual", **self._layout,
+                     "fatrop": {"print_level": 0, "max_iter": max_iter, "tol": c.tol,
+                                **({"mu_init": 1e-4, "bound_push": 1e-6} if warm else {})}})
+        return ca.nlpsol("nmpc", "fatrop", self._nlp, opts)
 
     def reset(self) -> None:
         """Forget the warm start (a new episode)."""
@@ -201,9 +234,63 @@ class NMPC:
         g = np.concatenate(blocks[1:] + blocks[-1:])
         return shift_w(w), shift_w(lam_x), g
 
-    def solve(self, x0: np.ndarray, y_ref: float, v_ref: float, boxes: np.ndarray) -> NMPCResult:
-        """boxes: f[S, Np, 2] longitudinal occupancy boxes at fine steps 1..Np."""
+    def _call(self, args: dict, solver=None):
+        """One solver call; an exception inside CasADi is a failed solve, not a crash."""
+        solver = solver or self.solver
+        t0 = time.perf_counter()
+        try:
+            sol = solver(**args)
+            st = solver.stats()
+        except Exception as e:  # noqa: BLE001 - recorded as this step's failure
+            sol, st = None, {"success": False, "return_status": f"exception: {e}"[:200],
+                             "iter_count": 0}
+        return sol, st, time.perf_counter() - t0
+
+    def _result(self, x0: np.ndarray, sol, st: dict, wall: float) -> NMPCResult:
         n = self.np_
+        w = np.asarray(sol["x"]).ravel() if sol is not None else np.full(self.nw, np.nan)
+        u = w[self._iu].reshape(n, 2).T
+        xs = w[self._ix].reshape(n, 5).T
+        finite = bool(np.all(np.isfinite(w)))
+        status = str(st.get("return_status", "")) if finite or sol is None else "nan_iterate"
+        ok = bool(st.get("success", False)) and finite
+        if ok and status == "0":  # fatrop reports its return code
+            status = "Solve_Succeeded"
+        return NMPCResult(u[:, 0].copy(), np.concatenate([x0[:, None], xs], axis=1), u, ok,
+                          status, int(st.get("iter_count", -1)), wall)
+
+    def _braking_guess(self, x0: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+        """An initial guess from the emergency-brake rollout, with the multipliers that are
+        optimal for its positions (:func:`dual_guess`)."""
+        w0 = np.zeros(self.nw)
+        w0[self._ix0] = x0
+        u_plan, x_plan = self._brake_plan(x0)
+        w0[self._iu] = u_plan.T.ravel()
+        w0[self._ix] = x_plan[:, 1:].T.ravel()
+        y_lo, y_hi = self.cfg.reachability.occupancy_y_m
+        lam = np.array([[dual_guess(x_plan[0, k + 1], x_plan[1, k + 1], *boxes[j, k], y_lo, y_hi)
+                         for j in range(self.n_svs)] for k in range(self.np_)])  # [k, s, 4]
+        w0[self._il] = lam.ravel()
+        return w0
+
+    def _brake_plan(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Inputs f[2, Np] and states f[5, Np+1] of the emergency brake, step by step."""
+        veh, dt = self.cfg.vehicle, self.cfg.scenario.dt_s
+        xs, us, x = [x0], [], x0
+        for _ in range(self.np_):
+            u = emergency_input(x, self.cfg)
+            x = ev_step(x, u, dt, veh.lf_m, veh.lr_m)
+            us.append(u)
+            xs.append(x)
+        return np.array(us).T, np.array(xs).T
+
+    def solve(self, x0: np.ndarray, y_ref: float, v_ref: float, boxes: np.ndarray) -> NMPCResult:
+        """boxes: f[S, Np, 2] longitudinal occupancy boxes at fine steps 1..Np.
+
+        A failed solve (``on_failure = "shift_previous"``) is retried once from the braking
+        plan, which is often feasible when the default guesses lead IPOPT/fatrop to a point
+        of local infeasibility; then the fallback of :meth:`_fallback` applies.
+        """
         x0 = np.asarray(x0, float)
         p = np.concatenate([[y_ref, v_ref], np.asarray(boxes, float).reshape(-1, 2).ravel()])
         lbx, ubx = self.lbx.copy(), self.ubx.copy()
@@ -215,45 +302,49 @@ class NMPC:
         args = {"x0": w0, "p": p, "lbx": lbx, "ubx": ubx, "lbg": self.lbg, "ubg": self.ubg}
         if lam_x0 is not None:
             args["lam_x0"], args["lam_g0"] = lam_x0, lam_g0
-        t0 = time.perf_counter()
-        sol = self.solver(**args)
-        wall = time.perf_counter() - t0
-        st = self.solver.stats()
-        w = np.asarray(sol["x"]).ravel()
-        u = w[self._iu].reshape(n, 2).T
-        xs = w[self._ix].reshape(n, 5).T
-        x_pred = np.concatenate([x0[:, None], xs], axis=1)
-        finite = bool(np.all(np.isfinite(w)))
-        ok = bool(st.get("success", False)) and finite
-        res = NMPCResult(u[:, 0].copy(), x_pred, u, ok, str(st.get("return_status", "")),
-                         int(st.get("iter_count", -1)), wall)
-        if ok or (finite and self.cfg.nmpc.on_failure == "use_iterate"):
+        sol, st, wall = self._call(args)
+        res = self._result(x0, sol, st, wall)
+        retry = self.cfg.nmpc.on_failure == "shift_previous"
+        if not res.success and retry:
+            args = {**{k: v for k, v in args.items() if not k.startswith("lam")},
+                    "x0": self._braking_guess(x0, np.asarray(boxes, float))}
+            if self._cold_solver is None:  # cold options; a bounded effort (RETRY_MAX_ITER)
+                self._cold_solver = self._make_solver(
+                    warm=False, max_iter=min(self.cfg.nmpc.max_iter, RETRY_MAX_ITER))
+            sol2, st2, wall2 = self._call(args, self._cold_solver)
+            res2 = self._result(x0, sol2, st2, wall2)
+            res2.wall_s += res.wall_s
+            res2.iterations += max(res.iterations, 0)
+            if res2.success:
+                res2.status += " (retry from the braking plan)"
+            res, sol = res2, sol2
+        finite = bool(np.all(np.isfinite(res.x_pred)))
+        if res.success or (finite and sol is not None and not retry):
             if self.cfg.nmpc.warm_start == "shift":
                 self._prev = dict(zip(("w", "lam_x", "lam_g"), self._shift(
-                    w, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()),
-                    strict=True))
+                    np.asarray(sol["x"]).ravel(), np.asarray(sol["lam_x"]).ravel(),
+                    np.asarray(sol["lam_g"]).ravel()), strict=True))
             return res
         return self._fallback(res, x0)
 
     def _fallback(self, res: NMPCResult, x0: np.ndarray) -> NMPCResult:
-        """A failed solve: the previous plan shifted by one step, else an emergency brake."""
+        """A failed solve: the previous plan shifted by one step, else an emergency brake
+        (:func:`emergency_input` at every predicted state, so the EV stops, not reverses)."""
         prev = self._prev
+        veh, dt = self.cfg.vehicle, self.cfg.scenario.dt_s
         if prev is not None:
             w = prev["w"]  # already shifted when stored
-            n = self.np_
-            u = w[self._iu].reshape(n, 2).T
+            u = w[self._iu].reshape(self.np_, 2).T
             res.u0, res.u_pred, res.fallback = u[:, 0].copy(), u, "shift_previous"
             # shift once more so consecutive failures keep walking along the old plan
             self._prev = dict(zip(("w", "lam_x", "lam_g"),
                                   self._shift(w, prev["lam_x"], prev["lam_g"]), strict=True))
+            xs, x = [x0], x0
+            for k in range(self.np_):
+                x = ev_step(x, u[:, k], dt, veh.lf_m, veh.lr_m)
+                xs.append(x)
+            res.x_pred = np.array(xs).T
         else:
-            res.u0, res.fallback = emergency_input(x0, self.cfg), "emergency_brake"
-        veh = self.cfg.vehicle
-        xs, x = [np.asarray(x0, float)], np.asarray(x0, float)
-        u_plan = res.u_pred if res.fallback == "shift_previous" else np.tile(res.u0[:, None],
-                                                                             (1, self.np_))
-        for k in range(self.np_):
-            x = ev_step(x, u_plan[:, k], self.cfg.scenario.dt_s, veh.lf_m, veh.lr_m)
-            xs.append(x)
-        res.x_pred = np.array(xs).T
+            res.u_pred, res.x_pred = self._brake_plan(x0)
+            res.u0, res.fallback = res.u_pred[:, 0].copy(), "emergency_brake"
         return res

@@ -65,3 +65,11 @@ def test_toml_file_and_overrides(tmp_path):
         load_config(bad)
     with pytest.raises(ConfigError, match="not found"):
         load_config(tmp_path / "missing.toml")
+
+
+def test_direct_construction_applies_the_variant_preset():
+    c = Config(variant="code")
+    assert c.decision.k_lon[1] == 0.3487 and c.reachability.method == "coarse_spline"
+    assert c == from_dict({"variant": "code"})
+    assert c.replace(**{"decision.d_min_m": 1.0}).decision.k_lon[1] == 0.3487
+    assert Config().decision.k_lon[1] == 0.3847

@@ -126,10 +126,6 @@ def test_active_collision_constraint(solver):
     assert res.x_pred[4, 1:].min() < 0  # it brakes
 
 
-@pytest.mark.xfail(strict=True, reason="robustness: from the default initial guesses (zeros, "
-                   "or the zero-input rollout through the SV box) IPOPT and fatrop stop at a "
-                   "point of local infeasibility of this feasible problem (full braking keeps "
-                   "2.5 m); started from the braking plan it solves in 13 iterations")
 @pytest.mark.parametrize("warm_start", ["none", "shift"])
 @pytest.mark.parametrize("solver", SOLVERS)
 def test_feasible_braking_problem_is_solved(solver, warm_start):
@@ -193,18 +189,23 @@ def test_max_iter_failure_is_recorded_with_an_emergency_brake(solver):
     assert not res.success and res.status not in ("", "Solve_Succeeded", "0")
     assert res.fallback == "emergency_brake"
     np.testing.assert_allclose(res.u0, emergency_input(X0, CFG))
-    for k in range(NP):  # the predicted states are the brake held over the horizon
+    for k in range(NP):  # the predicted states are the brake plan, step by step
+        np.testing.assert_allclose(res.u_pred[:, k], emergency_input(res.x_pred[:, k], CFG))
         np.testing.assert_allclose(res.x_pred[:, k + 1],
-                                   ev_step(res.x_pred[:, k], res.u0, DT, LF, LR), atol=1e-12)
+                                   ev_step(res.x_pred[:, k], res.u_pred[:, k], DT, LF, LR),
+                                   atol=1e-12)
     assert res.x_pred[4, 1] == pytest.approx(CFG.nmpc.a_bounds_mps2[0], abs=1e-12)
+    assert np.all(res.x_pred[3] >= -1e-9)  # the brake stops the EV, never reverses it
 
 
-@pytest.mark.xfail(strict=True, reason="package bug: after an emergency brake u_pred is "
-                   "still the failed iterate, not the held brake that x_pred was rolled out with")
 def test_emergency_plan_is_consistent():
     res = NMPC(CFG.replace(**{"nmpc.max_iter": 1}), 2).solve(X0, 6.0, 30.0, _boxes())
     assert res.fallback == "emergency_brake"
-    np.testing.assert_allclose(res.u_pred, np.tile(res.u0[:, None], (1, NP)))
+    np.testing.assert_allclose(res.u_pred[:, 0], res.u0)
+    for k in range(NP):  # x_pred is the rollout of u_pred
+        np.testing.assert_allclose(res.x_pred[:, k + 1],
+                                   ev_step(res.x_pred[:, k], res.u_pred[:, k], DT, LF, LR),
+                                   atol=1e-12)
 
 
 @pytest.mark.parametrize("solver", SOLVERS)
@@ -236,6 +237,7 @@ def test_nan_solution_falls_back_to_the_shifted_previous_plan(solver):
     first = nmpc.solve(X0, 6.0, 30.0, _boxes())
     assert first.success and first.fallback == ""
     nmpc.solver = _NaNSolver(nmpc.solver)
+    nmpc._cold_solver = _NaNSolver(nmpc._make_solver(warm=False))  # the retry fails too
     x1 = ev_step(X0, first.u0, DT, LF, LR)
     for shift in (1, 2):  # consecutive failures keep walking along the old plan
         res = nmpc.solve(x1, 6.0, 30.0, _boxes())
@@ -258,13 +260,11 @@ class _RaisingSolver:
         return {}
 
 
-@pytest.mark.xfail(strict=True, raises=RuntimeError,
-                   reason="package gap: NMPC.solve does not catch an exception of the CasADi "
-                   "call; it propagates out of run_episode")
 def test_raising_solver_is_recorded_as_a_failure():
     nmpc = NMPC(CFG, 2)
-    nmpc.solver = _RaisingSolver()
+    nmpc.solver = nmpc._cold_solver = _RaisingSolver()  # the retry raises too
     res = nmpc.solve(X0, 6.0, 30.0, _boxes())
+    assert res.status.startswith("exception")
     assert not res.success and res.fallback == "emergency_brake"
 
 
@@ -279,8 +279,6 @@ def test_failures_in_an_episode_are_counted_and_do_not_raise(traffic):
     assert tr["nmpc_status"].nunique() == 1 and tr["nmpc_status"].iloc[0] != ""
 
 
-@pytest.mark.xfail(strict=True, reason="package bug: the emergency brake holds a = a_min "
-                   "forever, so repeated NMPC failures drive the EV backwards (v < 0)")
 def test_emergency_brake_stops_the_ev(traffic):
     r = run_episode(CFG.replace(**{"nmpc.max_iter": 1}), "proposed", traffic, trace=True)
     assert r.trace["ev_v"].min() >= 0.0
