@@ -20,12 +20,37 @@ box and outside the super-ellipse that closes lane 1. Total cost
 sum_s w_s sum_m P_{s,m} [q_d sum delta^2 + q_e sum eta^2 + q_v (v_Np - v_nom)^2
 + q_y (y_Np - y_lane2)^2], v_nom = SV 0's current speed.
 
-The EV's positions enter the NLP relative to the current x_0 (the shift cancels in every
-constraint but the road box, whose x-bounds become parameters), which keeps the decision
-variables O(10-100) instead of O(1000) m.
+Reliability (measured; numbers in the commit message). With the spec's hard constraints
+the NLP is infeasible on about a fifth of all steps of the default scenario (a third after
+5 s), as the authors reported. Re-solving every failed step from 12 initial guesses finds a
+feasible point for only 4 of 52: the cause is the formulation, not the solver. Only u_0 is
+shared, so the unlikely branches (SV 0 keeping its speed) keep deferring their escape to
+later steps while the dominant branch (SV 0 yields) sets u_0. SV 0 in fact accelerates, and
+within a few seconds the keep branch's first steps are unavoidable (the EV's position one
+step ahead is fixed by its state). The shift-previous fallback then walks along a stale
+plan and makes later steps infeasible too (EV driven off the road box). So, by default:
+
+- collision and keep-out constraints are *soft with an exact penalty* (slacks sigma >= 0,
+  cost rho sum sigma, rho = ``SOFT_PENALTY``). The solution equals the hard problem's
+  whenever that is feasible and is the least-violating plan when it is not. Such steps
+  report ``fallback = "relaxed"`` and ``slack_max`` > 0; rho = 0 restores the hard spec
+  formulation;
+- 1^T lambda >= 1 is added to each dual collision constraint. It leaves the feasible set
+  of positions unchanged (the optimal multiplier, the unit normal, has 1^T lambda >= 1).
+  It removes the degenerate lambda = 0, and it makes max (Hp - h)^T lambda the *signed*
+  distance, so that a slack measures penetration (without it any slack >= d_min switches
+  the constraint off);
+- the EV's x enters relative to the current x_0 (the road x-bounds become per-call
+  bounds). The variables are then O(10-100) m instead of O(1000) m, and ``"none"`` cold
+  starts from zeros *in this frame* (the EV at x_0);
+- the first solve of an episode starts from a zero-input rollout with the multipliers and
+  slacks that fit it (:func:`dual_guess`), not from lambda = 0;
+- the super-ellipse residual is scaled by r_x/p, to about metres near the boundary.
 
 Warm start (``nmpc.warm_start = "shift"``), the iterate/fallback policy
-(``nmpc.on_failure``) and the emergency brake are those of :class:`mcjax.nmpc.NMPC`.
+(``nmpc.on_failure``) and the emergency brake are those of :class:`mcjax.nmpc.NMPC`; the
+solver is always IPOPT (``nmpc.linear_solver``). The tree of branches is not the chain that
+fatrop needs.
 """
 
 from __future__ import annotations
@@ -36,7 +61,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mcjax.config import Config, NMPCConfig
+from mcjax.config import Config, ConfigError, NMPCConfig
 from mcjax.dynamics import ev_step, ev_step_casadi
 from mcjax.nmpc import NMPCResult, dual_collision, emergency_input
 from mcjax.planners import PlannerSpec, StepPlan
@@ -206,10 +231,39 @@ class BranchSolution:
     boxes: np.ndarray  # f[B, Np, 2] SV-mode boxes [x_lo, x_hi] at steps 1..Np
     cost_weight: np.ndarray  # f[B] w_s P_{s,m}
     report: int  # the branch with the largest w_s P_{s,m}
+    slack: np.ndarray  # f[B, Np, 2] (collision [m], keep-out) slacks; 0 when hard
 
 
-_NV = 11  # per branch and step: u_k (2), x_{k+1} (5), lambda_k (4)
-_NG = 8  # per branch and step: dynamics (5), dual collision (2), super-ellipse (1)
+_NG = 9  # per branch and step: dynamics (5), dual collision (3), super-ellipse (1)
+# Default exact-penalty weight [cost units per m] of the collision/keep-out slacks (0 = hard
+# constraints, the spec's formulation). Read from ``cfg.branch.soft_penalty`` when the config
+# has that field.
+SOFT_PENALTY = 1e3
+RELAX_TOL = 1e-6  # slack above which a step counts as relaxed (hard problem infeasible)
+
+
+def dual_guess(px: np.ndarray, py: np.ndarray, x_lo: np.ndarray, x_hi: np.ndarray,
+               y_lo: float, y_hi: float) -> tuple[np.ndarray, np.ndarray]:
+    """Optimal dual multipliers of dist(p, box) for given points (an initial guess for the
+    lambda of :func:`mcjax.nmpc.dual_collision`): the outward unit normal at the nearest box
+    point, split over the faces [x_hi, x_lo, y_hi, y_lo]; inside the box, the face of least
+    penetration. Returns (lambda f[..., 4], signed distance f[...])."""
+    px, py = np.broadcast_arrays(np.asarray(px, float), np.asarray(py, float))
+    dx = np.maximum(px - x_hi, 0.0) - np.maximum(x_lo - px, 0.0)
+    dy = np.maximum(py - y_hi, 0.0) - np.maximum(y_lo - py, 0.0)
+    dist = np.hypot(dx, dy)
+    out = dist > 0
+    lam = np.zeros(px.shape + (4,))
+    nx, ny = np.where(out, dx / np.where(out, dist, 1.0), 0.0), np.where(
+        out, dy / np.where(out, dist, 1.0), 0.0)
+    lam[..., 0], lam[..., 1] = np.maximum(nx, 0), np.maximum(-nx, 0)
+    lam[..., 2], lam[..., 3] = np.maximum(ny, 0), np.maximum(-ny, 0)
+    depth = np.stack([x_hi - px, px - x_lo, y_hi - py, py - y_lo], axis=-1)
+    face = np.argmin(depth, axis=-1)
+    inside = np.eye(4)[face]
+    lam = np.where(out[..., None], lam, inside)
+    dist = np.where(out, dist, -np.min(depth, axis=-1))
+    return lam, dist
 
 
 class BranchNMPC:
@@ -217,11 +271,18 @@ class BranchNMPC:
 
     Parameters: x_0 f[5], v_nom, P f[B], w f[S] and the SV-mode boxes f[B, Np, 2].
     Decision vector: the shared u_0 f[2], then per branch b and step k the block
-    (u_k for k >= 1, X_{k+1} with x relative to x_0, lambda_k); ``_w_idx`` f[B, Np, 11]
-    maps every (branch, step, slot) to its entry (all branches' u_0 slots to the shared one).
+    (u_k for k >= 1, X_{k+1} with x relative to x_0, lambda_k[, sigma_k]); ``_w_idx``
+    f[B, Np, nv] maps every (branch, step, slot) to its entry (all branches' u_0 slots to
+    the shared one).
+
+    ``soft_penalty`` rho > 0 adds slacks sigma >= 0 to the dual-collision distance and to
+    the super-ellipse (scaled to about metres by r_x/p) with cost rho sum sigma: an exact
+    penalty, so the solution is the hard problem's whenever that is feasible (rho above its
+    multipliers) and the least-violating plan when it is not (the module docstring says why
+    the hard problem becomes infeasible). rho = 0 is the spec's hard formulation.
     """
 
-    def __init__(self, cfg: Config, n_svs: int):
+    def __init__(self, cfg: Config, n_svs: int, soft_penalty: float | None = None):
         import casadi as ca
 
         self.cfg = cfg
@@ -229,10 +290,17 @@ class BranchNMPC:
         n = self.np_ = c.horizon
         self.n_svs = n_svs
         nb = self.n_branches = 3 * n_svs
+        if soft_penalty is None:
+            soft_penalty = float(getattr(br, "soft_penalty", SOFT_PENALTY))
+        self.soft_penalty = soft_penalty
+        soft = soft_penalty > 0
+        nv = self._nv = 13 if soft else 11
         dt, veh = cfg.scenario.dt_s, cfg.vehicle
         f = ev_step_casadi(dt, veh.lf_m, veh.lr_m)
         y_lo, y_hi = cfg.reachability.occupancy_y_m
+        self._y_box = (y_lo, y_hi)
         xc, yc, rx, ry, pe, level = br.ellipse
+        self._ell_scale = rx / pe  # keep-out residual in about metres near the boundary
         q_d, q_e, q_v, q_y = br.weights
         self.y_target = cfg.scenario.lane_center_m(1)
 
@@ -244,21 +312,20 @@ class BranchNMPC:
         u0 = ca.SX.sym("u0", 2)
         # relative frame: X[0] = x - x0[0]; the dynamics are invariant to an x shift
         x0_rel = ca.vertcat(0, x0[1:])
+        even = float(pe).is_integer() and int(pe) % 2 == 0
 
         def epow(z):  # |z|^p, a polynomial for even integer p
-            return z ** int(pe) if float(pe).is_integer() and int(pe) % 2 == 0 else \
-                ca.fabs(z) ** pe
+            return z ** int(pe) if even else ca.fabs(z) ** pe
 
         w_parts, g, cost = [u0], [], 0
         lbx, ubx = [-c.delta_max_rad, -np.inf], [c.delta_max_rad, np.inf]
         lbg, ubg = [], []
-        w_idx = np.zeros((nb, n, _NV), dtype=np.int64)
+        w_idx = np.zeros((nb, n, nv), dtype=np.int64)
         w_idx[:, 0, 0:2] = [0, 1]
         nw = 2
-        x_lo_b = [-np.inf, y_hi * 0 + br.road_y_m[0], -np.inf, c.v_bounds_mps[0],
-                  c.a_bounds_mps2[0]]
+        x_lo_b = [-np.inf, br.road_y_m[0], -np.inf, c.v_bounds_mps[0], c.a_bounds_mps2[0]]
         x_hi_b = [np.inf, br.road_y_m[1], np.inf, c.v_bounds_mps[1], c.a_bounds_mps2[1]]
-        self._x_rows = []  # indices of X[0] (relative x), for the per-call road x-bounds
+        x_rows = []  # indices of X[0] (relative x), for the per-call road x-bounds
         for b in range(nb):
             s = b // 3
             prev = x0_rel
@@ -276,22 +343,34 @@ class BranchNMPC:
                 xk = ca.SX.sym(f"x{b}_{k}", 5)
                 lk = ca.SX.sym(f"l{b}_{k}", 4)
                 w_parts += [xk, lk]
-                w_idx[b, k, 2:7] = np.arange(nw, nw + 5)
-                self._x_rows.append(nw)
-                w_idx[b, k, 7:11] = np.arange(nw + 5, nw + 9)
-                nw += 9
                 lbx += x_lo_b + [0.0] * 4
                 ubx += x_hi_b + [np.inf] * 4
+                if soft:
+                    sk = ca.SX.sym(f"s{b}_{k}", 2)  # (collision, keep-out) slacks
+                    w_parts.append(sk)
+                    lbx += [0.0, 0.0]
+                    ubx += [np.inf, np.inf]
+                    cost += soft_penalty * (sk[0] + sk[1])
+                    sig_c, sig_e = sk[0], sk[1]
+                else:
+                    sig_c = sig_e = 0
+                w_idx[b, k, 2:nv] = np.arange(nw, nw + nv - 2)
+                x_rows.append(nw)
+                nw += nv - 2
                 g.append(xk - f(prev, uk))  # Eq. 2 (RK4), per branch
                 lbg += [0.0] * 5
                 ubg += [0.0] * 5
                 col = b * n + k
-                g += dual_collision(ca, xk[0], xk[1], lk, box[0, col] - x0[0],
+                gd = dual_collision(ca, xk[0], xk[1], lk, box[0, col] - x0[0],
                                     box[1, col] - x0[0], y_lo, y_hi, c.d_min_m)
-                lbg += [0.0, 0.0]
-                ubg += [ca.inf, ca.inf]
+                # sum(lambda) >= 1 excludes the degenerate lambda = 0 and makes the maximum
+                # of the dual distance the signed distance (module docstring)
+                g += [gd[0] + sig_c, gd[1], ca.sum1(lk) - 1]
+                lbg += [0.0, 0.0, 0.0]
+                ubg += [ca.inf, ca.inf, ca.inf]
                 # super-ellipse keep-out closing lane 1 (spec §7.5)
-                g.append(epow((xk[0] + x0[0] - xc) / rx) + epow((xk[1] - yc) / ry) - level)
+                ell = epow((xk[0] + x0[0] - xc) / rx) + epow((xk[1] - yc) / ry) - level
+                g.append(self._ell_scale * ell + sig_e)
                 lbg.append(0.0)
                 ubg.append(ca.inf)
                 j_b += q_d * uk[0] ** 2 + q_e * uk[1] ** 2
@@ -301,12 +380,11 @@ class BranchNMPC:
         w = ca.vertcat(*w_parts)
         p = ca.vertcat(x0, v_nom, prob, wsv, ca.vec(box))
         nlp = {"x": w, "p": p, "f": cost, "g": ca.vertcat(*g)}
-        if c.solver != "ipopt":
-            raise NotImplementedError("nmpc.solver = 'fatrop' is not available for ia-bmpc")
+        # always IPOPT: the branches share u_0, so the NLP is a tree, not fatrop's chain
         self.solver = ca.nlpsol("ia_bmpc", "ipopt", nlp, ipopt_options(c))
         self.nw = nw
         self._w_idx = w_idx
-        self._x_rows = np.array(self._x_rows)
+        self._x_rows = np.array(x_rows)
         self.lbx, self.ubx = np.array(lbx), np.array(ubx)
         self.lbg, self.ubg = np.array(lbg), np.array(ubg)
         self._prev: dict | None = None  # shifted previous solution (warm start, fallback)
@@ -318,11 +396,11 @@ class BranchNMPC:
     # -- layout helpers ----------------------------------------------------------------
 
     def _expand(self, w: np.ndarray) -> np.ndarray:
-        """Decision vector -> f[B, Np, 11] blocks (u_k, X_{k+1}, lambda_k)."""
+        """Decision vector -> f[B, Np, nv] blocks (u_k, X_{k+1}, lambda_k[, sigma_k])."""
         return w[self._w_idx]
 
     def _contract(self, e: np.ndarray, report: int) -> np.ndarray:
-        """Blocks f[B, Np, 11] -> decision vector; the shared u_0 is taken from ``report``."""
+        """Blocks f[B, Np, nv] -> decision vector; the shared u_0 is taken from ``report``."""
         w = np.empty(self.nw)
         w[self._w_idx.reshape(-1)] = e.reshape(-1)
         w[self._w_idx[report, 0, 0:2]] = e[report, 0, 0:2]
@@ -342,27 +420,42 @@ class BranchNMPC:
                 "x_ref": prev["x_ref"], "report": r}
 
     def _unpack(self, w: np.ndarray, x0: np.ndarray, x_ref: float
-                ) -> tuple[np.ndarray, np.ndarray]:
-        """Per-branch absolute states f[B, 5, Np+1] and inputs f[B, 2, Np]."""
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per-branch absolute states f[B, 5, Np+1], inputs f[B, 2, Np] and slacks
+        f[B, Np, 2] (zeros for the hard formulation)."""
         e = self._expand(w)
         u = np.transpose(e[:, :, 0:2], (0, 2, 1))
         xs = np.transpose(e[:, :, 2:7], (0, 2, 1)).copy()
         xs[:, 0, :] += x_ref
         x0a = np.broadcast_to(np.asarray(x0, float)[None, :, None], (self.n_branches, 5, 1))
-        return np.concatenate([x0a, xs], axis=2), u
+        sig = e[:, :, 11:13] if self._nv == 13 else np.zeros(e.shape[:2] + (2,))
+        return np.concatenate([x0a, xs], axis=2), u, sig
 
-    def _initial_guess(self, x0: np.ndarray):
-        """(w, lam_x, lam_g) like :class:`mcjax.nmpc.NMPC`: zeros (``"none"``), else the
-        shifted previous solution, else a zero-input rollout in every branch."""
+    def _guess_blocks(self, x0: np.ndarray, u: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+        """Blocks of the initial guess ``u`` f[B, 2, Np] rolled out from x_0, with the dual
+        multipliers and slacks that fit those states and this step's boxes."""
+        nb, n = self.n_branches, self.np_
+        e = np.zeros((nb, n, self._nv))
+        y_lo, y_hi = self._y_box
+        for b in range(nb):
+            xs = rollout_inputs(self.cfg, x0, u[b])[:, 1:]
+            lam, dist = dual_guess(xs[0], xs[1], boxes[b, :, 0], boxes[b, :, 1], y_lo, y_hi)
+            xs[0] -= float(x0[0])
+            e[b, :, 0:2], e[b, :, 2:7], e[b, :, 7:11] = u[b].T, xs.T, lam
+            if self._nv == 13:
+                e[b, :, 11] = np.maximum(self.cfg.nmpc.d_min_m - dist, 0.0)
+        return e
+
+    def _initial_guess(self, x0: np.ndarray, boxes: np.ndarray):
+        """(w, lam_x, lam_g) as :class:`mcjax.nmpc.NMPC`: zeros (``"none"``), else the
+        shifted previous solution, else a zero-input rollout in every branch (with the
+        multipliers of its distances to the boxes, where NMPC uses zeros)."""
         c = self.cfg.nmpc
         if c.warm_start == "none":
             return np.zeros(self.nw), None, None
         if self._prev is None:
-            xs = rollout_inputs(self.cfg, x0, np.zeros((2, self.np_)))[:, 1:]
-            xs[0] -= float(x0[0])
-            e = np.zeros((self.n_branches, self.np_, _NV))
-            e[:, :, 2:7] = xs.T[None]
-            return self._contract(e, 0), None, None
+            u = np.zeros((self.n_branches, 2, self.np_))
+            return self._contract(self._guess_blocks(x0, u, boxes), 0), None, None
         prev = self._prev
         w = prev["w"].copy()
         # re-express the shifted x in this step's relative frame
@@ -386,7 +479,7 @@ class BranchNMPC:
         lbx, ubx = self.lbx.copy(), self.ubx.copy()
         rx = self.cfg.branch.road_x_m
         lbx[self._x_rows], ubx[self._x_rows] = rx[0] - x0[0], rx[1] - x0[0]
-        w0, lam_x0, lam_g0 = self._initial_guess(x0)
+        w0, lam_x0, lam_g0 = self._initial_guess(x0, boxes)
         args = {"x0": w0, "p": p, "lbx": lbx, "ubx": ubx, "lbg": self.lbg, "ubg": self.ubg}
         if lam_x0 is not None:
             args["lam_x0"], args["lam_g0"] = lam_x0, lam_g0
@@ -395,12 +488,14 @@ class BranchNMPC:
         wall = time.perf_counter() - t0
         st = self.solver.stats()
         w = np.asarray(sol["x"]).ravel()
-        xb, ub = self._unpack(w, x0, float(x0[0]))
+        xb, ub, sig = self._unpack(w, x0, float(x0[0]))
         finite = bool(np.all(np.isfinite(w)))
         ok = bool(st.get("success", False)) and finite
         res = NMPCResult(ub[report, :, 0].copy(), xb[report], ub[report], ok,
                          str(st.get("return_status", "")), int(st.get("iter_count", -1)), wall)
-        bsol = BranchSolution(xb, ub, boxes, cw, report)
+        bsol = BranchSolution(xb, ub, boxes, cw, report, sig)
+        if ok and float(np.max(sig)) > RELAX_TOL:
+            res.fallback = "relaxed"  # the hard problem had no solution
         if finite and (ok or self.cfg.nmpc.on_failure == "use_iterate"):
             self._prev = self._shift({"w": w, "lam_x": np.asarray(sol["lam_x"]).ravel(),
                                       "lam_g": np.asarray(sol["lam_g"]).ravel(),
@@ -415,7 +510,7 @@ class BranchNMPC:
         nb, n = self.n_branches, self.np_
         prev = self._prev
         if prev is not None:
-            _, u = self._unpack(prev["w"], x0, prev["x_ref"])  # already shifted when stored
+            _, u, _ = self._unpack(prev["w"], x0, prev["x_ref"])  # shifted when stored
             res.fallback = "shift_previous"
             self._prev = self._shift(prev)  # consecutive failures walk along the old plan
         else:
@@ -424,7 +519,8 @@ class BranchNMPC:
         xb = np.array([rollout_inputs(self.cfg, x0, u[b]) for b in range(nb)])
         r = bsol.report
         res.u0, res.u_pred, res.x_pred = u[r, :, 0].copy(), u[r], xb[r]
-        return res, BranchSolution(xb, u, bsol.boxes, bsol.cost_weight, r)
+        return res, BranchSolution(xb, u, bsol.boxes, bsol.cost_weight, r,
+                                   np.full_like(bsol.slack, np.nan))
 
 
 # ----------------------------------------------------------------------------- planner
@@ -434,6 +530,10 @@ class BranchPlanner:
     """IA-BMPC (spec §7): mode prediction + the branch NMPC; the target lane is always 2."""
 
     def __init__(self, cfg: Config, spec: PlannerSpec, n_svs: int):
+        if cfg.nmpc.horizon > cfg.scenario.horizon:
+            raise ConfigError(f"nmpc.horizon = {cfg.nmpc.horizon}: ia-bmpc needs it <= "
+                              f"scenario.horizon = {cfg.scenario.horizon} (the SV modes' "
+                              "prediction)")
         self.cfg, self.spec, self.n_svs = cfg, spec, n_svs
         self.nmpc = BranchNMPC(cfg, n_svs)
         self.names = branch_names(n_svs)
@@ -459,7 +559,8 @@ class BranchPlanner:
         res, bsol = self.nmpc.solve(x_ev, v_nom, boxes, md.prob.reshape(-1), md.weight)
         self.last, self.last_modes = bsol, md
         info: dict = {"maneuver": 1, "v_ref": v_nom, "y_ref": self.nmpc.y_target,
-                      "branch": self.names[bsol.report]}
+                      "branch": self.names[bsol.report],
+                      "slack_max": float(np.max(bsol.slack))}
         for s in range(self.n_svs):
             for j, m in enumerate(MODES):
                 info[f"sv{s}_P_{m}"] = float(md.prob[s, j])

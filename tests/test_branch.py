@@ -1,0 +1,331 @@
+"""IA-BMPC baseline (mcjax.branch, spec §7)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from mcjax.branch import (
+    MODES,
+    BranchNMPC,
+    BranchPlanner,
+    ev_constant_velocity,
+    mode_probabilities,
+    predict_modes,
+    safety_speed,
+    sv_tracking_affine,
+    sv_weights,
+)
+from mcjax.config import Config, ConfigError
+from mcjax.dynamics import ev_step
+from mcjax.episode import run_episode
+from mcjax.montecarlo import episode_slice, traffic_batch
+from mcjax.planners import PLANNERS, build_planner
+
+SPEC = PLANNERS["ia-bmpc"]
+VB_X0 = [815.0, 772.5]  # Section V-B / Table II row 2: SV0 starts at 815 m
+
+
+@pytest.fixture(scope="module")
+def vb_cfg():
+    return Config().replace(**{"scenario.sv_x0_m": VB_X0})
+
+
+@pytest.fixture(scope="module")
+def vb_traffic(vb_cfg):
+    return episode_slice(traffic_batch(vb_cfg, [0]), 0)
+
+
+@pytest.fixture(scope="module")
+def vb_planner(vb_cfg):
+    return BranchPlanner(vb_cfg, SPEC, vb_cfg.scenario.n_svs)
+
+
+@pytest.fixture(scope="module")
+def vb_episode(vb_cfg, vb_traffic, vb_planner):
+    return run_episode(vb_cfg, "ia-bmpc", vb_traffic, vb_planner, trace=True)
+
+
+# ----------------------------------------------------------------------------- prediction
+
+
+def _sv_rollout(p, v, v_r, k_sv, dt, n):
+    """Independent loop of the SV tracking model a = -K (v - v_r) (spec §7.2)."""
+    out = []
+    for _ in range(n):
+        a = -k_sv * (v - v_r)
+        p, v = p + dt * v + 0.5 * dt * dt * a, v + dt * a
+        out.append(p)
+    return np.array(out)
+
+
+def _brute_v_opt(p, v, p_e, length, k_sv, dt, v_max, step=1e-3):
+    """argmin (v - v_r)^2 over v_r in [0, v_max] with (p^e_i - p^s_i)^2 >= l^2 for all i, by
+    a grid search (None when no grid point is feasible)."""
+    grid = np.arange(0.0, v_max + step / 2, step)
+    c = _sv_rollout(p, v, 0.0, k_sv, dt, len(p_e))
+    b = _sv_rollout(p, v, 1.0, k_sv, dt, len(p_e)) - c  # affine in v_r (checked below)
+    ps = c[None, :] + grid[:, None] * b[None, :]
+    ok = np.all((p_e[None, :] - ps) ** 2 >= length ** 2, axis=1)
+    if np.all((p_e - _sv_rollout(p, v, v, k_sv, dt, len(p_e))) ** 2 >= length ** 2):
+        return float(np.clip(v, 0.0, v_max))
+    if not ok.any():
+        return None
+    return float(grid[ok][np.argmin((grid[ok] - v) ** 2)])
+
+
+def test_sv_tracking_model_is_the_affine_map():
+    c, b = sv_tracking_affine(800.0, 31.0, 1.0, 0.25, 20)
+    for v_r in (0.0, 17.0, 40.0):
+        np.testing.assert_allclose(c + b * v_r, _sv_rollout(800.0, 31.0, v_r, 1.0, 0.25, 20),
+                                   rtol=0, atol=1e-9)
+    assert np.all(b > 0)
+
+
+@pytest.mark.parametrize("gap,v_ev,v_sv", [
+    (10.0, 30.0, 30.0),  # constraint inactive: v_opt = v
+    (6.0, 25.0, 30.0),  # SV catches up: yield below v
+    (7.0, 28.0, 33.0),
+    (5.0, 30.0, 32.0),
+    (12.0, 20.0, 35.0),
+    (6.0, 25.0, 36.0),  # hard yield, near the v_r = 0 bound
+])
+def test_v_opt_closed_form_matches_brute_force(gap, v_ev, v_sv):
+    cfg = Config()
+    n, dt, length = cfg.scenario.horizon, cfg.scenario.dt_s, cfg.vehicle.length_m
+    k_sv, v_max = cfg.branch.k_sv, cfg.branch.v_r_max_mps
+    p = 800.0
+    x_ev = np.array([p + gap, 2.0, 0.0, v_ev, 0.0])
+    p_e = ev_constant_velocity(x_ev, dt, n)
+    np.testing.assert_allclose(p_e, p + gap + dt * np.arange(1, n + 1) * v_ev)
+    c, b = sv_tracking_affine(p, v_sv, k_sv, dt, n)
+    got = safety_speed(c, b, p_e, v_sv, length, v_max)
+    want = _brute_v_opt(p, v_sv, p_e, length, k_sv, dt, v_max)
+    assert want is not None
+    assert got == pytest.approx(want, abs=1.5e-3)
+    # the closed form is feasible (up to rounding) and, when below v, active
+    ps = c + b * got
+    assert np.all(p_e - ps >= length - 1e-9)
+    if got < v_sv:
+        assert np.min(p_e - ps) == pytest.approx(length, abs=1e-9)
+
+
+def test_v_opt_infeasible_is_clipped_to_zero():
+    cfg = Config()
+    n, dt = cfg.scenario.horizon, cfg.scenario.dt_s
+    x_ev = np.array([802.0, 2.0, 0.0, 30.0, 0.0])  # 2 m ahead: step 1 is unavoidable
+    p_e = ev_constant_velocity(x_ev, dt, n)
+    c, b = sv_tracking_affine(800.0, 30.0, 1.0, dt, n)
+    assert _brute_v_opt(800.0, 30.0, p_e, 4.3, 1.0, dt, 55.0) is None
+    assert safety_speed(c, b, p_e, 30.0, 4.3, 55.0) == 0.0
+
+
+def test_modes_when_ev_behind_are_equal_thirds():
+    cfg = Config()
+    x_ev = np.array([800.0, 2.0, 0.0, 30.0, 0.0])
+    md = predict_modes(cfg, x_ev, np.array([812.0, 780.0]), np.array([31.0, 29.0]))
+    np.testing.assert_allclose(md.v_modes[0], [31.0, 31.0, 31.0])
+    np.testing.assert_allclose(md.prob[0], [1 / 3] * 3)
+    np.testing.assert_allclose(md.pos[0, 0], _sv_rollout(812.0, 31.0, 31.0, 1.0, 0.25, 20))
+    # SV 1 is behind the EV: v_slow = min(v_opt, v_keep)/2
+    assert md.v_modes[1, 2] == pytest.approx(0.5 * min(md.v_modes[1, 0], md.v_modes[1, 1]))
+
+
+def test_mode_probabilities_formula():
+    p_e = np.full(4, 0.0)
+    pos = np.array([[10.0, 10, 10, 10], [1.0, 1, 10, 10], [10.0, 10, 10, 10]])
+    prob, risk = mode_probabilities(pos, p_e, np.array([20.0, 30.0, 10.0]), 30.0, 4.3, 1e-6,
+                                    55.0)
+    np.testing.assert_allclose(risk, [0.0, 0.5, 0.0])
+    d = (np.array([20.0, 30.0, 10.0]) - 30.0) ** 2 / 55.0 ** 2
+    lik = (d + risk ** 2 + 1e-3) ** -0.5
+    np.testing.assert_allclose(prob, lik / lik.sum())
+    # the boundary counts as risk (the reference's IPOPT lands a hair inside)
+    _, r2 = mode_probabilities(np.array([[4.3, 9.0]]), np.zeros(2), np.array([1.0]), 1.0, 4.3,
+                               1e-6, 55.0)
+    assert r2[0] == 0.5
+
+
+def test_sv_weights_two_svs_and_generalisation():
+    w = sv_weights(0.0, 6.0, np.array([3.0, -12.0]), 6.0)
+    np.testing.assert_allclose(w, [12 / 15, 3 / 15])  # w_0 = D_1/(D_0 + D_1)
+    w3 = sv_weights(0.0, 6.0, np.array([2.0, -4.0, 8.0]), 6.0)
+    np.testing.assert_allclose(w3, np.array([1 / 2, 1 / 4, 1 / 8]) / (7 / 8))
+    np.testing.assert_allclose(sv_weights(1.0, 6.0, np.array([1.0, 5.0]), 6.0), [1.0, 0.0])
+
+
+# ----------------------------------------------------------------------------- branch NMPC
+
+
+def _point_box_distance(px, py, x_lo, x_hi, y_lo, y_hi):
+    dx = max(x_lo - px, 0.0, px - x_hi)
+    dy = max(y_lo - py, 0.0, py - y_hi)
+    return math.hypot(dx, dy)
+
+
+def _check_branch_constraints(cfg, x0, sv_x, sv_v, sol):
+    """Every branch's plan against its own SV-mode boxes, the road and the bounds,
+    recomputed independently of the NLP."""
+    c, br = cfg.nmpc, cfg.branch
+    n, dt, length = c.horizon, cfg.scenario.dt_s, cfg.vehicle.length_m
+    y_lo, y_hi = cfg.reachability.occupancy_y_m
+    xc, yc, rx, ry, pe, level = br.ellipse
+    md = predict_modes(cfg, x0, sv_x, sv_v)
+    nb = 3 * len(sv_x)
+    assert sol.x.shape == (nb, 5, n + 1) and sol.u.shape == (nb, 2, n)
+    np.testing.assert_array_equal(sol.u[:, :, 0], np.broadcast_to(sol.u[0, :, 0], (nb, 2)))
+    for b in range(nb):
+        s, m = divmod(b, 3)
+        centre = _sv_rollout(sv_x[s], sv_v[s], md.v_modes[s, m], br.k_sv, dt, n)
+        np.testing.assert_allclose(sol.boxes[b, :, 0], centre - length, atol=1e-9)
+        np.testing.assert_allclose(sol.boxes[b, :, 1], centre + length, atol=1e-9)
+        xs, us = sol.x[b], sol.u[b]
+        np.testing.assert_allclose(xs[:, 0], x0)
+        for k in range(n):
+            np.testing.assert_allclose(xs[:, k + 1], ev_step(xs[:, k], us[:, k], dt,
+                                                             cfg.vehicle.lf_m,
+                                                             cfg.vehicle.lr_m), atol=1e-6)
+            px, py = xs[0, k + 1], xs[1, k + 1]
+            d = _point_box_distance(px, py, centre[k] - length, centre[k] + length, y_lo, y_hi)
+            assert d >= c.d_min_m - 1e-6, (b, k, d)
+            assert br.road_x_m[0] - 1e-6 <= px <= br.road_x_m[1] + 1e-6
+            assert br.road_y_m[0] - 1e-6 <= py <= br.road_y_m[1] + 1e-6
+            ell = abs((px - xc) / rx) ** pe + abs((py - yc) / ry) ** pe
+            assert ell >= level - 1e-6, (b, k, ell)
+            assert c.v_bounds_mps[0] - 1e-6 <= xs[3, k + 1] <= c.v_bounds_mps[1] + 1e-6
+            assert c.a_bounds_mps2[0] - 1e-6 <= xs[4, k + 1] <= c.a_bounds_mps2[1] + 1e-6
+            assert abs(us[0, k]) <= c.delta_max_rad + 1e-9
+
+
+def test_solution_satisfies_every_branch_constraints(vb_cfg, vb_traffic, vb_planner):
+    cfg, tr, pl = vb_cfg, vb_traffic, vb_planner
+    pl.reset()
+    x = np.array(cfg.scenario.ev_init, float)
+    for k in range(12):
+        plan = pl.plan(x, tr.sv_x[k], tr.sv_v[k], None)
+        assert plan.nmpc.success and plan.nmpc.fallback == "", (k, plan.nmpc.status)
+        assert plan.info["slack_max"] <= 1e-6  # the hard problem is feasible here
+        _check_branch_constraints(cfg, x, tr.sv_x[k], tr.sv_v[k], pl.last)
+        r = pl.last.report
+        assert plan.info["branch"] == pl.names[r]
+        assert r == int(np.argmax(pl.last.cost_weight))
+        np.testing.assert_allclose(plan.x_pred, pl.last.x[r])
+        x = ev_step(x, plan.u0, cfg.scenario.dt_s, cfg.vehicle.lf_m, cfg.vehicle.lr_m)
+
+
+def test_soft_formulation_equals_hard_when_feasible(vb_cfg, vb_traffic):
+    # tight tolerance: the least likely branches are flat, and IPOPT's objective scaling
+    # (set by the penalty's gradient) differs between the two formulations
+    cfg, tr = vb_cfg.replace(**{"nmpc.tol": 1e-10}), vb_traffic
+    hard, soft = BranchNMPC(cfg, 2, soft_penalty=0.0), BranchNMPC(cfg, 2)
+    assert soft.soft_penalty > 0
+    x = np.array(cfg.scenario.ev_init, float)
+    for k in range(6):
+        md = predict_modes(cfg, x, tr.sv_x[k], tr.sv_v[k])
+        cen = md.pos[:, :, :cfg.nmpc.horizon].reshape(6, -1)
+        boxes = np.stack([cen - 4.3, cen + 4.3], -1)
+        rh, sh = hard.solve(x, float(tr.sv_v[k, 0]), boxes, md.prob.reshape(-1), md.weight)
+        rs, ss = soft.solve(x, float(tr.sv_v[k, 0]), boxes, md.prob.reshape(-1), md.weight)
+        assert rh.success and rs.success
+        np.testing.assert_allclose(rs.u0, rh.u0, atol=1e-7)
+        np.testing.assert_allclose(ss.x, sh.x, atol=1e-5)
+        x = ev_step(x, rh.u0, cfg.scenario.dt_s, cfg.vehicle.lf_m, cfg.vehicle.lr_m)
+
+
+def test_failed_solve_never_raises_and_falls_back(vb_cfg, vb_traffic):
+    cfg = vb_cfg.replace(**{"nmpc.max_iter": 1})  # every solve stops unconverged
+    pl = build_planner(cfg, "ia-bmpc", 2)
+    pl.reset()
+    x = np.array(cfg.scenario.ev_init, float)
+    p0 = pl.plan(x, vb_traffic.sv_x[0], vb_traffic.sv_v[0], None)
+    assert not p0.nmpc.success and p0.nmpc.fallback == "emergency_brake"
+    np.testing.assert_allclose(p0.u0, [0.0, (cfg.nmpc.a_bounds_mps2[0] - x[4]) / 0.25])
+    # with a previous plan, the fallback walks along it
+    ok = build_planner(vb_cfg, "ia-bmpc", 2)
+    ok.reset()
+    first = ok.plan(x, vb_traffic.sv_x[0], vb_traffic.sv_v[0], None)
+    assert first.nmpc.success
+    ok.nmpc.solver = pl.nmpc.solver  # the same NLP, stopped after one iteration
+    x1 = ev_step(x, first.u0, 0.25, 1.65, 1.65)
+    p1 = ok.plan(x1, vb_traffic.sv_x[1], vb_traffic.sv_v[1], None)
+    assert not p1.nmpc.success and p1.nmpc.fallback == "shift_previous"
+    r = ok.nmpc.np_
+    np.testing.assert_allclose(p1.u0, first.nmpc.u_pred[:, 1])
+    assert p1.x_pred.shape == (5, r + 1)
+
+
+def test_nmpc_horizon_longer_than_prediction_is_rejected():
+    cfg = Config().replace(**{"nmpc.horizon": 21})
+    with pytest.raises(ConfigError, match="nmpc.horizon"):
+        build_planner(cfg, "ia-bmpc", 2)
+
+
+@pytest.mark.parametrize("n_svs", [1, 3])
+def test_number_of_svs_generalises(n_svs):
+    x0 = [812.5, 772.5, 740.0][:n_svs]
+    cfg = Config().replace(**{"scenario.sv_x0_m": x0, "scenario.sv_v0_mps": [30.0] * n_svs})
+    pl = build_planner(cfg, "ia-bmpc", n_svs)
+    assert pl.nmpc.n_branches == 3 * n_svs
+    pl.reset()
+    x = np.array(cfg.scenario.ev_init, float)
+    plan = pl.plan(x, np.array(x0), np.full(n_svs, 30.0), None)
+    assert plan.nmpc.success
+    assert {f"sv{n_svs - 1}_P_{m}" for m in MODES} <= set(plan.info)
+    assert sum(plan.info[f"sv{s}_w"] for s in range(n_svs)) == pytest.approx(1.0)
+
+
+# ----------------------------------------------------------------------------- episodes
+
+
+def test_vb_episode_runs_with_well_formed_trace(vb_cfg, vb_episode):
+    m, tr = vb_episode.metrics, vb_episode.trace
+    steps = vb_cfg.scenario.steps
+    assert m["steps"] == steps and len(tr) == steps + 1
+    assert m["nmpc_failures"] == 0  # the exact-penalty formulation always solves
+    df = tr.iloc[:-1]
+    assert (df["maneuver"] == 1).all()
+    np.testing.assert_allclose(df["v_ref"], df["sv0_v"])
+    np.testing.assert_allclose(df["y_ref"], vb_cfg.scenario.lane_center_m(1))
+    names = {f"sv{s}_{m}" for s in range(2) for m in MODES}
+    assert set(df["branch"]) <= names
+    for s in range(2):
+        p = df[[f"sv{s}_P_{mo}" for mo in MODES]].to_numpy()
+        assert np.all(p >= 0) and np.allclose(p.sum(axis=1), 1.0, atol=1e-12)
+        v = df[[f"sv{s}_v_{mo}" for mo in MODES]].to_numpy()
+        assert np.all(v >= 0) and np.all(v[:, 0] <= vb_cfg.branch.v_r_max_mps)
+        np.testing.assert_allclose(v[:, 1], df[f"sv{s}_v"])
+        assert np.all(v[:, 2] <= v[:, :2].min(axis=1) + 1e-12)
+    w = df[["sv0_w", "sv1_w"]].to_numpy()
+    assert np.all(w > 0) and np.allclose(w.sum(axis=1), 1.0)
+    assert m["approach"] in ("ahead", "between")  # it merges in front of SV1
+
+
+# The paper's Fig. (Section V-B) shows IA-BMPC merging ahead of SV0 with a smaller gap than
+# the proposed method. With the spec's formulation solved to convergence at every step this
+# holds for about 3 traffic seeds in 10 (and then with an SV collision). In the others the
+# keep-speed branch of SV0 makes the EV duck back to y ~ 4.1, alongside SV0 (the
+# super-ellipse allows that up to x ~ 1041), and merge between SV1 and SV0. The authors'
+# single run also had 25-40 % unsolved steps whose last iterates were applied.
+PAPER_VB = ("paper §V-B: not reproduced with converged solves; the EV mostly ducks behind "
+            "SV0 (see tests/test_branch.py)")
+
+
+@pytest.mark.xfail(reason=PAPER_VB, strict=False)
+def test_vb_merges_ahead_of_sv0(vb_episode):
+    assert vb_episode.metrics["approach"] == "ahead"
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(reason=PAPER_VB, strict=False)
+def test_vb_min_distance_to_sv0_below_proposed(vb_cfg):
+    idx = list(range(6))
+    batch = traffic_batch(vb_cfg, idx)
+    pb = build_planner(vb_cfg, "ia-bmpc", 2)
+    pp = build_planner(vb_cfg, "proposed", 2)
+    for i in idx:
+        tr = episode_slice(batch, i)
+        mb = run_episode(vb_cfg, "ia-bmpc", tr, pb).metrics
+        mp = run_episode(vb_cfg, "proposed", tr, pp).metrics
+        assert mp["approach"] == "ahead"
+        assert mb["approach"] == "ahead", i
+        assert mb["min_d_sv0"] < mp["min_d_sv0"], i
