@@ -44,7 +44,9 @@ plan and makes later steps infeasible too (EV driven off the road box). So, by d
   bounds). The variables are then O(10-100) m instead of O(1000) m, and ``"none"`` cold
   starts from zeros *in this frame* (the EV at x_0);
 - the first solve of an episode starts from a zero-input rollout with the multipliers and
-  slacks that fit it (:func:`dual_guess`), not from lambda = 0;
+  slacks that fit it (:func:`signed_distance_dual`), not from lambda = 0;
+- as in NMPC, a failed solve is retried once from the braking plan (cold options) before
+  the fallback, and an exception inside CasADi counts as a failed solve;
 - the super-ellipse residual is scaled by r_x/p, to about metres near the boundary.
 
 Warm start (``nmpc.warm_start = "shift"``), the iterate/fallback policy
@@ -63,7 +65,7 @@ import numpy as np
 
 from mcjax.config import Config, ConfigError, NMPCConfig
 from mcjax.dynamics import ev_step, ev_step_casadi
-from mcjax.nmpc import NMPCResult, dual_collision, emergency_input
+from mcjax.nmpc import RETRY_MAX_ITER, NMPCResult, dual_collision, emergency_input
 from mcjax.planners import PlannerSpec, StepPlan
 
 __all__ = [
@@ -80,6 +82,8 @@ __all__ = [
     "predict_modes",
     "branch_names",
     "ipopt_options",
+    "brake_plan",
+    "signed_distance_dual",
     "rollout_inputs",
 ]
 
@@ -195,13 +199,13 @@ def branch_names(n_svs: int) -> list[str]:
 # ----------------------------------------------------------------------------- shared helpers
 
 
-def ipopt_options(c: NMPCConfig) -> dict:
-    """nlpsol options of :class:`mcjax.nmpc.NMPC` (same IPOPT settings and warm-start
-    parameters), so the two NLPs are solved alike."""
+def ipopt_options(c: NMPCConfig, warm: bool, max_iter: int | None = None) -> dict:
+    """nlpsol options of :class:`mcjax.nmpc.NMPC` with IPOPT (the same settings; ``warm``
+    adds the warm-start ones), so the two NLPs are solved alike."""
     opts: dict = {"print_time": False, "error_on_fail": False}
-    ip = {"print_level": 0, "linear_solver": c.linear_solver, "max_iter": c.max_iter,
-          "tol": c.tol, "sb": "yes"}
-    if c.warm_start == "shift":
+    ip = {"print_level": 0, "linear_solver": c.linear_solver,
+          "max_iter": max_iter or c.max_iter, "tol": c.tol, "sb": "yes"}
+    if warm:
         ip.update({"warm_start_init_point": "yes", "mu_init": 1e-4,
                    "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
                    "mu_strategy": "adaptive"})
@@ -217,6 +221,19 @@ def rollout_inputs(cfg: Config, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
         x = ev_step(x, u[:, k], dt, veh.lf_m, veh.lr_m)
         xs.append(x)
     return np.array(xs).T
+
+
+def brake_plan(cfg: Config, x0: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The emergency brake of :class:`mcjax.nmpc.NMPC`, :func:`emergency_input` at every
+    predicted state (the EV stops, it does not reverse). Returns u f[2, n], x f[5, n+1]."""
+    veh, dt = cfg.vehicle, cfg.scenario.dt_s
+    xs, us, x = [np.asarray(x0, float)], [], np.asarray(x0, float)
+    for _ in range(n):
+        u = emergency_input(x, cfg)
+        x = ev_step(x, u, dt, veh.lf_m, veh.lr_m)
+        us.append(u)
+        xs.append(x)
+    return np.array(us).T, np.array(xs).T
 
 
 # ----------------------------------------------------------------------------- branch NMPC
@@ -242,12 +259,14 @@ SOFT_PENALTY = 1e3
 RELAX_TOL = 1e-6  # slack above which a step counts as relaxed (hard problem infeasible)
 
 
-def dual_guess(px: np.ndarray, py: np.ndarray, x_lo: np.ndarray, x_hi: np.ndarray,
-               y_lo: float, y_hi: float) -> tuple[np.ndarray, np.ndarray]:
-    """Optimal dual multipliers of dist(p, box) for given points (an initial guess for the
-    lambda of :func:`mcjax.nmpc.dual_collision`): the outward unit normal at the nearest box
-    point, split over the faces [x_hi, x_lo, y_hi, y_lo]; inside the box, the face of least
-    penetration. Returns (lambda f[..., 4], signed distance f[...])."""
+def signed_distance_dual(px: np.ndarray, py: np.ndarray, x_lo: np.ndarray, x_hi: np.ndarray,
+                         y_lo: float, y_hi: float) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorised :func:`mcjax.nmpc.dual_guess` plus the signed distance: the optimal
+    multipliers of dist(p, box) (the outward unit normal at the nearest box point, split
+    over the rows [x_hi, x_lo, y_hi, y_lo]; inside, the face of least penetration), an
+    initial guess for the lambda of :func:`mcjax.nmpc.dual_collision`, and the distance
+    (negative penetration depth inside) that sets the slacks' guess.
+    Returns (lambda f[..., 4], signed distance f[...])."""
     px, py = np.broadcast_arrays(np.asarray(px, float), np.asarray(py, float))
     dx = np.maximum(px - x_hi, 0.0) - np.maximum(x_lo - px, 0.0)
     dy = np.maximum(py - y_hi, 0.0) - np.maximum(y_lo - py, 0.0)
@@ -381,7 +400,9 @@ class BranchNMPC:
         p = ca.vertcat(x0, v_nom, prob, wsv, ca.vec(box))
         nlp = {"x": w, "p": p, "f": cost, "g": ca.vertcat(*g)}
         # always IPOPT: the branches share u_0, so the NLP is a tree, not fatrop's chain
-        self.solver = ca.nlpsol("ia_bmpc", "ipopt", nlp, ipopt_options(c))
+        self._nlp = nlp
+        self.solver = ca.nlpsol("ia_bmpc", "ipopt", nlp, ipopt_options(c, c.warm_start == "shift"))
+        self._cold_solver = None  # built on the first retry (cold options, bounded effort)
         self.nw = nw
         self._w_idx = w_idx
         self._x_rows = np.array(x_rows)
@@ -439,7 +460,8 @@ class BranchNMPC:
         y_lo, y_hi = self._y_box
         for b in range(nb):
             xs = rollout_inputs(self.cfg, x0, u[b])[:, 1:]
-            lam, dist = dual_guess(xs[0], xs[1], boxes[b, :, 0], boxes[b, :, 1], y_lo, y_hi)
+            lam, dist = signed_distance_dual(xs[0], xs[1], boxes[b, :, 0], boxes[b, :, 1],
+                                             y_lo, y_hi)
             xs[0] -= float(x0[0])
             e[b, :, 0:2], e[b, :, 2:7], e[b, :, 7:11] = u[b].T, xs.T, lam
             if self._nv == 13:
@@ -483,40 +505,75 @@ class BranchNMPC:
         args = {"x0": w0, "p": p, "lbx": lbx, "ubx": ubx, "lbg": self.lbg, "ubg": self.ubg}
         if lam_x0 is not None:
             args["lam_x0"], args["lam_g0"] = lam_x0, lam_g0
-        t0 = time.perf_counter()
-        sol = self.solver(**args)
-        wall = time.perf_counter() - t0
-        st = self.solver.stats()
-        w = np.asarray(sol["x"]).ravel()
+        sol, st, wall = self._call(args, self.solver)
+        retry = self.cfg.nmpc.on_failure == "shift_previous"
+        if not self._ok(sol, st) and retry:
+            # as NMPC: once more from the braking plan, cold options, bounded effort
+            u_brake = np.broadcast_to(brake_plan(self.cfg, x0, n)[0], (nb, 2, n))
+            args = {k: v for k, v in args.items() if not k.startswith("lam")}
+            args["x0"] = self._contract(self._guess_blocks(x0, u_brake, boxes), 0)
+            if self._cold_solver is None:
+                import casadi as ca
+
+                self._cold_solver = ca.nlpsol("ia_bmpc_cold", "ipopt", self._nlp, ipopt_options(
+                    self.cfg.nmpc, False, min(self.cfg.nmpc.max_iter, RETRY_MAX_ITER)))
+            sol2, st2, wall2 = self._call(args, self._cold_solver)
+            st2 = {**st2, "iter_count": max(int(st.get("iter_count", 0)), 0)
+                   + int(st2.get("iter_count", 0))}
+            if self._ok(sol2, st2):
+                st2["return_status"] = f"{st2.get('return_status', '')} (retry from the " \
+                                       "braking plan)"
+            sol, st, wall = sol2, st2, wall + wall2
+        w = np.asarray(sol["x"]).ravel() if sol is not None else np.full(self.nw, np.nan)
         xb, ub, sig = self._unpack(w, x0, float(x0[0]))
         finite = bool(np.all(np.isfinite(w)))
-        ok = bool(st.get("success", False)) and finite
-        res = NMPCResult(ub[report, :, 0].copy(), xb[report], ub[report], ok,
-                         str(st.get("return_status", "")), int(st.get("iter_count", -1)), wall)
+        ok = self._ok(sol, st)
+        status = str(st.get("return_status", "")) if finite or sol is None else "nan_iterate"
+        res = NMPCResult(ub[report, :, 0].copy(), xb[report], ub[report], ok, status,
+                         int(st.get("iter_count", -1)), wall)
         bsol = BranchSolution(xb, ub, boxes, cw, report, sig)
         if ok and float(np.max(sig)) > RELAX_TOL:
             res.fallback = "relaxed"  # the hard problem had no solution
-        if finite and (ok or self.cfg.nmpc.on_failure == "use_iterate"):
+        if ok or (finite and not retry):  # "use_iterate": the last iterate when finite
             self._prev = self._shift({"w": w, "lam_x": np.asarray(sol["lam_x"]).ravel(),
                                       "lam_g": np.asarray(sol["lam_g"]).ravel(),
                                       "x_ref": float(x0[0]), "report": report})
             return res, bsol
         return self._fallback(res, bsol, x0)
 
+    @staticmethod
+    def _call(args: dict, solver):
+        """One solver call; an exception inside CasADi is a failed solve, not a crash."""
+        t0 = time.perf_counter()
+        try:
+            sol = solver(**args)
+            st = solver.stats()
+        except Exception as e:  # noqa: BLE001 - recorded as this step's failure
+            sol, st = None, {"success": False, "return_status": f"exception: {e}"[:200],
+                             "iter_count": 0}
+        return sol, st, time.perf_counter() - t0
+
+    @staticmethod
+    def _ok(sol, st: dict) -> bool:
+        return (sol is not None and bool(st.get("success", False))
+                and bool(np.all(np.isfinite(np.asarray(sol["x"])))))
+
     def _fallback(self, res: NMPCResult, bsol: BranchSolution, x0: np.ndarray
                   ) -> tuple[NMPCResult, BranchSolution]:
         """A failed solve (as :meth:`mcjax.nmpc.NMPC._fallback`): every branch's previous
-        plan shifted by one step and re-integrated from x_0, else an emergency brake."""
-        nb, n = self.n_branches, self.np_
+        plan shifted by one step and re-integrated from x_0, else the emergency brake (the
+        EV stops, it does not reverse)."""
+        nb = self.n_branches
         prev = self._prev
         if prev is not None:
             _, u, _ = self._unpack(prev["w"], x0, prev["x_ref"])  # shifted when stored
             res.fallback = "shift_previous"
             self._prev = self._shift(prev)  # consecutive failures walk along the old plan
+            xb = np.array([rollout_inputs(self.cfg, x0, u[b]) for b in range(nb)])
         else:
-            u = np.tile(emergency_input(x0, self.cfg)[None, :, None], (nb, 1, n))
+            ub, xs = brake_plan(self.cfg, x0, self.np_)
+            u, xb = np.repeat(ub[None], nb, axis=0), np.repeat(xs[None], nb, axis=0)
             res.fallback = "emergency_brake"
-        xb = np.array([rollout_inputs(self.cfg, x0, u[b]) for b in range(nb)])
         r = bsol.report
         res.u0, res.u_pred, res.x_pred = u[r, :, 0].copy(), u[r], xb[r]
         return res, BranchSolution(xb, u, bsol.boxes, bsol.cost_weight, r,

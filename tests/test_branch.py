@@ -245,13 +245,30 @@ def test_failed_solve_never_raises_and_falls_back(vb_cfg, vb_traffic):
     ok.reset()
     first = ok.plan(x, vb_traffic.sv_x[0], vb_traffic.sv_v[0], None)
     assert first.nmpc.success
-    ok.nmpc.solver = pl.nmpc.solver  # the same NLP, stopped after one iteration
+    # the same NLP, stopped after one iteration (also its retry from the braking plan)
+    ok.nmpc.solver, ok.nmpc._cold_solver = pl.nmpc.solver, pl.nmpc._cold_solver
     x1 = ev_step(x, first.u0, 0.25, 1.65, 1.65)
     p1 = ok.plan(x1, vb_traffic.sv_x[1], vb_traffic.sv_v[1], None)
     assert not p1.nmpc.success and p1.nmpc.fallback == "shift_previous"
     r = ok.nmpc.np_
     np.testing.assert_allclose(p1.u0, first.nmpc.u_pred[:, 1])
     assert p1.x_pred.shape == (5, r + 1)
+    np.testing.assert_allclose(p1.x_pred[:, 1], ev_step(x1, p1.u0, 0.25, 1.65, 1.65))
+
+
+def test_solver_exception_is_a_failure(vb_cfg, vb_traffic):
+    pl = build_planner(vb_cfg, "ia-bmpc", 2)
+    pl.reset()
+
+    def boom(**kw):
+        raise RuntimeError("casadi exploded")
+
+    pl.nmpc.solver = pl.nmpc._cold_solver = boom
+    x = np.array(vb_cfg.scenario.ev_init, float)
+    plan = pl.plan(x, vb_traffic.sv_x[0], vb_traffic.sv_v[0], None)
+    assert not plan.nmpc.success and plan.nmpc.status.startswith("exception")
+    assert plan.nmpc.fallback == "emergency_brake"
+    assert np.all(plan.x_pred[3] >= 0) and np.all(np.isfinite(plan.x_pred))
 
 
 def test_nmpc_horizon_longer_than_prediction_is_rejected():
