@@ -20,9 +20,10 @@ box and outside the super-ellipse that closes lane 1. Total cost
 sum_s w_s sum_m P_{s,m} [q_d sum delta^2 + q_e sum eta^2 + q_v (v_Np - v_nom)^2
 + q_y (y_Np - y_lane2)^2], v_nom = SV 0's current speed.
 
-Reliability (measured; numbers in the commit message). With the spec's hard constraints
-the NLP is infeasible on about a fifth of all steps of the default scenario (a third after
-5 s), as the authors reported. Re-solving every failed step from 12 initial guesses finds a
+Reliability (measured; numbers in the commit messages). With the spec's hard constraints
+and warm starts the NLP fails on a quarter of all steps of the default scenario (two fifths
+after 5 s), as the authors reported; NMPC's retry from the braking plan brings that to a
+sixth (a quarter after 5 s). Re-solving every failed step from 12 initial guesses found a
 feasible point for only 4 of 52: the cause is the formulation, not the solver. Only u_0 is
 shared, so the unlikely branches (SV 0 keeping its speed) keep deferring their escape to
 later steps while the dominant branch (SV 0 yields) sets u_0. SV 0 in fact accelerates, and
