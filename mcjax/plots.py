@@ -39,7 +39,7 @@ def plot_episode(trace: pd.DataFrame, cfg: Config, title: str = "", occupancy=No
     w = sc.lane_width_m
     n_sv = sum(1 for c in trace.columns if c.startswith("sv") and c.endswith("_x"))
     branch = "sv0_P_opt" in trace.columns
-    nrows = 6 if branch else 5
+    nrows = 7 if branch else 5
     fig = plt.figure(figsize=(11, 2.0 * nrows + 1))
     gs = fig.add_gridspec(nrows, 1, height_ratios=[2.2] + [1] * (nrows - 1))
     ax = fig.add_subplot(gs[0])
@@ -115,6 +115,15 @@ def plot_episode(trace: pd.DataFrame, cfg: Config, title: str = "", occupancy=No
                     a.plot(t, trace[c], ls=ls, color=colors.get(s, "0.4"), label=f"SV{s} {mode}")
         a.set_ylabel("P(mode)")
         a.legend(fontsize=6, ncol=3)
+        a.grid(alpha=0.3)
+        a = fig.add_subplot(gs[6])  # the paper's Fig. 8: SV0's predicted vs true speed
+        a.plot(t, trace["sv0_v"], color=colors[0], lw=1.2, label="SV0 true speed")
+        for mode, ls in (("opt", "-"), ("keep", "--"), ("slow", ":")):
+            if f"sv0_v_{mode}" in trace:
+                a.plot(t, trace[f"sv0_v_{mode}"], color="0.3", ls=ls, lw=0.9,
+                       label=f"SV0 predicted v_{mode}")
+        a.set_ylabel("v [m/s]")
+        a.legend(fontsize=6, ncol=2)
         a.grid(alpha=0.3)
     fig.axes[-1].set_xlabel("t [s]")
     del k_all
