@@ -32,7 +32,7 @@ step ahead is fixed by its state). The shift-previous fallback then walks along 
 plan and makes later steps infeasible too (EV driven off the road box). So, by default:
 
 - collision and keep-out constraints are *soft with an exact penalty* (slacks sigma >= 0,
-  cost rho sum sigma, rho = ``SOFT_PENALTY``). The solution equals the hard problem's
+  cost rho sum sigma, rho = ``branch.soft_penalty``). The solution equals the hard problem's
   whenever that is feasible and is the least-violating plan when it is not. Such steps
   report ``fallback = "relaxed"`` and ``slack_max`` > 0; rho = 0 restores the hard spec
   formulation;
@@ -64,9 +64,16 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mcjax.config import Config, ConfigError, NMPCConfig
-from mcjax.dynamics import ev_step, ev_step_casadi
-from mcjax.nmpc import RETRY_MAX_ITER, NMPCResult, dual_collision, emergency_input
+from mcjax.config import Config, ConfigError
+from mcjax.dynamics import ev_step_casadi
+from mcjax.nmpc import (
+    RETRY_MAX_ITER,
+    NMPCResult,
+    brake_plan,
+    dual_collision,
+    ipopt_options,
+    rollout_inputs,
+)
 from mcjax.planners import PlannerSpec, StepPlan
 
 __all__ = [
@@ -89,7 +96,6 @@ __all__ = [
 ]
 
 MODES = ("opt", "keep", "slow")
-PROB_EPS = 1e-3  # the 0.001 in l_m = (D_m + Risk_m^2 + 0.001)^{-1/2} (spec §7.3)
 
 
 # ----------------------------------------------------------------------------- prediction
@@ -131,16 +137,16 @@ def safety_speed(c: np.ndarray, b: np.ndarray, p_e: np.ndarray, v: float, length
 
 
 def mode_probabilities(pos: np.ndarray, p_e: np.ndarray, v_modes: np.ndarray, v: float,
-                       length: float, tol: float, v_scale: float
+                       length: float, tol: float, v_scale: float, prob_eps: float = 1e-3
                        ) -> tuple[np.ndarray, np.ndarray]:
     """Mode probabilities of one SV (spec §7.3).
 
     pos: f[M, N] mode trajectories, p_e: f[N], v_modes: f[M]. Risk_m = #{i: |p^s_i - p^e_i|
-    < l + tol}/N, D_m = (v_m - v)^2/v_scale^2, l_m = (D_m + Risk_m^2 + 0.001)^{-1/2},
+    < l + tol}/N, D_m = (v_m - v)^2/v_scale^2, l_m = (D_m + Risk_m^2 + eps)^{-1/2},
     P = l/sum(l). Returns (P f[M], Risk f[M])."""
     risk = np.mean(np.abs(pos - p_e[None, :]) < length + tol, axis=1)
     d = (np.asarray(v_modes, float) - v) ** 2 / v_scale ** 2
-    lik = (d + risk ** 2 + PROB_EPS) ** -0.5
+    lik = (d + risk ** 2 + prob_eps) ** -0.5
     return lik / lik.sum(), risk
 
 
@@ -187,7 +193,7 @@ def predict_modes(cfg: Config, x_ev: np.ndarray, sv_x: np.ndarray,
         v_modes[s] = vm
         pos[s] = c[None, :] + b[None, :] * vm[:, None]
         prob[s], risk[s] = mode_probabilities(pos[s], p_e, vm, v, length, br.risk_tol_m,
-                                              br.v_r_max_mps)
+                                              br.v_r_max_mps, br.prob_eps)
     w = sv_weights(float(x_ev[0]), float(x_ev[1]), sv_x, sc.lane_center_m(1))
     return ModePrediction(p_e, v_modes, pos, prob, risk, w)
 
@@ -195,46 +201,6 @@ def predict_modes(cfg: Config, x_ev: np.ndarray, sv_x: np.ndarray,
 def branch_names(n_svs: int) -> list[str]:
     """Branch b = 3 s + m is named ``sv{s}_{mode}``."""
     return [f"sv{s}_{m}" for s in range(n_svs) for m in MODES]
-
-
-# ----------------------------------------------------------------------------- shared helpers
-
-
-def ipopt_options(c: NMPCConfig, warm: bool, max_iter: int | None = None) -> dict:
-    """nlpsol options of :class:`mcjax.nmpc.NMPC` with IPOPT (the same settings; ``warm``
-    adds the warm-start ones), so the two NLPs are solved alike."""
-    opts: dict = {"print_time": False, "error_on_fail": False}
-    ip = {"print_level": 0, "linear_solver": c.linear_solver,
-          "max_iter": max_iter or c.max_iter, "tol": c.tol, "sb": "yes"}
-    if warm:
-        ip.update({"warm_start_init_point": "yes", "mu_init": 1e-4,
-                   "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
-                   "mu_strategy": "adaptive"})
-    opts["ipopt"] = ip
-    return opts
-
-
-def rollout_inputs(cfg: Config, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """States x_0..x_n under inputs u f[2, n] by the plant's RK4 map. Returns f[5, n+1]."""
-    veh, dt = cfg.vehicle, cfg.scenario.dt_s
-    xs, x = [np.asarray(x0, float)], np.asarray(x0, float)
-    for k in range(u.shape[1]):
-        x = ev_step(x, u[:, k], dt, veh.lf_m, veh.lr_m)
-        xs.append(x)
-    return np.array(xs).T
-
-
-def brake_plan(cfg: Config, x0: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """The emergency brake of :class:`mcjax.nmpc.NMPC`, :func:`emergency_input` at every
-    predicted state (the EV stops, it does not reverse). Returns u f[2, n], x f[5, n+1]."""
-    veh, dt = cfg.vehicle, cfg.scenario.dt_s
-    xs, us, x = [np.asarray(x0, float)], [], np.asarray(x0, float)
-    for _ in range(n):
-        u = emergency_input(x, cfg)
-        x = ev_step(x, u, dt, veh.lf_m, veh.lr_m)
-        us.append(u)
-        xs.append(x)
-    return np.array(us).T, np.array(xs).T
 
 
 # ----------------------------------------------------------------------------- branch NMPC
@@ -253,10 +219,8 @@ class BranchSolution:
 
 
 _NG = 9  # per branch and step: dynamics (5), dual collision (3), super-ellipse (1)
-# Default exact-penalty weight [cost units per m] of the collision/keep-out slacks (0 = hard
-# constraints, the spec's formulation). Read from ``cfg.branch.soft_penalty`` when the config
-# has that field.
-SOFT_PENALTY = 1e3
+# The default exact-penalty weight [cost units per m] of the collision/keep-out slacks is
+# ``branch.soft_penalty`` (0 = hard constraints, the spec's formulation).
 RELAX_TOL = 1e-6  # slack above which a step counts as relaxed (hard problem infeasible)
 
 
@@ -311,7 +275,7 @@ class BranchNMPC:
         self.n_svs = n_svs
         nb = self.n_branches = 3 * n_svs
         if soft_penalty is None:
-            soft_penalty = float(getattr(br, "soft_penalty", SOFT_PENALTY))
+            soft_penalty = br.soft_penalty
         self.soft_penalty = soft_penalty
         soft = soft_penalty > 0
         nv = self._nv = 13 if soft else 11

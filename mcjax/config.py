@@ -285,9 +285,15 @@ class BranchConfig:
     ellipse: tuple[float, float, float, float, float, float] = (1490.0, -4.0, 550.0, 9.0,
                                                                   4.0, 1.1)
     risk_tol_m: float = 1e-6
+    prob_eps: float = 1e-3  # the 0.001 in l_m = (D_m + Risk_m^2 + 0.001)^(-1/2)
+    # Exact-penalty weight of the collision/keep-out slacks; 0 = the spec's hard constraints
+    # (infeasible on a quarter of the default scenario's steps, see mcjax.branch).
+    soft_penalty: float = 1e3
 
     def __post_init__(self) -> None:
         _positive("branch.k_sv", self.k_sv)
+        _positive("branch.prob_eps", self.prob_eps)
+        _nonneg("branch.soft_penalty", self.soft_penalty)
         _positive("branch.v_r_max_mps", self.v_r_max_mps)
 
 

@@ -31,7 +31,8 @@ __all__ = ["EpisodeResult", "run_episode", "box_distance", "read_replay", "Repla
 
 METRIC_COLUMNS = [
     "success", "approach", "collision", "collision_sv", "collision_road", "merge_time_s",
-    "max_abs_acc", "qp_infeasible", "nmpc_failures", "fallbacks", "nmpc_iter_mean",
+    "max_abs_acc", "qp_infeasible", "nmpc_failures", "fallbacks", "relaxed_steps",
+    "nmpc_iter_mean",
     "decision_ms_mean", "decision_ms_max", "nmpc_ms_mean", "nmpc_ms_max", "step_ms_mean",
     "step_ms_max", "steps",
 ]
@@ -121,7 +122,7 @@ def run_episode(cfg: Config, planner: str, traffic, planner_obj=None,
     ev[0] = cfg.scenario.ev_init
     rows: list[dict] = []
     t_dec, t_mpc, iters = np.zeros(k_steps), np.zeros(k_steps), np.zeros(k_steps)
-    failures = fallbacks = infeasible = 0
+    failures = fallbacks = relaxed = infeasible = 0
     for k in range(k_steps):
         t0 = time.perf_counter()
         plan = obj.plan(ev[k], sv_x[k], sv_v[k], occ[k] if occ is not None else None)
@@ -133,13 +134,16 @@ def run_episode(cfg: Config, planner: str, traffic, planner_obj=None,
         step_s = time.perf_counter() - t0
         t_dec[k], t_mpc[k], iters[k] = plan.decision_s, res.wall_s, res.iterations
         failures += not res.success
-        fallbacks += bool(res.fallback)
+        # "relaxed": a soft-constrained solve (IA-BMPC) that had to violate a constraint
+        relaxed += res.fallback == "relaxed"
+        fallbacks += bool(res.fallback) and res.fallback != "relaxed"
         infeasible += int(plan.info.get("qp_infeasible", 0))
         if trace:
             rows.append(_trace_row(k, dt, ev[k], plan, traffic, step_s))
     m = compute_metrics(cfg, ev, sv_x)
     m.update({
         "qp_infeasible": infeasible, "nmpc_failures": failures, "fallbacks": fallbacks,
+        "relaxed_steps": relaxed,
         "nmpc_iter_mean": float(iters.mean()),
         "decision_ms_mean": 1e3 * float(t_dec.mean()), "decision_ms_max": 1e3 * float(t_dec.max()),
         "nmpc_ms_mean": 1e3 * float(t_mpc.mean()), "nmpc_ms_max": 1e3 * float(t_mpc.max()),

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mcjax.config import Config
+from mcjax.config import Config, NMPCConfig
 from mcjax.dynamics import ev_step, ev_step_casadi
 
 __all__ = ["NMPCResult", "NMPC", "dual_collision", "emergency_input"]
@@ -82,6 +82,43 @@ def emergency_input(x0: np.ndarray, cfg: Config) -> np.ndarray:
     brake = (a_min - a) / dt
     no_reverse = -2.0 * (v + dt * a) / (dt * dt)
     return np.array([0.0, max(brake, no_reverse)])
+
+
+def ipopt_options(c: NMPCConfig, warm: bool, max_iter: int | None = None) -> dict:
+    """nlpsol options with IPOPT for the NMPC and the branch MPC alike (``warm`` adds the
+    warm-start ones: a small initial barrier and bound pushes)."""
+    opts: dict = {"print_time": False, "error_on_fail": False}
+    ip = {"print_level": 0, "linear_solver": c.linear_solver,
+          "max_iter": max_iter or c.max_iter, "tol": c.tol, "sb": "yes"}
+    if warm:
+        ip.update({"warm_start_init_point": "yes", "mu_init": 1e-4,
+                   "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
+                   "mu_strategy": "adaptive"})
+    opts["ipopt"] = ip
+    return opts
+
+
+def rollout_inputs(cfg: Config, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """States x_0..x_n under inputs u f[2, n] by the plant's RK4 map. Returns f[5, n+1]."""
+    veh, dt = cfg.vehicle, cfg.scenario.dt_s
+    xs, x = [np.asarray(x0, float)], np.asarray(x0, float)
+    for k in range(u.shape[1]):
+        x = ev_step(x, u[:, k], dt, veh.lf_m, veh.lr_m)
+        xs.append(x)
+    return np.array(xs).T
+
+
+def brake_plan(cfg: Config, x0: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The emergency brake, :func:`emergency_input` at every
+    predicted state (the EV stops, it does not reverse). Returns u f[2, n], x f[5, n+1]."""
+    veh, dt = cfg.vehicle, cfg.scenario.dt_s
+    xs, us, x = [np.asarray(x0, float)], [], np.asarray(x0, float)
+    for _ in range(n):
+        u = emergency_input(x, cfg)
+        x = ev_step(x, u, dt, veh.lf_m, veh.lr_m)
+        us.append(u)
+        xs.append(x)
+    return np.array(us).T, np.array(xs).T
 
 
 RETRY_MAX_ITER = 200  # iterations of the retry from the braking plan
@@ -175,14 +212,7 @@ class NMPC:
         max_iter = max_iter or c.max_iter
         opts: dict = {"print_time": False, "error_on_fail": False}
         if c.solver == "ipopt":
-            opts["ipopt"] = {"print_level": 0, "linear_solver": c.linear_solver,
-                             "max_iter": max_iter, "tol": c.tol, "sb": "yes"}
-            if warm:
-                opts["ipopt"].update({"warm_start_init_point": "yes", "mu_init": 1e-4,
-                                      "warm_start_bound_push": 1e-6,
-                                      "warm_start_mult_bound_push": 1e-6,
-                                      "mu_strategy": "adaptive"})
-            return ca.nlpsol("nmpc", "ipopt", self._nlp, opts)
+            return ca.nlpsol("nmpc", "ipopt", self._nlp, ipopt_options(c, warm, max_iter))
         opts.update({"structure_detection": "manual", **self._layout,
                      "fatrop": {"print_level": 0, "max_iter": max_iter, "tol": c.tol,
                                 **({"mu_init": 1e-4, "bound_push": 1e-6} if warm else {})}})
@@ -274,15 +304,7 @@ class NMPC:
         return w0
 
     def _brake_plan(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Inputs f[2, Np] and states f[5, Np+1] of the emergency brake, step by step."""
-        veh, dt = self.cfg.vehicle, self.cfg.scenario.dt_s
-        xs, us, x = [x0], [], x0
-        for _ in range(self.np_):
-            u = emergency_input(x, self.cfg)
-            x = ev_step(x, u, dt, veh.lf_m, veh.lr_m)
-            us.append(u)
-            xs.append(x)
-        return np.array(us).T, np.array(xs).T
+        return brake_plan(self.cfg, x0, self.np_)
 
     def solve(self, x0: np.ndarray, y_ref: float, v_ref: float, boxes: np.ndarray) -> NMPCResult:
         """boxes: f[S, Np, 2] longitudinal occupancy boxes at fine steps 1..Np.
@@ -331,7 +353,6 @@ class NMPC:
         """A failed solve: the previous plan shifted by one step, else an emergency brake
         (:func:`emergency_input` at every predicted state, so the EV stops, not reverses)."""
         prev = self._prev
-        veh, dt = self.cfg.vehicle, self.cfg.scenario.dt_s
         if prev is not None:
             w = prev["w"]  # already shifted when stored
             u = w[self._iu].reshape(self.np_, 2).T
@@ -339,11 +360,7 @@ class NMPC:
             # shift once more so consecutive failures keep walking along the old plan
             self._prev = dict(zip(("w", "lam_x", "lam_g"),
                                   self._shift(w, prev["lam_x"], prev["lam_g"]), strict=True))
-            xs, x = [x0], x0
-            for k in range(self.np_):
-                x = ev_step(x, u[:, k], dt, veh.lf_m, veh.lr_m)
-                xs.append(x)
-            res.x_pred = np.array(xs).T
+            res.x_pred = rollout_inputs(self.cfg, x0, u)
         else:
             res.u_pred, res.x_pred = self._brake_plan(x0)
             res.u0, res.fallback = res.u_pred[:, 0].copy(), "emergency_brake"
