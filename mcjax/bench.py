@@ -54,7 +54,8 @@ def numpy_traffic_episode(cfg: Config, dist: Distribution, rng: np.random.Genera
                     a[0] = 0.0
             else:
                 ai = float(inverse_cdf(dist.xi, dist.cdf, rng.random()))
-                gap = (x[sv - 1] - x[sv]) / v[sv] if v[sv] > 0 else np.inf
+                dx = x[sv - 1] - x[sv]
+                gap = dx / v[sv] if v[sv] != 0 else (-np.inf if dx < 0 else np.inf)
                 brake = v[sv] >= t.speed_cap_mps or gap <= t.follower_time_gap_s
                 a[sv] = -abs(ai) if brake else ai
         b_lo, b_hi = np.minimum(b_lo, a), np.maximum(b_hi, a)

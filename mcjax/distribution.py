@@ -74,21 +74,21 @@ def _validate(xi: np.ndarray, cdf: np.ndarray, source: str) -> Distribution:
         bad = np.flatnonzero(~np.isfinite(arr))
         if bad.size:
             raise DistributionError(
-                f"distribution {source}: {name}[{bad[0]}] = {arr[bad[0]]!r}: must be finite")
+                f"distribution {source}: {name}[{bad[0]}] = {float(arr[bad[0]])!r}: must be finite")
     d = np.diff(xi)
     if np.any(d <= 0):
         i = int(np.flatnonzero(d <= 0)[0]) + 1
         raise DistributionError(
-            f"distribution {source}: xi[{i}] = {xi[i]!r}: xi must be strictly increasing")
+            f"distribution {source}: xi[{i}] = {float(xi[i])!r}: xi must be strictly increasing")
     d = np.diff(cdf)
     if np.any(d < 0):
         i = int(np.flatnonzero(d < 0)[0]) + 1
         raise DistributionError(
-            f"distribution {source}: cdf[{i}] = {cdf[i]!r}: cdf must be non-decreasing")
+            f"distribution {source}: cdf[{i}] = {float(cdf[i])!r}: cdf must be non-decreasing")
     if cdf[0] < 0 or cdf[-1] > 1:
         i = 0 if cdf[0] < 0 else cdf.size - 1
         raise DistributionError(
-            f"distribution {source}: cdf[{i}] = {cdf[i]!r}: cdf must lie within [0, 1]")
+            f"distribution {source}: cdf[{i}] = {float(cdf[i])!r}: cdf must lie within [0, 1]")
     return Distribution(xi=xi.astype(np.float64), cdf=cdf.astype(np.float64), source=source)
 
 
@@ -124,6 +124,10 @@ def load_cdf_csv(path: str | Path) -> Distribution:
     except (StopIteration, ValueError):
         raise DistributionError(
             f"distribution {src}: header {header!r}: needs columns 'xi' and 'cdf'") from None
+    for n, r in enumerate(rows):
+        if len(r) <= max(ix, ic):
+            raise DistributionError(f"distribution {src}: row {n + 2} = {','.join(r)!r}: "
+                                    f"needs {len(header)} cells like the header")
     xi = np.array([_to_float(r[ix], src, "xi", n + 2) for n, r in enumerate(rows)])
     cdf = np.array([_to_float(r[ic], src, "cdf", n + 2) for n, r in enumerate(rows)])
     return _validate(xi, cdf, src)
@@ -143,7 +147,7 @@ def load_samples_csv(path: str | Path) -> Distribution:
     a = np.asarray(values, dtype=np.float64)
     if a.size and not np.all(np.isfinite(a)):
         i = int(np.flatnonzero(~np.isfinite(a))[0])
-        raise DistributionError(f"distribution {src}: sample {i} = {a[i]!r}: must be finite")
+        raise DistributionError(f"distribution {src}: sample {i} = {float(a[i])!r}: must be finite")
     xi, counts = np.unique(a, return_counts=True)
     cdf = np.cumsum(counts) / max(a.size, 1)
     return _validate(xi, cdf, src)

@@ -191,6 +191,7 @@ def traffic_batch(cfg: Config, indices: Sequence[int] | np.ndarray,
             return a
 
         out = jax.tree_util.tree_map(put, out, fix)
+        out.needs_full[redo] = True  # recomputed with the full sweep, which they needed
     return out
 
 

@@ -97,6 +97,7 @@ def _extreme_fast(p0, v0, a_up, a_dn, dt, n, cap, clip_from, upper):
     p_m = p0 + v0 * m * dt + 0.5 * c * m * m * dt
     sat = p_m + 0.5 * dt * (f_m + cap) + (j - m - 1) * dt * cap
     pos = jnp.where(j <= m, free, sat)
+    v0 = jnp.asarray(v0, jnp.float64)  # also for plain Python numbers (~ on a bool is -2)
     inside = (v0 >= 0) & (v0 <= cap) if upper else v0 >= cap
     bad_dn = a_dn > 0 if upper else a_dn < 0  # Û on one side of 0: backward sweep needed
     needs = ~inside | ((m < n) & bad_dn) | (m < clip_from - 1)
@@ -108,7 +109,10 @@ def _extreme(p0, v0, a_up, a_dn, dt, n, cap, floor, clip_from, full, upper):
 
     Returns (pos f[n+1], empty bool[n+1], needs_full bool[]).
     """
-    lt = jnp.less if upper else jnp.greater
+    # Rounding-level violations are not violations: g is computed with float sums, so a
+    # single-profile set (a_lo == a_hi) would otherwise look empty by one last digit.
+    tol = 1e-9 * (1.0 + jnp.abs(v0) + jnp.abs(cap) + jnp.abs(floor))
+    lt = (lambda a, b: a < b - tol) if upper else (lambda a, b: a > b + tol)
     op = jnp.minimum if upper else jnp.maximum
     j = jnp.arange(n + 1)
     if not full:

@@ -73,12 +73,13 @@ def sv_accelerations(state: SVState, key: jax.Array, params: TrafficParams,
     # leader: sample only past the trigger position, never at or above the speed cap
     a_lead = jnp.where((state.x >= params.lead_trigger_x) & ~capped, a, 0.0)
     # followers: brake-or-hold at the speed cap or when the time gap to the SV ahead is short.
-    # (x_lead - x)/v with v = 0 is +inf / -inf / NaN for a gap > 0 / < 0 / = 0 (spec §2);
-    # the rule holds only for -inf.
+    # The rule is (x_lead - x)/v <= gap, evaluated literally (also for v < 0); with v = 0 it
+    # is +inf / -inf / NaN for a gap > 0 / < 0 / = 0 (spec §2): it holds only for -inf.
     x_lead = jnp.roll(state.x, 1)
     gap = x_lead - state.x
-    v_safe = jnp.where(state.v > 0, state.v, 1.0)
-    short = jnp.where(state.v > 0, gap / v_safe <= params.time_gap, gap < 0)
+    moving = state.v != 0
+    v_safe = jnp.where(moving, state.v, 1.0)
+    short = jnp.where(moving, gap / v_safe <= params.time_gap, gap < 0)
     a_follow = jnp.where(capped | short, -jnp.abs(a), a)
     return jnp.where(jnp.arange(n) == 0, a_lead, a_follow)
 

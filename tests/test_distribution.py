@@ -260,8 +260,6 @@ def test_distribution_error_is_a_config_error():
     assert issubclass(DistributionError, ConfigError)
 
 
-@pytest.mark.xfail(strict=True, raises=IndexError,
-                   reason="mcjax bug: a row with fewer cells than the header raises IndexError")
 def test_ragged_row_raises_distribution_error(tmp_path):
     with pytest.raises(DistributionError):
         _load(tmp_path, "xi,cdf\n-1.0,0.1\n0.5\n1.0,1.0\n")

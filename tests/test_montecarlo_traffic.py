@@ -259,7 +259,8 @@ def test_needs_full_episodes_are_recomputed():
     for i in idx:
         if flagged[i]:
             full = single(MIXED, i, pol, full=True)
-            assert_same(row(out, i), full)
+            assert bool(row(out, i).needs_full)  # it needed, and got, the full sweep
+            assert_same(row(out, i), full._replace(needs_full=np.asarray(True)))
             changed += np.abs(fast[i].occupancy["estimated"]
                               - full.occupancy["estimated"]).max() > 1e-3
         else:

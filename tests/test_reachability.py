@@ -308,16 +308,12 @@ def test_brute_force_agrees_that_the_empty_case_is_empty():
     assert ok[:, 5].any() and not ok[:, 6].any()
 
 
-@pytest.mark.xfail(strict=True, reason="mcjax bug: with a_lo == a_hi the full sweep's strict "
-                   "comparisons flag rounding-level violations as an empty set")
 def test_degenerate_input_set_is_not_empty():
     # v_k = 30 - 0.075 k stays far inside [0, 50]; the set is a single feasible profile
     _, empty, _ = reach(800.0, 30.0, -0.3, -0.3, 0.25, 20, full=True)
     assert not empty.any()
 
 
-@pytest.mark.xfail(strict=True, reason="mcjax bug: `~inside` on a Python bool is -2 when v0 "
-                   "is a Python float, so needs_full is an int and always truthy")
 def test_needs_full_with_python_scalars():
     needs = reach_interval(800.0, 30.0, -0.5, 0.5, 0.25, 20, V_ADM)[2]
     assert needs.dtype == bool and not bool(needs)
