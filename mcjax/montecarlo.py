@@ -148,6 +148,16 @@ def _batch(seed, indices, params: TrafficParams, spec: TrafficSpec,
     return jax.vmap(lambda k: episode_traffic(k, params, spec, full))(keys)
 
 
+def _to_numpy(a) -> np.ndarray:
+    """Device array -> numpy; a batch split over devices is joined shard by shard (jax's own
+    conversion of a sharded array is several times slower)."""
+    shards = getattr(a, "addressable_shards", None)
+    if shards is None or len(shards) == 1 or a.ndim == 0:
+        return np.asarray(a)
+    parts = sorted(shards, key=lambda sh: sh.index[0].start or 0)
+    return np.concatenate([np.asarray(sh.data) for sh in parts], axis=0)
+
+
 def _sharded(idx: np.ndarray):
     """Episode indices as a device array, split over the host devices when there are several
     (``XLA_FLAGS=--xla_force_host_platform_device_count=N``; ``mcjax bench traffic
@@ -177,14 +187,14 @@ def traffic_batch(cfg: Config, indices: Sequence[int] | np.ndarray,
     spec = TrafficSpec.from_config(cfg, policies)
     params = make_params(cfg, dist)
     idx = np.asarray(indices, np.int64)
-    out = jax.tree_util.tree_map(np.asarray, _batch(cfg.run.seed, _sharded(idx), params, spec))
+    out = jax.tree_util.tree_map(_to_numpy, _batch(cfg.run.seed, _sharded(idx), params, spec))
     if out.sv_x.shape[0] != idx.size:  # padded for the devices
         out = jax.tree_util.tree_map(lambda a: a[: idx.size], out)
     redo = np.flatnonzero(out.needs_full)
     if redo.size:
         out = jax.tree_util.tree_map(np.array, out)  # writable copies
         fix = _batch(cfg.run.seed, jnp.asarray(idx[redo]), params, spec, True)
-        fix = jax.tree_util.tree_map(np.asarray, fix)
+        fix = jax.tree_util.tree_map(_to_numpy, fix)
 
         def put(a, b):
             a[redo] = b
