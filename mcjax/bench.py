@@ -144,8 +144,9 @@ def bench_step(cfg: Config, planners=("proposed", "dmpc", "rmpc", "ia-bmpc"),
     return out
 
 
-def bench_sweep(episodes: int = 12, dask: bool = True) -> dict:
-    """The same small sweep with 1 and 2 process workers (and Dask LocalCluster with 2)."""
+def bench_sweep(episodes: int = 24, dask: bool = True) -> dict:
+    """The same small sweep with 1 and 2 process workers (and Dask LocalCluster with 2).
+    Wall times include starting the executor (pool or cluster), not the JAX compilation."""
     import tempfile
 
     from mcjax.study import run_study
@@ -154,6 +155,10 @@ def bench_sweep(episodes: int = 12, dask: bool = True) -> dict:
     sw = from_data({"name": "bench", "planners": ["proposed", "dmpc", "rmpc"],
                     "episodes": episodes, "seed": 11})
     n = len(sw.planners) * episodes
+    from mcjax.montecarlo import POLICIES, traffic_for_episodes
+
+    for _ in traffic_for_episodes(sw.points()[0].config, range(episodes), POLICIES):
+        pass  # compile the traffic phase once, outside the timings
     res = {}
     with tempfile.TemporaryDirectory() as tmp:
         setups = [("process_1", "process", 1, None), ("process_2", "process", 2, None)]

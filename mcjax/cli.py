@@ -290,7 +290,7 @@ def bench_step_cmd(episodes, planners, as_json, sets):
 
 
 @bench.command("sweep")
-@click.option("--episodes", type=click.IntRange(min=1), default=12, show_default=True)
+@click.option("--episodes", type=click.IntRange(min=1), default=24, show_default=True)
 @click.option("--no-dask", is_flag=True)
 @click.option("--json", "as_json", is_flag=True, help="End with one JSON line of the figures.")
 def bench_sweep_cmd(episodes, no_dask, as_json):
