@@ -76,7 +76,7 @@ def _mcjax(*args, **kw):
 
 
 def test_resume_after_sigkill_equals_uninterrupted_run(tmp_path):
-    sweep = _write_sweep(tmp_path, 30)
+    sweep = _write_sweep(tmp_path, 80)  # 160 tasks; the first part file holds 50 rows
     out = tmp_path / "killed"
     proc = subprocess.Popen([sys.executable, "-m", "mcjax.cli", "run", str(sweep), "--out",
                              str(out), "--executor", "serial", "--quiet"],
@@ -89,7 +89,7 @@ def test_resume_after_sigkill_equals_uninterrupted_run(tmp_path):
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     partial = load(out)
-    assert 0 < len(partial) < 60
+    assert 0 < len(partial) < 160
     r = _mcjax("run", str(sweep), "--out", str(out), "--executor", "serial", "--quiet")
     assert r.returncode != 0 and "--resume" in r.stderr  # no silent clobbering
     r = _mcjax("run", str(sweep), "--out", str(out), "--resume", "--executor", "serial",
@@ -99,7 +99,7 @@ def test_resume_after_sigkill_equals_uninterrupted_run(tmp_path):
                   "--quiet")
     assert full.returncode == 0, full.stderr
     a, b = _metrics(load(out)), _metrics(load(tmp_path / "full"))
-    assert len(a) == 60 and not a.duplicated(["point", "planner", "episode"]).any()
+    assert len(a) == 160 and not a.duplicated(["point", "planner", "episode"]).any()
     pd.testing.assert_frame_equal(a, b)
     assert not list(out.rglob("*.tmp"))
 
