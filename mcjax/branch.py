@@ -70,6 +70,7 @@ from mcjax.nmpc import (
     RETRY_MAX_ITER,
     NMPCResult,
     brake_plan,
+    call_solver,
     dual_collision,
     ipopt_options,
     rollout_inputs,
@@ -508,15 +509,7 @@ class BranchNMPC:
 
     @staticmethod
     def _call(args: dict, solver):
-        """One solver call; an exception inside CasADi is a failed solve, not a crash."""
-        t0 = time.perf_counter()
-        try:
-            sol = solver(**args)
-            st = solver.stats()
-        except Exception as e:  # noqa: BLE001 - recorded as this step's failure
-            sol, st = None, {"success": False, "return_status": f"exception: {e}"[:200],
-                             "iter_count": 0}
-        return sol, st, time.perf_counter() - t0
+        return call_solver(solver, args)
 
     @staticmethod
     def _ok(sol, st: dict) -> bool:

@@ -121,6 +121,19 @@ def brake_plan(cfg: Config, x0: np.ndarray, n: int) -> tuple[np.ndarray, np.ndar
     return np.array(us).T, np.array(xs).T
 
 
+def call_solver(solver, args: dict):
+    """One nlpsol call -> (solution | None, stats, wall s); an exception inside CasADi is a
+    failed solve, not a crash."""
+    t0 = time.perf_counter()
+    try:
+        sol = solver(**args)
+        st = solver.stats()
+    except Exception as e:  # noqa: BLE001 - recorded as this step's failure
+        sol, st = None, {"success": False, "return_status": f"exception: {e}"[:200],
+                         "iter_count": 0}
+    return sol, st, time.perf_counter() - t0
+
+
 RETRY_MAX_ITER = 200  # iterations of the retry from the braking plan
 
 
@@ -265,16 +278,7 @@ class NMPC:
         return shift_w(w), shift_w(lam_x), g
 
     def _call(self, args: dict, solver=None):
-        """One solver call; an exception inside CasADi is a failed solve, not a crash."""
-        solver = solver or self.solver
-        t0 = time.perf_counter()
-        try:
-            sol = solver(**args)
-            st = solver.stats()
-        except Exception as e:  # noqa: BLE001 - recorded as this step's failure
-            sol, st = None, {"success": False, "return_status": f"exception: {e}"[:200],
-                             "iter_count": 0}
-        return sol, st, time.perf_counter() - t0
+        return call_solver(solver or self.solver, args)
 
     def _result(self, x0: np.ndarray, sol, st: dict, wall: float) -> NMPCResult:
         n = self.np_
