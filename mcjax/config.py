@@ -565,8 +565,5 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     return from_dict(apply_overrides(data, overrides or {}))
 
 
-SWEEP_KEYS = {"base", "planners", "episodes", "seed", "grid", "zip", "name", "description"}
-
-
 def _is_sweep(raw: dict[str, Any]) -> bool:
     return "base" in raw or "planners" in raw or "grid" in raw or "zip" in raw

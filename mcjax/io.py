@@ -162,15 +162,7 @@ class OutputDir:
         atomic_write(path, lambda t: pq.write_table(table, t))
 
     def read_episodes(self) -> pd.DataFrame:
-        parts = sorted(self.episodes_dir.glob("planner=*/part-*.parquet"))
-        if not parts:
-            return pd.DataFrame()
-        frames = []
-        for p in parts:
-            df = pd.read_parquet(p)
-            df["planner"] = p.parent.name.split("=", 1)[1]
-            frames.append(df)
-        return pd.concat(frames, ignore_index=True)
+        return _read_parts(self.episodes_dir)
 
     def compact(self, metadata: dict[str, str]) -> pd.DataFrame:
         """One sorted file per planner; duplicates (a key written twice) keep the first."""
@@ -198,17 +190,26 @@ class OutputDir:
         atomic_write(path, lambda t: trace.to_parquet(t, index=False))
 
 
+def _read_parts(episodes_dir: Path) -> pd.DataFrame:
+    """All part files of the Hive-partitioned dataset, with the ``planner`` column back."""
+    frames = []
+    for p in sorted(episodes_dir.glob("planner=*/part-*.parquet")):
+        df = pd.read_parquet(p)
+        df["planner"] = p.parent.name.split("=", 1)[1]
+        frames.append(df)
+    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+
+
 def load(root: str | Path) -> pd.DataFrame:
-    """A study's episode rows as one DataFrame (``mcjax.load``)."""
+    """A study's episode rows as one DataFrame (``mcjax.load``), sorted by point, planner,
+    episode, with those three columns first."""
     root = Path(root)
     if not (root / "episodes").is_dir():
         raise OutputError(f"{str(root)!r}: no episodes/ dataset (not an mcjax output directory)")
-    df = OutputDir.__new__(OutputDir)
-    df.episodes_dir = root / "episodes"
-    out = OutputDir.read_episodes(df)
+    out = _read_parts(root / "episodes")
     if out.empty:
         return out
-    cols = ["point", "planner", "episode"] + [c for c in out.columns if c not in KEY]
+    cols = KEY + [c for c in out.columns if c not in KEY]
     return out[cols].sort_values(KEY, kind="stable").reset_index(drop=True)
 
 

@@ -26,9 +26,11 @@ def _now() -> str:
 
 
 def _tasks(sweep: Sweep, points, done: set, traces: bool, chunk: int | None) -> Iterator[dict]:
+    """One task per (point, planner, episode) not yet done; the traffic of each chunk of
+    episodes comes from one vmapped call, shared by every planner (common random numbers)."""
     from mcjax.montecarlo import POLICIES, traffic_for_episodes
 
-    for pt in sweep.points() if points is None else points:
+    for pt in points:
         cfg = pt.config
         key = config_hash(cfg)
         data = to_dict(cfg)
