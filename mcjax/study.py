@@ -114,7 +114,8 @@ def run_study(sweep: Sweep, out_dir: str | Path, executor: str = "process",
         bar.set_postfix(failures=failures, refresh=False)
         remaining[row["point"]] -= 1
         if remaining[row["point"]] == 0 and not quiet:
-            bar.write(f"point {row['point']} {params_of[row['point']] or ''}: done")
+            params = ", ".join(f"{k}={v}" for k, v in params_of[row["point"]].items())
+            bar.write(f"point {row['point']}{f' ({params})' if params else ''}: done")
         if len(buf) >= flush_rows or time.monotonic() - last_flush > flush_s:
             out.write_rows(buf, meta)
             buf.clear()
