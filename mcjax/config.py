@@ -186,7 +186,9 @@ class ReachabilityConfig:
     method: Literal["exact", "coarse_spline"] = "exact"
     coarse_steps: int = 4  # coarse_spline: N_coarse steps of dt*N/N_coarse
     worst_case_acc_mps2: float = 6.958  # RMPC's U = [-mu g, mu g], mu = 0.71, g = 9.8
-    occupancy_y_m: tuple[float, float] = (4.2, 7.8)  # [1.5 w_lane - w_veh, 2 w_lane - w/2]
+    # lateral extent of an SV occupancy: lane-2 centre ± w_veh (SV + EV half-widths); the
+    # code uses [4.2, 8.0], the road edge (no effect: the NMPC keeps y <= 7)
+    occupancy_y_m: tuple[float, float] = (4.2, 7.8)
 
     def __post_init__(self) -> None:
         _check(self.coarse_steps >= 2, "reachability.coarse_steps", self.coarse_steps,
