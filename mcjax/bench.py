@@ -170,9 +170,20 @@ def bench_sweep(episodes: int = 24, dask: bool = True) -> dict:
             dt = time.perf_counter() - t0
             res[label] = {"episodes": n, "wall_s": round(dt, 2),
                           "episodes_per_s": round(n / dt, 2)}
+    if dask:  # the cluster's own start and stop, measured alone
+        from mcjax.executors import DaskExecutor
+
+        t0 = time.perf_counter()
+        DaskExecutor(local_workers=2).close()
+        res["dask_cluster_start_stop_s"] = round(time.perf_counter() - t0, 2)
+        net = res["dask_2"]["wall_s"] - res["dask_cluster_start_stop_s"]
+        res["dask_2"]["episodes_per_s_excluding_cluster_start"] = round(n / max(net, 1e-9), 2)
     base = res["process_1"]["episodes_per_s"]
     res["speedup_2_workers"] = round(res["process_2"]["episodes_per_s"] / base, 2)
     if "dask_2" in res:
         res["dask_vs_process_2"] = round(res["dask_2"]["episodes_per_s"]
                                          / res["process_2"]["episodes_per_s"], 2)
+        res["dask_vs_process_2_excluding_cluster_start"] = round(
+            res["dask_2"]["episodes_per_s_excluding_cluster_start"]
+            / res["process_2"]["episodes_per_s"], 2)
     return res

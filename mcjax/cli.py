@@ -304,7 +304,9 @@ def bench_sweep_cmd(episodes, no_dask, as_json):
                        f"{v['episodes']} episodes)")
     click.echo(f"  2 workers vs 1: {r['speedup_2_workers']:.2f}x")
     if "dask_vs_process_2" in r:
-        click.echo(f"  dask(2) vs process(2): {r['dask_vs_process_2']:.2f}x")
+        click.echo(f"  dask(2) vs process(2): {r['dask_vs_process_2']:.2f}x "
+                   f"({r['dask_vs_process_2_excluding_cluster_start']:.2f}x without the "
+                   f"cluster's {r['dask_cluster_start_stop_s']} s start/stop)")
     if as_json:
         click.echo(json.dumps(r))
 
