@@ -1,5 +1,5 @@
 """The paper's qualitative closed-loop behaviour (§V-A) on the default scenario, and the
-``code`` variant against the authors' recorded runs (shared/data/reference_runs).
+``code`` variant against the authors' recorded runs (tests/data/reference_runs).
 
 Slow: run with ``pytest -m slow``.
 """
@@ -19,7 +19,7 @@ pytestmark = pytest.mark.slow
 
 PLANNERS = ("proposed", "dmpc", "rmpc")
 EPISODES = range(5)
-REFERENCE = Path("/work/shared/data/reference_runs")
+REFERENCE = Path(__file__).parent / "data" / "reference_runs"  # golden copies
 
 
 def _config(variant):
