@@ -30,6 +30,7 @@ import pandas as pd
 __all__ = ["OutputDir", "OutputError", "load", "provenance", "atomic_write"]
 
 KEY = ["point", "planner", "episode"]
+COMPACT_PART = "part-0000000000.parquet"  # sorts first: its rows win over duplicates
 
 
 class OutputError(RuntimeError):
@@ -165,20 +166,22 @@ class OutputDir:
         return _read_parts(self.episodes_dir)
 
     def compact(self, metadata: dict[str, str]) -> pd.DataFrame:
-        """One sorted file per planner; duplicates (a key written twice) keep the first."""
+        """One sorted file per planner (the reader has dropped duplicate keys already)."""
         df = self.read_episodes()
         if df.empty:
             return df
-        df = df.drop_duplicates(KEY, keep="first").sort_values(KEY, kind="stable")
-        df = df.reset_index(drop=True)
+        df = df.sort_values(KEY, kind="stable").reset_index(drop=True)
         for planner, part in df.groupby("planner", sort=True):
             d = self.episodes_dir / f"planner={planner}"
-            old = sorted(d.glob("part-*.parquet"))
-            self._write_parquet(part.drop(columns=["planner"]).reset_index(drop=True),
-                                d / "part-0000000000.parquet.new", metadata)
-            for p in old:
-                p.unlink()
-            os.replace(d / "part-0000000000.parquet.new", d / "part-0000000000.parquet")
+            target = d / COMPACT_PART
+            # the compacted file replaces any earlier one atomically *before* the parts it
+            # contains are removed: a kill in between leaves duplicates, which readers drop,
+            # never a loss
+            self._write_parquet(part.drop(columns=["planner"]).reset_index(drop=True), target,
+                                metadata)
+            for p in d.glob("part-*.parquet"):
+                if p != target:
+                    p.unlink()
         return load(self.root)
 
     def write_csv(self, df: pd.DataFrame) -> None:
@@ -197,7 +200,9 @@ def _read_parts(episodes_dir: Path) -> pd.DataFrame:
         df = pd.read_parquet(p)
         df["planner"] = p.parent.name.split("=", 1)[1]
         frames.append(df)
-    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+    if not frames:
+        return pd.DataFrame()
+    return pd.concat(frames, ignore_index=True).drop_duplicates(KEY, keep="first")
 
 
 def load(root: str | Path) -> pd.DataFrame:

@@ -50,16 +50,21 @@ def _group_cols(df: pd.DataFrame) -> list[str]:
     return ["point", *params, "planner"]
 
 
+def _groups(df: pd.DataFrame):
+    """(row dict of the group's point, sweep parameters and planner; group) per group."""
+    cols = _group_cols(df)
+    for keys, g in df.groupby(cols, sort=True, dropna=False):
+        yield dict(zip(cols, keys if isinstance(keys, tuple) else (keys,), strict=True)), g
+
+
 def table3(df: pd.DataFrame) -> pd.DataFrame:
     rows = []
-    for keys, g in df.groupby(_group_cols(df), sort=True, dropna=False):
+    for r, g in _groups(df):
         ok = g[~g["failed"].astype(bool)] if "failed" in g else g
         n = len(g)
         succ = ok["success"].astype(bool) if "success" in ok else pd.Series(dtype=bool)
         k = int(succ.sum())
         lo, hi = wilson(k, n)
-        r = dict(zip(_group_cols(df), keys if isinstance(keys, tuple) else (keys,),
-                     strict=True))
         r.update({"episodes": n, "failed_runs": int(n - len(ok)), "success_rate": k / n if n
                   else math.nan, "success_ci_lo": lo, "success_ci_hi": hi})
         s_ok = ok[succ.to_numpy()] if len(ok) else ok
@@ -89,10 +94,8 @@ def _pooled(mean: np.ndarray, std: np.ndarray, n: np.ndarray) -> tuple[float, fl
 
 def table4(df: pd.DataFrame) -> pd.DataFrame:
     rows = []
-    for keys, g in df.groupby(_group_cols(df), sort=True, dropna=False):
+    for r, g in _groups(df):
         g = g[~g["failed"].astype(bool)] if "failed" in g else g
-        r = dict(zip(_group_cols(df), keys if isinstance(keys, tuple) else (keys,),
-                     strict=True))
         n = g["steps"].to_numpy(float) if "steps" in g else np.ones(len(g))
         for part in ("decision", "nmpc", "step"):
             if f"{part}_ms_mean" not in g:

@@ -115,9 +115,9 @@ def from_data(raw: dict[str, Any], source: str = "sweep") -> Sweep:
     sw = Sweep(name=str(raw.get("name", Path(source).stem)), planners=tuple(planners),
                episodes=episodes, seed=seed, base=base, grid=raw.get("grid", {}), zip=z,
                description=str(raw.get("description", "")))
+    known = _config_keys()
     for key in (*sw.grid, *sw.zip):  # a bare sweep key must be a config field
-        _flat_keys = _config_keys()
-        if key not in _flat_keys:
+        if key not in known:
             raise ConfigError(f"{key}: unknown config key in grid/zip")
     from mcjax.distribution import load_distribution
 

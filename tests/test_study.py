@@ -193,3 +193,23 @@ def test_csv_format_and_manifest(tmp_path):
     assert rep.returncode == 0 and "dmpc" in rep.stdout
     rep = _mcjax("report", str(tmp_path / "o"), "--compare", "proposed", "dmpc")
     assert rep.returncode == 0 and "proposed - dmpc" in rep.stdout
+
+
+def test_a_kill_inside_compaction_loses_and_duplicates_nothing(tmp_path):
+    from mcjax.io import COMPACT_PART, OutputDir
+
+    out = OutputDir(tmp_path / "o")
+    rows = [{"point": 0, "planner": "dmpc", "episode": e, "failed": False, "x": float(e)}
+            for e in range(4)]
+    out.write_rows(rows[:2], {})
+    out.write_rows(rows[2:], {})
+    # the state right after the compacted file landed and before the old parts were removed
+    d = out.episodes_dir / "planner=dmpc"
+    parts = sorted(d.glob("part-*.parquet"))
+    all_rows = pd.concat([pd.read_parquet(p) for p in parts], ignore_index=True)
+    all_rows.to_parquet(d / COMPACT_PART, index=False)
+    df = load(tmp_path / "o")
+    assert list(df["episode"]) == [0, 1, 2, 3]
+    df = out.compact({})
+    assert list(df["episode"]) == [0, 1, 2, 3]
+    assert [p.name for p in d.glob("part-*.parquet")] == [COMPACT_PART]
