@@ -51,7 +51,6 @@ def plot_episode(trace: pd.DataFrame, cfg: Config, title: str = "", occupancy=No
     ax.plot([lo, sc.x_ter_m], [w, w], "k--", lw=1)
     ax.plot([sc.x_ter_m, sc.x_ter_m], [0, w], "k", lw=2.5)
     ax.fill_between([sc.x_ter_m, max(hi, sc.x_ter_m + 5)], 0, w, color="0.85")
-    k_all = trace["k"].to_numpy()
     snaps = np.linspace(0, len(trace) - 1, n_snapshots).round().astype(int)
     cmap = plt.get_cmap("viridis")
     colors = {"ev": "tab:red", 0: "tab:blue", 1: "tab:green"}
@@ -126,6 +125,5 @@ def plot_episode(trace: pd.DataFrame, cfg: Config, title: str = "", occupancy=No
         a.legend(fontsize=6, ncol=2)
         a.grid(alpha=0.3)
     fig.axes[-1].set_xlabel("t [s]")
-    del k_all
     fig.tight_layout()
     return fig
