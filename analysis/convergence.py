@@ -1,4 +1,4 @@
-"""Fig. 9 (fig:SIM3_Change_Sample_Size): min d_sv0, min d_sv1 and max |a| (mean ± std) over
+"""Fig. 9 (fig:SIM3_Change_Sample_Size): min d_sv{s} of every SV and max |a| (mean ± std) over
 the initial information-set size |I_0|, log axis, success rate annotated; PNG and PDF.
 `python analysis/convergence.py DIR [--out PREFIX]`."""
 
@@ -12,6 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 import mcjax  # noqa: E402
 from mcjax.plots import save_figure  # noqa: E402
+from mcjax.stats import metrics3  # noqa: E402
 
 ap = argparse.ArgumentParser(description=__doc__)
 ap.add_argument("out_dir")
@@ -22,10 +23,10 @@ key = "estimation.initial_size"
 if key not in df:
     raise SystemExit(f"{a.out_dir}: no '{key}' column (not a convergence sweep)")
 g = df.groupby(key)
-fig, axes = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
-for ax, (m, label) in zip(axes, [("min_d_sv0", "min d(EV, SV0) [m]"),
-                                 ("min_d_sv1", "min d(EV, SV1) [m]"),
-                                 ("max_abs_acc", "max |a| [m/s²]")], strict=True):
+panels = [(m, f"min d(EV, SV{m.rsplit('sv', 1)[1]}) [m]" if m.startswith("min_d_sv")
+           else "max |a| [m/s²]") for m in metrics3(df)]
+fig, axes = plt.subplots(len(panels), 1, figsize=(7, 2.7 * len(panels)), sharex=True)
+for ax, (m, label) in zip(axes, panels, strict=True):
     mean, std = g[m].mean(), g[m].std()
     ax.errorbar(mean.index, mean.values, yerr=std.values, marker="o", capsize=3)
     ax.set_xscale("log", base=2)

@@ -1,8 +1,11 @@
 """Configuration: frozen, nested dataclasses, loaded from TOML and validated.
 
-One source of truth per parameter. Defaults are the paper's Table I/II values and the
-reference-implementation spec; the ``variant`` preset (``paper`` | ``code``) switches every
-row of the spec's §9 table at once (see :data:`VARIANT_PRESETS`).
+One source of truth per parameter. Defaults are the paper's Table I/II values except where
+the reference spec's §9 table says the authors' implementation differs: the defaults are the
+``code`` variant (the authors' modelling choices, which produced the paper's tables, solved
+by mcjax's own fast solvers). The ``variant`` preset switches every row at once (see
+:data:`VARIANT_PRESETS`): ``code`` (default), ``reference`` (``code`` plus the authors' exact
+solver calls, spec §5.1) and ``paper`` (the paper's text as written).
 
 Every validation error is a :class:`ConfigError` whose message names the dotted key and the
 offending value, e.g. ``decision.d_min_m = -1.0: must be >= 0``.
@@ -183,12 +186,15 @@ class EstimationConfig:
 class ReachabilityConfig:
     """Forward reachable sets and occupancies (Eq. 8-9, spec §3)."""
 
-    method: Literal["exact", "coarse_spline"] = "exact"
+    # exact: Eq. 8 on the fine grid (paper); coarse_spline: the authors' 4 coarse steps of
+    # 1.25 s and a quadratic spline (code, spec §3.1-3.2)
+    method: Literal["exact", "coarse_spline"] = "coarse_spline"
     coarse_steps: int = 4  # coarse_spline: N_coarse steps of dt*N/N_coarse
-    worst_case_acc_mps2: float = 6.958  # RMPC's U = [-mu g, mu g], mu = 0.71, g = 9.8
-    # lateral extent of an SV occupancy: lane-2 centre ± w_veh (SV + EV half-widths); the
-    # code uses [4.2, 8.0], the road edge (no effect: the NMPC keeps y <= 7)
-    occupancy_y_m: tuple[float, float] = (4.2, 7.8)
+    # RMPC's U: the authors' ±7 (paper: ±mu g = ±6.958, mu = 0.71, g = 9.8)
+    worst_case_acc_mps2: float = 7.0
+    # lateral extent of an SV occupancy: [lane-2 centre - w_veh, road edge] (code; the paper:
+    # lane-2 centre ± w_veh = [4.2, 7.8]; no effect on the NMPC, which keeps y <= 7)
+    occupancy_y_m: tuple[float, float] = (4.2, 8.0)
 
     def __post_init__(self) -> None:
         _check(self.coarse_steps >= 2, "reachability.coarse_steps", self.coarse_steps,
@@ -205,19 +211,23 @@ class DecisionConfig:
 
     d_min_m: float = 0.5  # d_min of the QP
     weights: tuple[float, float, float, float] = (0.1, 0.1, 0.7, 0.1)  # W_x, W_y, W_v, W_l
-    # K_lon on (p - p_ref, v - v_ref, a). Table I: [0, 0.3847, 0.8663]; the authors' code
-    # uses 0.3487 (digits swapped), selectable with variant = "code".
-    k_lon: tuple[float, float, float] = (0.0, 0.3847, 0.8663)
+    # K_lon on (p - p_ref, v - v_ref, a): the authors' 0.3487 (Table I: [0, 0.3847, 0.8663],
+    # the digits swapped; variant = "paper")
+    k_lon: tuple[float, float, float] = (0.0, 0.3487, 0.8663)
     k_lat: tuple[float, float, float] = (0.5681, 1.4003, 1.7260)
-    # QP objective: sum over the horizon of (v_x,i - v_ref)^2 (paper) or (v_x,now - v_ref)^2
-    qp_objective: Literal["horizon", "current"] = "horizon"
+    # QP objective: (v_x,now - v_ref)^2 (code) or the sum over the horizon of
+    # (v_x,i - v_ref)^2 (paper)
+    qp_objective: Literal["horizon", "current"] = "current"
     # Margin measured from the occupancy box [reach - l, reach + l]: "box" adds d_min (the
     # code's and the consistent reading of d_min^qp = d_min + l); "literal" adds d_min + l/2.
     clearance: Literal["box", "literal"] = "box"
-    terminal_margin_m: float = 4.3  # VT1: p <= x_ter - margin - d_min (paper l_veh; code 23)
-    cost_integral: Literal["sum", "trapezoid"] = "sum"  # acceleration terms of J_m
+    terminal_margin_m: float = 23.0  # VT1: p <= x_ter - margin - d_min (code 23; paper l_veh)
+    # acceleration terms of J_m: trapezoid over i = 0..N (code) or sum over i = 1..N (paper)
+    cost_integral: Literal["sum", "trapezoid"] = "trapezoid"
     cost_eps: float = 1e-4  # keeps 1/sqrt(J) finite
-    qp_solver: str = "closed_form"  # "closed_form" or any qpsolvers solver name
+    # "closed_form" (the exact 1-D solution), "opti" (CasADi Opti + IPOPT in the authors'
+    # layout, spec §5.1: the last iterate on infeasible steps) or any qpsolvers solver name
+    qp_solver: str = "closed_form"
     unavailable_speed_mps: float = -10.0  # sentinel reference speed of an unavailable maneuver
 
     def __post_init__(self) -> None:
@@ -230,12 +240,16 @@ class DecisionConfig:
         _nonneg("decision.terminal_margin_m", self.terminal_margin_m)
         _positive("decision.cost_eps", self.cost_eps)
         _finite("decision.unavailable_speed_mps", self.unavailable_speed_mps)
-        if self.qp_solver != "closed_form":
+        if self.qp_solver == "opti":
+            _check(self.qp_objective == "current", "decision.qp_objective", self.qp_objective,
+                   "decision.qp_solver = 'opti' solves the authors' objective: use 'current'")
+        if self.qp_solver not in ("closed_form", "opti"):
             import qpsolvers
 
             _check(self.qp_solver in qpsolvers.available_solvers, "decision.qp_solver",
                    self.qp_solver,
-                   f"unknown; choose closed_form or one of {sorted(qpsolvers.available_solvers)}")
+                   "unknown; choose closed_form, opti or one of "
+                   f"{sorted(qpsolvers.available_solvers)}")
 
 
 @dataclass(frozen=True)
@@ -252,8 +266,12 @@ class NMPCConfig:
     lane2_lock_m: float = 0.75  # |y - 6| <= this: the EV may no longer return to lane 1
     d_min_m: float = 0.1  # clearance of the dual collision constraints
     # fatrop (shipped with casadi) by measurement: the same solutions as IPOPT (trajectories
-    # within 1e-4 m over 30 episodes) in about half the time; IPOPT for variant = "code".
+    # within 1e-4 m over 30 episodes) in about half the time; IPOPT for variant = "reference".
     solver: Literal["ipopt", "fatrop"] = "fatrop"
+    # "stagewise": mcjax's layout [x_0, u_0, x_1, ...], bounds as variable bounds (fatrop's
+    # structure); "opti": the authors' exact NLP (spec §5.1: casadi.Opti, every bound a
+    # constraint row), which decides where IPOPT stops on an infeasible step
+    layout: Literal["stagewise", "opti"] = "stagewise"
     linear_solver: str = "mumps"
     warm_start: Literal["none", "shift"] = "shift"
     max_iter: int = 3000
@@ -272,6 +290,13 @@ class NMPCConfig:
         _nonneg("nmpc.d_min_m", self.d_min_m)
         _check(self.max_iter >= 1, "nmpc.max_iter", self.max_iter, "must be >= 1")
         _positive("nmpc.tol", self.tol)
+        if self.layout == "opti":  # the authors' NLP: IPOPT, cold from zeros, iterate used
+            _check(self.solver == "ipopt", "nmpc.solver", self.solver,
+                   "nmpc.layout = 'opti' (the authors' NLP) is solved with ipopt")
+            _check(self.warm_start == "none", "nmpc.warm_start", self.warm_start,
+                   "nmpc.layout = 'opti' starts from zeros at every call (use 'none')")
+            _check(self.on_failure == "use_iterate", "nmpc.on_failure", self.on_failure,
+                   "nmpc.layout = 'opti' applies IPOPT's returned iterate (use 'use_iterate')")
 
 
 @dataclass(frozen=True)
@@ -305,6 +330,9 @@ class MetricsConfig:
 
     lane2_tol_m: float = 0.75  # "in lane 2": |y - centre of lane 2| <= this
     rotated_ev_box: bool = False  # collision test with the EV box rotated by phi
+    # min_d_sv{s}: the bumper gap over the steps where EV and SV overlap laterally
+    # (|dy| < w_veh, spec §1.5 revised) or only once the EV is in lane 2 (the first reading)
+    gap: Literal["overlap", "lane2"] = "overlap"
 
     def __post_init__(self) -> None:
         _positive("metrics.lane2_tol_m", self.lane2_tol_m)
@@ -322,9 +350,13 @@ class RunConfig:
 
 @dataclass(frozen=True)
 class Config:
-    """The fully resolved configuration of one study point."""
+    """The fully resolved configuration of one study point.
 
-    variant: Literal["paper", "code"] = "paper"
+    ``Config(variant="paper")`` applies the preset to every preset key left at its default
+    (``from_dict`` and TOML files apply it themselves, explicit keys winning).
+    """
+
+    variant: Literal["code", "reference", "paper"] = "code"
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     traffic: TrafficConfig = field(default_factory=TrafficConfig)
@@ -336,44 +368,56 @@ class Config:
     branch: BranchConfig = field(default_factory=BranchConfig)
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     run: RunConfig = field(default_factory=RunConfig)
+    apply_preset: dataclasses.InitVar[bool] = True
 
-    def __post_init__(self) -> None:
-        # Direct construction, Config(variant="code"), applies the preset to every preset key
-        # still at its paper default (from_dict applies it itself, explicit keys winning).
-        if self.variant != "paper" and not _BUILDING:
-            paper = _flatten(to_dict(Config()))
+    def __post_init__(self, apply_preset: bool) -> None:
+        _check(self.variant in VARIANT_PRESETS, "variant", self.variant,
+               f"must be one of {list(VARIANT_PRESETS)}")
+        if apply_preset and VARIANT_PRESETS[self.variant]:
+            default = _flatten(to_dict(Config()))
             mine = _flatten(to_dict(self))
             todo = {k: v for k, v in VARIANT_PRESETS[self.variant].items()
-                    if mine[k] == paper[k]}
+                    if mine[k] == default[k]}
             if todo:
                 fixed = from_dict(apply_overrides(to_dict(self), todo))
                 for f in dataclasses.fields(self):
                     object.__setattr__(self, f.name, getattr(fixed, f.name))
+        _cross_check(self)
 
     def replace(self, **dotted: Any) -> Config:
-        """A copy with dotted keys replaced, e.g. ``cfg.replace(**{"decision.d_min_m": 1})``."""
+        """A copy with dotted keys replaced, e.g. ``cfg.replace(**{"decision.d_min_m": 1})``.
+        Keys that differ from the variant's preset are kept across a variant switch."""
         return from_dict(apply_overrides(explicit_dict(self), dotted))
 
 
-_BUILDING = False  # True while from_dict builds a Config (the preset is already applied)
+def _cross_check(cfg: Config) -> None:
+    """Relations between fields, checked before any work."""
 
-# The spec's §9 table: what ``variant = "code"`` sets (the authors' implementation choices).
-# ``paper`` is the dataclass defaults.
+
+# The spec's §9 table (revised): what each variant sets on top of the dataclass defaults,
+# which are the ``code`` variant (the authors' modelling choices on mcjax's solvers).
 VARIANT_PRESETS: dict[str, dict[str, Any]] = {
-    "paper": {},
-    "code": {
-        "decision.k_lon": (0.0, 0.3487, 0.8663),  # row 1
-        "reachability.worst_case_acc_mps2": 7.0,  # row 2
-        "decision.qp_objective": "current",  # row 3
-        "decision.clearance": "box",  # row 4 (same as paper default)
-        "decision.terminal_margin_m": 23.0,  # row 6
-        "decision.cost_integral": "trapezoid",  # row 7
-        "reachability.method": "coarse_spline",  # row 9
-        "reachability.occupancy_y_m": (4.2, 8.0),  # row 10
-        "nmpc.solver": "ipopt",  # the authors' solver (with MUMPS here: MA57 is unavailable)
-        "nmpc.warm_start": "none",  # cold start from zeros
-        "nmpc.on_failure": "use_iterate",  # failure not detected, last iterate used
-        "nmpc.advance": "prediction",  # next EV state = column 1 of the NMPC prediction
+    "code": {},
+    # ``code`` plus the authors' solver calls step for step (spec §5.1): the Opti layout of
+    # the NMPC and of the reference-speed QP, IPOPT cold from zeros, the returned iterate
+    # applied on failure (status recorded), the next state = column 1 of the prediction
+    "reference": {
+        "nmpc.layout": "opti",
+        "nmpc.solver": "ipopt",
+        "nmpc.warm_start": "none",
+        "nmpc.on_failure": "use_iterate",
+        "nmpc.advance": "prediction",
+        "decision.qp_solver": "opti",
+    },
+    # the paper's text as written (the Paper column where the spec says to follow it)
+    "paper": {
+        "decision.k_lon": (0.0, 0.3847, 0.8663),  # row 1
+        "reachability.worst_case_acc_mps2": 6.958,  # row 2: mu g
+        "decision.qp_objective": "horizon",  # row 3
+        "decision.terminal_margin_m": 4.3,  # row 6: p <= x_ter - l_veh - d_min
+        "decision.cost_integral": "sum",  # row 7
+        "reachability.method": "exact",  # row 9
+        "reachability.occupancy_y_m": (4.2, 7.8),  # row 10
     },
 }
 
@@ -423,7 +467,7 @@ def _coerce(key: str, tp: Any, value: Any) -> Any:
     raise TypeError(f"unsupported config type {tp} at {key}")  # programming error
 
 
-def _build(cls: type, data: Any, prefix: str) -> Any:
+def _build(cls: type, data: Any, prefix: str, **extra: Any) -> Any:
     if not isinstance(data, dict):
         _fail(prefix or "config", data, "must be a table")
     hints = typing.get_type_hints(cls)
@@ -441,7 +485,7 @@ def _build(cls: type, data: Any, prefix: str) -> Any:
             kwargs[f.name] = _build(tp, data[f.name], key + ".")
         else:
             kwargs[f.name] = _coerce(key, tp, data[f.name])
-    return cls(**kwargs)
+    return cls(**kwargs, **extra)
 
 
 def _set_dotted(data: dict, key: str, value: Any) -> None:
@@ -472,20 +516,15 @@ def from_dict(data: dict[str, Any]) -> Config:
     """
     if not isinstance(data, dict):
         _fail("config", data, "must be a table")
-    variant = data.get("variant", "paper")
-    _check(variant in VARIANT_PRESETS, "variant", variant,
+    variant = data.get("variant", "code")
+    _check(isinstance(variant, str) and variant in VARIANT_PRESETS, "variant", variant,
            f"must be one of {list(VARIANT_PRESETS)}")
     merged: dict[str, Any] = {}
     for k, v in VARIANT_PRESETS[variant].items():
         _set_dotted(merged, k, list(v) if isinstance(v, tuple) else v)
     for k, v in _flatten(data).items():
         _set_dotted(merged, k, v)
-    global _BUILDING
-    _BUILDING = True
-    try:
-        return _build(Config, merged, "")
-    finally:
-        _BUILDING = False
+    return _build(Config, merged, "", apply_preset=False)
 
 
 def parse_override(text: str) -> tuple[str, Any]:

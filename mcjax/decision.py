@@ -11,7 +11,9 @@ objective is a 1-D convex quadratic with minimiser v*: the solution is clip(v*, 
 closed form is the default solver and the test oracle; any ``qpsolvers`` solver, or OSQP set
 up once and updated, can be selected by ``decision.qp_solver``. An infeasible QP (L > U, or
 the first-step check fails) is counted and answered with the v minimising the summed squared
-constraint violation (the spec leaves the reference's IPOPT outcome unspecified).
+constraint violation. ``qp_solver = "opti"`` solves the authors' own NLP of the QP with IPOPT
+instead (:class:`mcjax.reference.OptiQP`, ``variant = "reference"``) and keeps IPOPT's last
+iterate on an infeasible step, as their implementation does.
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ class Decision:
     mu: np.ndarray  # f[2] maneuver probabilities
     gap_case: int  # AHEAD / BEHIND / BETWEEN
     qp_infeasible: int  # infeasible QPs at this step
+    qp_status: tuple[str, str] = ("", "")  # per maneuver: solver status, "" if not solved
 
 
 def _min_violation(alpha: np.ndarray, lo: np.ndarray, up: np.ndarray) -> float:
@@ -123,6 +126,11 @@ class DecisionLayer:
             self._cw = np.full(self.n + 1, self.dt)  # trapezoid over i = 0..N
             self._cw[[0, -1]] = 0.5 * self.dt
         self._osqp = None
+        self._opti = None
+        if self.solver == "opti":
+            from mcjax.reference import OptiQP
+
+            self._opti = OptiQP(cfg, self.margin)
 
     # ------------------------------------------------------------------ reference-speed QP
     def _v_star(self, s0: np.ndarray) -> float:
@@ -131,15 +139,21 @@ class DecisionLayer:
         delta = self.model.vel_rows @ s0  # v_i = gamma_i v_ref + delta_i
         return float(-(self._g1 @ delta) / self._g1_sq)
 
-    def solve_ref(self, s0: np.ndarray, lo: np.ndarray, up: np.ndarray) -> tuple[float, bool]:
+    def solve_ref(self, s0: np.ndarray, lo: np.ndarray, up: np.ndarray
+                  ) -> tuple[float, bool, str]:
         """The QP of Eq. 10 for one maneuver; ``lo``/``up`` f[N] position bounds (box edges).
 
-        Returns (v_ref, infeasible). Every solver treats infeasibility the same way: the
-        v-independent first step is a check (flagged, not solved), and an empty interval of v
-        gets the minimal-violation speed.
+        Returns (v_ref, infeasible, status). Every solver but ``opti`` treats infeasibility
+        the same way: the v-independent first step is a check (flagged, not solved), and an
+        empty interval of v gets the minimal-violation speed.
         """
         beta = self.model.pos_rows @ s0
-        lo_c, up_c = lo + self.margin, up - self.margin
+        if self._opti is not None:
+            return self._opti.solve(self.model.alpha, beta, lo, up, float(s0[1]))
+        v, bad = self._solve_ref(s0, beta, lo + self.margin, up - self.margin)
+        return v, bad, "infeasible" if bad else "solved"
+
+    def _solve_ref(self, s0, beta, lo_c, up_c) -> tuple[float, bool]:
         v_star = self._v_star(s0)
         if self.solver == "closed_form":
             return solve_interval_qp(self.model.alpha, beta, lo_c, up_c, v_star)
@@ -206,11 +220,12 @@ class DecisionLayer:
         n = self.n
         inf = np.full(n, np.inf)
         ref = np.array([self.sentinel, self.sentinel])
+        status = ["", ""]
         infeasible = 0
         before_ter = x + 0.5 * self.length < self.x_ter
         # VT1: stay in lane 1 before the end of the lane (line 1)
         if before_ter:
-            ref[VT1], bad = self.solve_ref(s0, -inf, np.full(n, self.up_vt1))
+            ref[VT1], bad, status[VT1] = self.solve_ref(s0, -inf, np.full(n, self.up_vt1))
             infeasible += bad
         # VT2: the gap in lane 2 (lines 4-15), generalised to S SVs sorted by position
         order = np.argsort(-sv_x, kind="stable")
@@ -229,7 +244,7 @@ class DecisionLayer:
                 ref[VT2] = rules.gap_fail_speed
                 gap_solve = False
         if gap_solve:
-            ref[VT2], bad = self.solve_ref(s0, lo, up)
+            ref[VT2], bad, status[VT2] = self.solve_ref(s0, lo, up)
             infeasible += bad
             if rules.clamp_negative and ref[VT2] < 0:
                 ref[VT2] = 0.0
@@ -248,7 +263,7 @@ class DecisionLayer:
         if x < sv_x[last]:  # behind every SV: merge behind them (spec §4.5 override)
             m_star, mu = VT2, np.array([0.0, 1.0])
         return Decision(m_star, float(ref[m_star]), self.lane_y[m_star], ref, cost, mu, case,
-                        infeasible)
+                        infeasible, (status[VT1], status[VT2]))
 
     def cost(self, s0, lat0, v_ref, y_ref, v_x, y) -> float:
         """J_m (paper §IV-A step 3): acceleration terms over the horizon + speed/lane terms."""

@@ -5,16 +5,16 @@ occupancies, plans, and the EV advances by f(x_k, u_0) (``nmpc.advance = "integr
 column 1 of the NMPC prediction (``"prediction"``, the authors' choice). SVs follow their
 recorded/sampled trajectories (they do not react to the EV).
 
-Metrics (paper §V-A, made precise in spec §1.5): ``success`` (in lane 2 at the end, no
-collision), ``approach`` (ahead / between / after / none, at the first in-lane-2 step),
-``min_d_sv{s}`` (minimum box-to-box distance while the EV is in lane 2; NaN if never),
-``max_abs_acc``, ``collision``, ``merge_time_s``, ``qp_infeasible``, ``nmpc_failures``,
-``fallbacks`` and wall times. "In lane 2" is |y - y_lane2| <= ``metrics.lane2_tol_m``.
+Metrics come from :mod:`mcjax.metrics` (the registry; spec §1.5): ``success`` and
+``failure_cause``, ``approach``, ``merge_time_s``, ``min_d_sv{s}`` and the other gaps,
+``max_abs_acc``, solver counts and wall times. The trace has one row per step k = 0..K (the
+last row is the final state) with the EV and SV states, the planner's per-step outputs and
+the per-step geometry behind the metrics (``gap_sv{s}``, ``lat_overlap_sv{s}``,
+``box_sv{s}``, ``center_sv{s}``, ``in_lane2``), so every metric can be recomputed from it.
 """
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,18 +24,15 @@ import pandas as pd
 
 from mcjax.config import Config, ConfigError
 from mcjax.dynamics import ev_step
+from mcjax.metrics import EpisodeLog, compute_metrics
 from mcjax.planners import build_planner, get_spec
 
-__all__ = ["EpisodeResult", "run_episode", "box_distance", "read_replay", "ReplayError",
-           "METRIC_COLUMNS"]
+__all__ = ["EpisodeResult", "run_episode", "read_replay", "ReplayError", "episode_log",
+           "STEP_COLUMNS"]
 
-METRIC_COLUMNS = [
-    "success", "approach", "collision", "collision_sv", "collision_road", "merge_time_s",
-    "max_abs_acc", "qp_infeasible", "nmpc_failures", "fallbacks", "relaxed_steps",
-    "nmpc_iter_mean",
-    "decision_ms_mean", "decision_ms_max", "nmpc_ms_mean", "nmpc_ms_max", "step_ms_mean",
-    "step_ms_max", "steps",
-]
+# per planner call, in every trace and behind the solver/timing metrics
+STEP_COLUMNS = ("delta", "eta", "nmpc_success", "nmpc_status", "nmpc_iter", "fallback",
+                "t_decision_ms", "t_nmpc_ms", "t_step_ms")
 
 
 class ReplayError(ConfigError):
@@ -46,69 +43,16 @@ class ReplayError(ConfigError):
 class EpisodeResult:
     metrics: dict
     trace: pd.DataFrame | None = None
-
-
-def box_distance(dx, dy, length: float, width: float):
-    """Distance between two axis-aligned length x width boxes whose centres differ by
-    (dx, dy): sqrt(max(|dx| - l, 0)^2 + max(|dy| - w, 0)^2); 0 when they overlap."""
-    ex = np.maximum(np.abs(dx) - length, 0.0)
-    ey = np.maximum(np.abs(dy) - width, 0.0)
-    return np.hypot(ex, ey)
-
-
-def _rotated_overlap(x, y, phi, sx, sy, length, width) -> bool:
-    """Separating-axis test: EV box rotated by phi vs an axis-aligned SV box."""
-    c, s = math.cos(phi), math.sin(phi)
-    hl, hw = length / 2, width / 2
-    corners = np.array([[x + c * a - s * b, y + s * a + c * b]
-                        for a in (-hl, hl) for b in (-hw, hw)])
-    sv = np.array([[sx + a, sy + b] for a in (-hl, hl) for b in (-hw, hw)])
-    for ax in (np.array([1.0, 0.0]), np.array([0.0, 1.0]), np.array([c, s]), np.array([-s, c])):
-        p1, p2 = corners @ ax, sv @ ax
-        if p1.max() <= p2.min() or p2.max() <= p1.min():
-            return False
-    return True
-
-
-def compute_metrics(cfg: Config, ev: np.ndarray, sv_x: np.ndarray) -> dict:
-    """Outcome metrics from the EV states f[K+1, 5] and SV positions f[K+1, S]."""
-    veh, sc = cfg.vehicle, cfg.scenario
-    sv_y = sc.lane_center_m(1)
-    x, y = ev[:, 0], ev[:, 1]
-    in2 = np.abs(y - sv_y) <= cfg.metrics.lane2_tol_m
-    d = box_distance(x[:, None] - sv_x, y[:, None] - sv_y, veh.length_m, veh.width_m)
-    if cfg.metrics.rotated_ev_box:
-        hit = np.array([[_rotated_overlap(x[k], y[k], ev[k, 2], sv_x[k, s], sv_y,
-                                          veh.length_m, veh.width_m)
-                         for s in range(sv_x.shape[1])] for k in range(len(x))])
-    else:
-        hit = (np.abs(x[:, None] - sv_x) < veh.length_m) & (np.abs(y[:, None] - sv_y) < veh.width_m)
-    road = (x + 0.5 * veh.length_m > sc.x_ter_m) & (y < sc.lane_width_m)
-    m: dict = {}
-    first = int(np.argmax(in2)) if in2.any() else -1
-    if first >= 0:
-        xe, xs = x[first], sv_x[first]
-        m["approach"] = ("ahead" if xe > xs.max() else "after" if xe < xs.min() else "between")
-        m["merge_time_s"] = first * sc.dt_s
-    else:
-        m["approach"], m["merge_time_s"] = "none", math.nan
-    for s in range(sv_x.shape[1]):
-        m[f"min_d_sv{s}"] = float(d[in2, s].min()) if in2.any() else math.nan
-    m["collision_sv"] = bool(hit.any())
-    m["collision_road"] = bool(road.any())
-    m["collision"] = m["collision_sv"] or m["collision_road"]
-    m["success"] = bool(in2[-1] and not m["collision"])
-    m["max_abs_acc"] = float(np.max(np.abs(ev[:, 4])))
-    return m
+    log: EpisodeLog | None = None
 
 
 def run_episode(cfg: Config, planner: str, traffic, planner_obj=None,
-                trace: bool = False) -> EpisodeResult:
+                trace: bool = False, metrics: tuple[str, ...] | None = None) -> EpisodeResult:
     """Run one closed-loop episode against one episode's traffic (numpy
     :class:`mcjax.montecarlo.EpisodeTraffic` without the batch axis).
 
     ``planner_obj`` is a planner built once per worker (:func:`mcjax.planners.build_planner`);
-    built here when not given.
+    built here when not given. ``metrics``: registry names to compute (default: all).
     """
     spec = get_spec(planner)
     sv_x, sv_v = np.asarray(traffic.sv_x), np.asarray(traffic.sv_v)
@@ -120,9 +64,8 @@ def run_episode(cfg: Config, planner: str, traffic, planner_obj=None,
     veh, dt = cfg.vehicle, cfg.scenario.dt_s
     ev = np.zeros((k_steps + 1, 5))
     ev[0] = cfg.scenario.ev_init
-    rows: list[dict] = []
-    t_dec, t_mpc, iters = np.zeros(k_steps), np.zeros(k_steps), np.zeros(k_steps)
-    failures = fallbacks = relaxed = infeasible = 0
+    cols: dict[str, list] = {c: [] for c in STEP_COLUMNS}
+    infos: list[dict] = []
     for k in range(k_steps):
         t0 = time.perf_counter()
         plan = obj.plan(ev[k], sv_x[k], sv_v[k], occ[k] if occ is not None else None)
@@ -132,61 +75,51 @@ def run_episode(cfg: Config, planner: str, traffic, planner_obj=None,
         else:
             ev[k + 1] = ev_step(ev[k], plan.u0, dt, veh.lf_m, veh.lr_m)
         step_s = time.perf_counter() - t0
-        t_dec[k], t_mpc[k], iters[k] = plan.decision_s, res.wall_s, res.iterations
-        failures += not res.success
-        # "relaxed": a soft-constrained solve (IA-BMPC) that had to violate a constraint
-        relaxed += res.fallback == "relaxed"
-        fallbacks += bool(res.fallback) and res.fallback != "relaxed"
-        infeasible += int(plan.info.get("qp_infeasible", 0))
-        if trace:
-            rows.append(_trace_row(k, dt, ev[k], plan, traffic, step_s))
-    m = compute_metrics(cfg, ev, sv_x)
-    m.update({
-        "qp_infeasible": infeasible, "nmpc_failures": failures, "fallbacks": fallbacks,
-        "relaxed_steps": relaxed,
-        "nmpc_iter_mean": float(iters.mean()),
-        "decision_ms_mean": 1e3 * float(t_dec.mean()), "decision_ms_max": 1e3 * float(t_dec.max()),
-        "nmpc_ms_mean": 1e3 * float(t_mpc.mean()), "nmpc_ms_max": 1e3 * float(t_mpc.max()),
-        "step_ms_mean": 1e3 * float((t_dec + t_mpc).mean()),
-        "step_ms_max": 1e3 * float((t_dec + t_mpc).max()),
-        "decision_ms_std": 1e3 * float(t_dec.std()), "nmpc_ms_std": 1e3 * float(t_mpc.std()),
-        "step_ms_std": 1e3 * float((t_dec + t_mpc).std()),
-        "steps": k_steps,
-    })
-    df = None
-    if trace:
-        rows.append(_trace_row(k_steps, dt, ev[k_steps], None, traffic, 0.0))
-        df = pd.DataFrame(rows)
-        sv_y = cfg.scenario.lane_center_m(1)
-        df["in_lane2"] = np.abs(df["ev_y"] - sv_y) <= cfg.metrics.lane2_tol_m
-        for s in range(n_svs):
-            df[f"d_sv{s}"] = box_distance(df["ev_x"] - df[f"sv{s}_x"], df["ev_y"] - sv_y,
-                                          veh.length_m, veh.width_m)
-    return EpisodeResult(m, df)
+        for c, v in zip(STEP_COLUMNS, (plan.u0[0], plan.u0[1], res.success, res.status,
+                                       res.iterations, res.fallback, 1e3 * plan.decision_s,
+                                       1e3 * res.wall_s, 1e3 * step_s), strict=True):
+            cols[c].append(v)
+        infos.append(plan.info)
+    step = {c: np.asarray(v) for c, v in cols.items()}
+    if infos and "qp_infeasible" in infos[0]:
+        step["qp_infeasible"] = np.array([i["qp_infeasible"] for i in infos])
+    sv_y = np.full_like(sv_x, cfg.scenario.lane_center_m(1))
+    log = EpisodeLog(dt, ev, sv_x, sv_v, sv_y, step)
+    m = compute_metrics(log, cfg, metrics)
+    df = _trace(log, cfg, traffic, infos) if trace else None
+    return EpisodeResult(m, df, log)
 
 
-def _trace_row(k, dt, x, plan, traffic, step_s) -> dict:
-    row = {"k": k, "t": k * dt, "ev_x": x[0], "ev_y": x[1], "ev_phi": x[2], "ev_v": x[3],
-           "ev_a": x[4]}
-    n_sv = traffic.sv_x.shape[1]
-    last = k >= traffic.sv_a.shape[0]
+def episode_log(cfg: Config, trace: pd.DataFrame) -> EpisodeLog:
+    """The metrics' view of a saved trace (:meth:`mcjax.metrics.EpisodeLog.from_trace`)."""
+    return EpisodeLog.from_trace(trace, cfg)
+
+
+def _trace(log: EpisodeLog, cfg: Config, traffic, infos: list[dict]) -> pd.DataFrame:
+    """The per-step trace: rows k = 0..K (the last: the final state, NaN controls)."""
+    k_steps, n_sv = log.ev.shape[0] - 1, log.n_svs
+    nan = np.full(1, np.nan)
+    data: dict[str, np.ndarray] = {"k": np.arange(k_steps + 1), "t": log.dt * np.arange(
+        k_steps + 1)}
+    for j, c in enumerate(("ev_x", "ev_y", "ev_phi", "ev_v", "ev_a")):
+        data[c] = log.ev[:, j]
     for s in range(n_sv):
-        row[f"sv{s}_x"] = float(traffic.sv_x[k, s])
-        row[f"sv{s}_v"] = float(traffic.sv_v[k, s])
-        row[f"sv{s}_a"] = math.nan if last else float(traffic.sv_a[k, s])
-        row[f"sv{s}_acc_lo"] = math.nan if last else float(traffic.acc_bounds[k, s, 0])
-        row[f"sv{s}_acc_hi"] = math.nan if last else float(traffic.acc_bounds[k, s, 1])
-    if plan is None:
-        row.update({"delta": math.nan, "eta": math.nan})
-        return row
-    res = plan.nmpc
-    row.update({"delta": plan.u0[0], "eta": plan.u0[1]})
-    row.update(plan.info)
-    row.update({"nmpc_success": res.success, "nmpc_status": res.status,
-                "nmpc_iter": res.iterations, "fallback": res.fallback,
-                "t_decision_ms": 1e3 * plan.decision_s, "t_nmpc_ms": 1e3 * res.wall_s,
-                "t_step_ms": 1e3 * step_s})
-    return row
+        data[f"sv{s}_x"], data[f"sv{s}_v"] = log.sv_x[:, s], log.sv_v[:, s]
+        data[f"sv{s}_y"] = log.sv_y[:, s]
+        data[f"sv{s}_a"] = np.concatenate([np.asarray(traffic.sv_a)[:, s], nan])
+        data[f"sv{s}_acc_lo"] = np.concatenate([np.asarray(traffic.acc_bounds)[:, s, 0], nan])
+        data[f"sv{s}_acc_hi"] = np.concatenate([np.asarray(traffic.acc_bounds)[:, s, 1], nan])
+    df = pd.DataFrame(data)
+    steps = pd.DataFrame(infos) if infos else pd.DataFrame()
+    for c in STEP_COLUMNS:
+        steps[c] = log.step[c]
+    df = pd.concat([df, steps.reindex(range(k_steps + 1))], axis=1)
+    g = log.geometry(cfg)
+    df["in_lane2"] = g["in_lane2"]
+    for s in range(n_sv):
+        for name in ("gap", "lat_overlap", "box", "center"):
+            df[f"{name}_sv{s}"] = g[name][:, s]
+    return df
 
 
 # ----------------------------------------------------------------------------- replay

@@ -30,7 +30,7 @@ import numpy as np
 from mcjax.config import Config, NMPCConfig
 from mcjax.dynamics import ev_step, ev_step_casadi
 
-__all__ = ["NMPCResult", "NMPC", "dual_collision", "emergency_input"]
+__all__ = ["NMPCResult", "NMPC", "make_nmpc", "lane_low", "dual_collision", "emergency_input"]
 
 
 @dataclass
@@ -134,6 +134,24 @@ def call_solver(solver, args: dict):
     return sol, st, time.perf_counter() - t0
 
 
+def lane_low(cfg: Config, y: float) -> float:
+    """Lower y bound of the NMPC: lane 2's lower edge + margin once the EV is near lane 2's
+    centre, else lane 1's (spec §5: after that the EV cannot return to lane 1)."""
+    c, w = cfg.nmpc, cfg.scenario.lane_width_m
+    near = abs(y - cfg.scenario.lane_center_m(1)) <= c.lane2_lock_m
+    return (w if near else 0.0) + c.lane_margin_m
+
+
+def make_nmpc(cfg: Config, n_svs: int):
+    """The NMPC of ``nmpc.layout``: mcjax's stage-wise NLP (:class:`NMPC`) or the authors'
+    exact one (:class:`mcjax.reference.OptiNMPC`)."""
+    if cfg.nmpc.layout == "opti":
+        from mcjax.reference import OptiNMPC
+
+        return OptiNMPC(cfg, n_svs)
+    return NMPC(cfg, n_svs)
+
+
 RETRY_MAX_ITER = 200  # iterations of the retry from the braking plan
 
 
@@ -214,7 +232,6 @@ class NMPC:
         lbx[self._il] = 0.0
         self.lbx, self.ubx = lbx, ubx
         self._y_idx = self._ix[1::5]
-        self.lane2_y = cfg.scenario.lane_center_m(1)
         self._prev: dict | None = None
 
     def _make_solver(self, warm: bool, max_iter: int | None = None):
@@ -236,11 +253,7 @@ class NMPC:
         self._prev = None
 
     def lane_low(self, y: float) -> float:
-        """Lower y bound: lane 2's lower edge + margin once near lane 2's centre, else lane 1's
-        (spec §5: after that the EV cannot return to lane 1)."""
-        c, w = self.cfg.nmpc, self.cfg.scenario.lane_width_m
-        near = abs(y - self.lane2_y) <= c.lane2_lock_m
-        return (w if near else 0.0) + c.lane_margin_m
+        return lane_low(self.cfg, y)
 
     def _initial_guess(self, x0: np.ndarray):
         """(w0, lam_x0, lam_g0): zeros (``warm_start = "none"``, as the authors), the shifted

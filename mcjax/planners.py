@@ -65,11 +65,11 @@ class OccupancyPlanner:
     """Algorithm 1 + NMPC against occupancy boxes (proposed, DMPC, RMPC)."""
 
     def __init__(self, cfg: Config, spec: PlannerSpec, n_svs: int):
-        from mcjax.nmpc import NMPC
+        from mcjax.nmpc import make_nmpc
 
         self.cfg, self.spec = cfg, spec
         self.decision = DecisionLayer(cfg)
-        self.nmpc = NMPC(cfg, n_svs)
+        self.nmpc = make_nmpc(cfg, n_svs)
         gap = 0.0 if spec.gap_fail == "zero" else cfg.decision.unavailable_speed_mps
         self.rules = DecisionRules(gap_fail_speed=gap, clamp_negative=spec.clamp_negative)
 
@@ -87,7 +87,8 @@ class OccupancyPlanner:
             "maneuver": d.maneuver, "v_ref": d.v_ref, "y_ref": d.y_ref,
             "ref_vt1": d.ref[0], "ref_vt2": d.ref[1], "J_vt1": d.cost[0], "J_vt2": d.cost[1],
             "mu_vt1": d.mu[0], "mu_vt2": d.mu[1], "vt2_gap_case": d.gap_case,
-            "qp_infeasible": d.qp_infeasible,
+            "qp_infeasible": d.qp_infeasible, "qp_status_vt1": d.qp_status[0],
+            "qp_status_vt2": d.qp_status[1],
         }
         return StepPlan(res.u0, res.x_pred, res, t_dec, info)
 

@@ -11,18 +11,21 @@ __all__ = ["summary_figure"]
 
 
 def summary_figure(df: pd.DataFrame, path: str | Path) -> None:
-    """Distributions of min d_sv0, min d_sv1 and max |a| per planner, success rate in titles."""
+    """Distributions of min d_sv{s} (every SV) and max |a| per planner, success rates in the
+    title."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     from mcjax.plots import save_figure
+    from mcjax.stats import metrics3
 
     planners = list(dict.fromkeys(df["planner"]))
-    metrics = [("min_d_sv0", "min d(EV, SV0) [m]"), ("min_d_sv1", "min d(EV, SV1) [m]"),
-               ("max_abs_acc", "max |a| [m/s²]")]
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
+    metrics = [(m, f"min d(EV, SV{m.rsplit('sv', 1)[1]}) [m]" if m.startswith("min_d_sv")
+                else "max |a| [m/s²]") for m in metrics3(df)]
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4 * len(metrics), 3.6), squeeze=False)
+    axes = axes[0]
     for ax, (m, label) in zip(axes, metrics, strict=True):
         data = []
         for p in planners:

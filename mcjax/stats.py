@@ -2,9 +2,9 @@
 means (fixed seed, so reports are reproducible), paired comparisons on common random numbers.
 
 Table III layout (paper §V-A) per sweep point and planner: success rate, the merging approach
-counted among successful episodes, and mean/std of min d_sv0, min d_sv1 and max |a| over the
-episodes where they are defined. Table IV: per-step decision / NMPC / total time, mean ± std
-pooled over all steps of all episodes.
+counted among successful episodes, the failure causes, and mean/std of min d_sv{s} (every SV
+in the data) and max |a| over the episodes where they are defined. Table IV: per-step
+decision / NMPC / total time, mean ± std pooled over all steps of all episodes.
 """
 
 from __future__ import annotations
@@ -16,7 +16,21 @@ import pandas as pd
 
 __all__ = ["wilson", "bootstrap_mean_ci", "table3", "table4", "paired", "render"]
 
-METRICS3 = ["min_d_sv0", "min_d_sv1", "max_abs_acc"]
+FAILURE_CAUSES = ("collision_sv", "lane_end", "not_in_lane2")
+
+
+def sv_columns(df: pd.DataFrame, prefix: str = "min_d") -> list[str]:
+    """The per-SV columns ``{prefix}_sv0``, ``{prefix}_sv1``, ... present in ``df``, in order."""
+    out, s = [], 0
+    while f"{prefix}_sv{s}" in df.columns:
+        out.append(f"{prefix}_sv{s}")
+        s += 1
+    return out
+
+
+def metrics3(df: pd.DataFrame) -> list[str]:
+    """The Table III metric columns of ``df``: min d_sv{s} of every SV, then max |a|."""
+    return [*sv_columns(df), "max_abs_acc"]
 
 
 def wilson(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -70,7 +84,10 @@ def table3(df: pd.DataFrame) -> pd.DataFrame:
         s_ok = ok[succ.to_numpy()] if len(ok) else ok
         for a in ("ahead", "between", "after"):
             r[a] = int((s_ok["approach"] == a).sum()) if len(s_ok) else 0
-        for m in METRICS3:
+        causes = ok["failure_cause"] if "failure_cause" in ok else pd.Series(dtype=str)
+        for c in FAILURE_CAUSES:
+            r[f"fail_{c}"] = int((causes == c).sum())
+        for m in metrics3(df):
             if m not in ok:
                 continue
             x = ok[m].to_numpy(float)
@@ -129,7 +146,7 @@ def paired(df: pd.DataFrame, a: str, b: str) -> pd.DataFrame:
         sa, sb = ga["success"].astype(bool), gb["success"].astype(bool)
         r = {"point": pt, "pair": f"{a} - {b}", "episodes": len(common),
              f"{a}_only_success": int((sa & ~sb).sum()), f"{b}_only_success": int((~sa & sb).sum())}
-        for m in METRICS3 + ["step_ms_mean"]:
+        for m in metrics3(df) + ["step_ms_mean"]:
             if m not in ga:
                 continue
             d = (ga[m] - gb[m]).to_numpy(float)
@@ -156,8 +173,11 @@ def render(t: pd.DataFrame, fmt: str = "markdown", kind: str = "3") -> str:
         t = t.assign(point=[f"{p} ({', '.join(f'{k.split(chr(46))[-1]}={r[k]}' for k in params)})"
                             for p, (_, r) in zip(t["point"], t.iterrows(), strict=True)])
     if kind == "3":
+        ms = [c[: -len("_mean")] for c in t.columns if c.endswith("_mean")]
         head = ["point", "planner", "success (95% CI)", "ahead", "between", "after",
-                "min d_sv0 mean±std", "min d_sv1 mean±std", "max|a| mean±std"]
+                "failures (SV / lane end / not in lane 2)",
+                *(f"{m.replace('min_d_', 'min d_').replace('max_abs_acc', 'max|a|')} mean±std"
+                  for m in ms)]
         body = []
         for _, r in t.iterrows():
             body.append([
@@ -165,7 +185,8 @@ def render(t: pd.DataFrame, fmt: str = "markdown", kind: str = "3") -> str:
                 f"{100 * r['success_rate']:.1f}% [{100 * r['success_ci_lo']:.1f}, "
                 f"{100 * r['success_ci_hi']:.1f}]",
                 str(r["ahead"]), str(r["between"]), str(r["after"]),
-                *(f"{_fmt(r.get(m + '_mean'))} ± {_fmt(r.get(m + '_std'))}" for m in METRICS3),
+                " / ".join(str(int(r.get(f"fail_{c}", 0))) for c in FAILURE_CAUSES),
+                *(f"{_fmt(r.get(m + '_mean'))} ± {_fmt(r.get(m + '_std'))}" for m in ms),
             ])
     elif kind == "4":
         head = ["point", "planner", "decision ms", "NMPC ms", "total ms", "ratio", "NMPC iter",

@@ -169,9 +169,9 @@ def test_qp_solvers_agree_with_the_closed_form(objective):
         beta = layers["closed_form"].model.pos_rows @ s0
         if beta[0] < lo[0] + 0.5 or beta[0] > up[0] - 0.5:
             continue  # first-step failure: see test_solver_fallback_on_first_step_failure
-        v, bad = layers["closed_form"].solve_ref(s0, lo, up)
-        v_daqp, bad_daqp = layers["daqp"].solve_ref(s0, lo, up)
-        v_osqp, bad_osqp = layers["osqp"].solve_ref(s0, lo, up)
+        v, bad = layers["closed_form"].solve_ref(s0, lo, up)[:2]
+        v_daqp, bad_daqp = layers["daqp"].solve_ref(s0, lo, up)[:2]
+        v_osqp, bad_osqp = layers["osqp"].solve_ref(s0, lo, up)[:2]
         assert v_daqp == pytest.approx(v, abs=1e-7)
         assert v_osqp == pytest.approx(v, abs=1e-5)
         if bad:  # L > U: every solver falls back to the same minimal-violation speed
@@ -192,9 +192,9 @@ def test_solver_fallback_on_first_step_failure(solver):
     s0 = np.array([900.0, 30.0, 0.0])  # p_1 = 907.5
     lo = np.full(N, 900.0)
     lo[0] = 907.6  # step 1 needs p_1 >= 908.1: impossible whatever v
-    want = DecisionLayer(cfg).solve_ref(s0, lo, INF)
+    want = DecisionLayer(cfg).solve_ref(s0, lo, INF)[:2]
     assert want == (30.0, True)
-    got = DecisionLayer(cfg.replace(**{"decision.qp_solver": solver})).solve_ref(s0, lo, INF)
+    got = DecisionLayer(cfg.replace(**{"decision.qp_solver": solver})).solve_ref(s0, lo, INF)[:2]
     assert got == pytest.approx(want)
 
 
@@ -206,9 +206,9 @@ def test_osqp_does_not_return_a_stale_solution():
     lo = up - 6.0
     lo[9] = up[9] - 0.8  # 0.8 m < 2 d_min at step 10: infeasible
     s0 = np.array([905.0, 30.0, 0.0])
-    want = DecisionLayer(cfg).solve_ref(s0, lo, up)
+    want = DecisionLayer(cfg).solve_ref(s0, lo, up)[:2]
     assert want[1]
-    assert layer.solve_ref(s0, lo, up) == pytest.approx(want)
+    assert layer.solve_ref(s0, lo, up)[:2] == pytest.approx(want)
 
 
 def _horizon_objective(layer, s0, v):
@@ -228,14 +228,14 @@ def test_horizon_objective_minimises_the_predicted_speed_error():
         c2, c1, _ = np.polyfit([0.0, 20.0, 40.0], [obj(0.0), obj(20.0), obj(40.0)], 2)
         v_min = -c1 / (2 * c2)
         assert ref.x == pytest.approx(v_min, abs=1e-5)  # Brent resolves x to ~sqrt(eps)
-        v, bad = layer.solve_ref(s0, -INF, INF)
+        v, bad = layer.solve_ref(s0, -INF, INF)[:2]
         assert not bad and v == pytest.approx(v_min, abs=1e-7)
         # with a_x = 0 it is the current speed (spec §9 row 3: the objectives then agree)
         flat = np.array([s0[0], s0[1], 0.0])
         assert layer.solve_ref(flat, -INF, INF)[0] == pytest.approx(s0[1], abs=1e-9)
         # with a bound: the projection of that minimiser onto [L, U]
         cap = s0[0] + rng.uniform(5, 150)
-        v_c, _ = layer.solve_ref(s0, -INF, np.full(N, cap))
+        v_c, _ = layer.solve_ref(s0, -INF, np.full(N, cap))[:2]
         z0 = np.concatenate([s0, np.zeros(3)])
         p0, p1 = (layer.model.rollout(z0, u, 2.0, N)[1:, 0] for u in (0.0, 1.0))
         big_u = np.min((cap - 0.5 - p0)[1:] / (p1 - p0)[1:])
@@ -245,7 +245,7 @@ def test_horizon_objective_minimises_the_predicted_speed_error():
 def test_current_objective_tracks_the_current_speed():
     layer = DecisionLayer(Config().replace(**{"decision.qp_objective": "current"}))
     s0 = np.array([900.0, 27.3, 1.5])
-    assert layer.solve_ref(s0, -INF, INF) == (27.3, False)
+    assert layer.solve_ref(s0, -INF, INF)[:2] == (27.3, False)
 
 
 # ----------------------------------------------------------------------------- decide()
@@ -298,7 +298,9 @@ def test_vt2_case_is_chosen_by_positions_and_sets_the_bounds(rules, x_ev, case):
     assert d.gap_case == case
     (lo1, up1), (lo2, up2) = spy.calls  # VT1 first, then VT2
     assert np.all(lo1 == -np.inf) and np.all(up1 == layer.up_vt1)
-    assert layer.up_vt1 == 1000.0 - 4.3  # paper: x_ter - l_veh (then - d_min in the QP)
+    assert layer.up_vt1 == 1000.0 - 23.0  # code: x_ter - 23 (then - d_min in the QP)
+    paper = DecisionLayer(Config(variant="paper"))
+    assert paper.up_vt1 == 1000.0 - 4.3  # paper: x_ter - l_veh
     if case == AHEAD:
         np.testing.assert_array_equal(lo2, occ[0, 1:, 1])
         assert np.all(up2 == np.inf)
@@ -345,8 +347,8 @@ def test_literal_clearance_uses_half_a_vehicle_more(rules):
     assert lit.margin == pytest.approx(0.5 + 4.3 / 2)
     s0 = np.array([905.0, 30.0, 0.0])
     lo = _box(890.0, 30.0, -0.5, 1.0)[1:, 1]
-    v_box, _ = box.solve_ref(s0, lo, INF)
-    v_lit, _ = lit.solve_ref(s0, lo, INF)
+    v_box, _ = box.solve_ref(s0, lo, INF)[:2]
+    v_lit, _ = lit.solve_ref(s0, lo, INF)[:2]
     beta = box.model.pos_rows @ s0
     a = box.model.alpha
     assert v_lit == pytest.approx(np.max((lo + 0.5 + 2.15 - beta)[1:] / a[1:]), abs=1e-9)
@@ -444,3 +446,34 @@ def test_maneuver_cost_formula(integral):
     want = (0.1 * w @ z[:, 2] ** 2 + 0.1 * w @ z[:, 5] ** 2 + 0.7 * (v_ref - 28.0) ** 2
             + 0.1 * (y_ref - 2.3) ** 2 + 1e-4)
     assert layer.cost(s0, lat0, v_ref, y_ref, 28.0, 2.3) == pytest.approx(want, rel=1e-12)
+
+
+def test_the_authors_qp_layout_agrees_with_the_closed_form_where_feasible():
+    """qp_solver = "opti" (IPOPT on the authors' NLP, spec §5.1) on feasible instances: its
+    point is feasible to IPOPT's default constr_viol_tol (1e-4), never better than the closed
+    form's optimum, and within 1 cm of it in position units (IPOPT's interior point stops
+    short of active bounds; with the authors' 1e6 placeholders measured up to 4.6 mm over 400
+    instances, 2e-8 m at the median).
+    Infeasible instances are flagged by both (their points then differ by design:
+    tests/test_reference.py)."""
+    cfg = Config()
+    exact, opti = DecisionLayer(cfg), DecisionLayer(cfg.replace(**{"decision.qp_solver": "opti"}))
+    alpha = exact.model.alpha
+    rng = np.random.default_rng(21)
+    n_feasible = n_infeasible = 0
+    while n_feasible < 60 or n_infeasible < 5:
+        s0, lo, up = _realistic(rng)
+        v, bad, status = exact.solve_ref(s0, lo, up)
+        v_o, bad_o, status_o = opti.solve_ref(s0, lo, up)
+        assert bad_o == bad, (status, status_o)
+        if bad:
+            n_infeasible += 1
+            assert status_o == "Infeasible_Problem_Detected"
+            continue
+        n_feasible += 1
+        assert status == "solved" and status_o == "Solve_Succeeded"
+        pos = alpha * v_o + exact.model.pos_rows @ s0
+        assert np.all(pos >= lo + 0.5 - 1e-4) and np.all(pos <= up - 0.5 + 1e-4)
+        if np.all(pos >= lo + 0.5) and np.all(pos <= up - 0.5):  # strictly feasible
+            assert (s0[1] - v_o) ** 2 >= (s0[1] - v) ** 2 - 1e-9
+        assert np.max(alpha * abs(v_o - v)) <= 0.01

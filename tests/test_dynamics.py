@@ -89,7 +89,7 @@ def test_rhs_is_the_single_track_model():
     np.testing.assert_allclose(ev_rhs(x, u, LF, LR), want, rtol=1e-15)
 
 
-GAINS = {"paper": Config().decision, "code": from_dict({"variant": "code"}).decision}
+GAINS = {"paper": from_dict({"variant": "paper"}).decision, "code": Config().decision}
 
 
 @pytest.fixture(params=sorted(GAINS))

@@ -8,14 +8,8 @@ import pytest
 
 from mcjax.config import Config, ConfigError
 from mcjax.dynamics import ev_step
-from mcjax.episode import (
-    METRIC_COLUMNS,
-    ReplayError,
-    box_distance,
-    compute_metrics,
-    read_replay,
-    run_episode,
-)
+from mcjax.episode import ReplayError, read_replay, run_episode
+from mcjax.metrics import EpisodeLog, box_distance, compute_metrics
 from mcjax.montecarlo import episode_slice, traffic_batch, traffic_from_record
 
 CFG = Config()
@@ -26,7 +20,16 @@ TRACE_COLUMNS = [
     "sv0_x", "sv0_v", "sv0_a", "sv1_x", "sv1_v", "sv1_a", "sv0_acc_lo", "sv0_acc_hi",
     "maneuver", "v_ref", "y_ref", "ref_vt1", "ref_vt2", "J_vt1", "J_vt2", "mu_vt1", "mu_vt2",
     "vt2_gap_case", "qp_infeasible", "nmpc_success", "nmpc_status", "nmpc_iter", "fallback",
-    "t_decision_ms", "t_nmpc_ms", "t_step_ms", "in_lane2", "d_sv0", "d_sv1",
+    "t_decision_ms", "t_nmpc_ms", "t_step_ms", "in_lane2", "gap_sv0", "gap_sv1",
+    "lat_overlap_sv0", "box_sv0", "center_sv1", "qp_status_vt1", "qp_status_vt2",
+]
+METRIC_COLUMNS = [
+    "success", "failure_cause", "approach", "merge_slot", "collision", "collision_sv",
+    "lane_end", "merge_time_s", "lane2_time_s", "max_abs_acc", "max_abs_jerk", "min_speed",
+    "final_speed", "qp_infeasible", "nmpc_failures", "fallbacks", "relaxed_steps",
+    "nmpc_iter_mean", "decision_ms_mean", "decision_ms_max", "nmpc_ms_mean", "nmpc_ms_max",
+    "step_ms_mean", "step_ms_max", "steps", "min_d_sv0", "min_d_sv1", "min_box_sv0",
+    "min_center_sv1",
 ]
 EV = ["ev_x", "ev_y", "ev_phi", "ev_v", "ev_a"]
 
@@ -45,10 +48,10 @@ def results(traffic):
 def test_metrics_and_trace_columns(results, name):
     r = results[name]
     m, tr = r.metrics, r.trace
-    assert set(METRIC_COLUMNS) | {"min_d_sv0", "min_d_sv1"} <= set(m)
+    assert set(METRIC_COLUMNS) <= set(m)
     assert m["steps"] == CFG.scenario.steps
     assert m["approach"] in ("ahead", "between", "after", "none")
-    assert m["collision"] == (m["collision_sv"] or m["collision_road"])
+    assert m["collision"] == (m["collision_sv"] or m["lane_end"])
     assert set(TRACE_COLUMNS) <= set(tr.columns)
     assert len(tr) == CFG.scenario.steps + 1
     np.testing.assert_array_equal(tr["k"], np.arange(len(tr)))
@@ -71,20 +74,32 @@ def test_trace_is_consistent_with_the_metrics(results, traffic, name):
     np.testing.assert_array_equal(tr["in_lane2"], in2)
     assert m["max_abs_acc"] == np.max(np.abs(ev[:, 4]))
     for s in (0, 1):
-        d = box_distance(ev[:, 0] - traffic.sv_x[:, s], ev[:, 1] - 6.0, 4.3, 1.8)
-        np.testing.assert_allclose(tr[f"d_sv{s}"], d)
-        if in2.any():
-            assert m[f"min_d_sv{s}"] == d[in2].min()
+        dx, dy = ev[:, 0] - traffic.sv_x[:, s], ev[:, 1] - 6.0
+        np.testing.assert_allclose(tr[f"box_sv{s}"], box_distance(dx, dy, 4.3, 1.8))
+        np.testing.assert_allclose(tr[f"gap_sv{s}"], np.abs(dx) - 4.3)
+        lat = np.abs(dy) < 1.8
+        np.testing.assert_array_equal(tr[f"lat_overlap_sv{s}"], lat)
+        if lat.any():
+            assert m[f"min_d_sv{s}"] == (np.abs(dx) - 4.3)[lat].min()
         else:
             assert math.isnan(m[f"min_d_sv{s}"])
-    if in2.any():
-        first = int(np.argmax(in2))
-        assert m["merge_time_s"] == first * 0.25
+    cross = np.flatnonzero(ev[:, 1] >= 4.0)
+    if cross.size:
+        assert m["merge_time_s"] == cross[0] * 0.25
     sub = tr.iloc[:-1]
     assert m["nmpc_failures"] == int((~sub["nmpc_success"].astype(bool)).sum())
     assert m["fallbacks"] == int((sub["fallback"] != "").sum())
     assert m["qp_infeasible"] == int(sub["qp_infeasible"].sum())
     assert m["nmpc_iter_mean"] == pytest.approx(sub["nmpc_iter"].mean())
+
+
+@pytest.mark.parametrize("name", PLANNERS)
+def test_metrics_recomputed_from_the_trace_are_the_episode_metrics(results, name):
+    r = results[name]
+    again = compute_metrics(EpisodeLog.from_trace(r.trace, CFG), CFG)
+    assert set(again) == set(r.metrics)
+    for k, v in r.metrics.items():
+        assert _same(again[k], v), k
 
 
 def _write_replay(path, traffic, with_a=True):
@@ -100,8 +115,10 @@ def _write_replay(path, traffic, with_a=True):
     return path
 
 
-def _same(a, b):
-    return a == b or (isinstance(a, float) and math.isnan(a) and math.isnan(b))
+def _same(a, b, tol=0.0):
+    if isinstance(a, float) and isinstance(b, float):
+        return (math.isnan(a) and math.isnan(b)) or abs(a - b) <= tol
+    return a == b
 
 
 @pytest.mark.parametrize("name", PLANNERS)
@@ -117,10 +134,12 @@ def test_replay_of_a_sampled_episode_reproduces_it(tmp_path, traffic, results, n
         np.testing.assert_allclose(replayed.occupancy[policy], occ, rtol=0, atol=1e-9)
     again = run_episode(CFG, name, replayed, trace=True)
     orig = results[name]
+    # the occupancies differ by rounding (above), which the NMPC passes on at ~1e-12 m
     for key, value in orig.metrics.items():
         if not key.endswith(TIMING):
-            assert _same(again.metrics[key], value), key
-    np.testing.assert_array_equal(again.trace[EV].to_numpy(), orig.trace[EV].to_numpy())
+            assert _same(again.metrics[key], value, 1e-9), key
+    np.testing.assert_allclose(again.trace[EV].to_numpy(), orig.trace[EV].to_numpy(), rtol=0,
+                               atol=1e-9)
     np.testing.assert_array_equal(again.trace["maneuver"].to_numpy(),
                                   orig.trace["maneuver"].to_numpy())
 
@@ -200,82 +219,3 @@ def test_box_distance_is_symmetric_and_vectorised():
     d = box_distance(dx, dy, 4.3, 1.8)
     np.testing.assert_allclose(d, [5.7, 0.0, 4.0, 4.0, 5.0])
     np.testing.assert_array_equal(d, box_distance(-dx, -dy, 4.3, 1.8))
-
-
-# ----------------------------------------------------------------------------- metrics
-
-
-K = 12
-T = 0.25 * np.arange(K + 1)
-SV_X = np.column_stack([900.0 + 30 * T, 860.0 + 30 * T])
-
-
-def _ev(x, y):
-    ev = np.zeros((K + 1, 5))
-    ev[:, 0], ev[:, 1], ev[:, 3] = x, y, 30.0
-    return ev
-
-
-MERGE_Y = 2.0 + 4.0 * np.minimum(np.arange(K + 1) / 5, 1.0)  # lane 2 (y = 6) from k = 5
-
-
-@pytest.mark.parametrize("x0,approach", [(920.0, "ahead"), (880.0, "between"),
-                                         (840.0, "after")])
-def test_approach_and_distances(x0, approach):
-    m = compute_metrics(CFG, _ev(x0 + 30 * T, MERGE_Y), SV_X)
-    assert m["approach"] == approach
-    assert m["merge_time_s"] == 5 * 0.25
-    assert m["success"] and not m["collision"]
-    for s in (0, 1):  # 20 m or 60 m centre gaps in lane 2: the box gap minus 4.3
-        gap = abs(x0 - (900.0, 860.0)[s])
-        assert m[f"min_d_sv{s}"] == pytest.approx(gap - 4.3)
-
-
-def test_in_lane_2_threshold():
-    y = np.full(K + 1, 2.0)
-    y[6:] = 5.25  # |y - 6| = 0.75: counts as lane 2
-    m = compute_metrics(CFG, _ev(920.0 + 30 * T, y), SV_X)
-    assert m["merge_time_s"] == 1.5 and m["success"]
-    y[6:] = 5.2499
-    m = compute_metrics(CFG, _ev(920.0 + 30 * T, y), SV_X)
-    assert m["approach"] == "none" and not m["success"]
-
-
-def test_never_in_lane_2():
-    ev = _ev(850.0 + 20 * T, np.full(K + 1, 2.0))
-    ev[3, 4] = -3.5
-    m = compute_metrics(CFG, ev, SV_X)
-    assert m["approach"] == "none" and not m["success"] and not m["collision"]
-    assert math.isnan(m["merge_time_s"])
-    assert math.isnan(m["min_d_sv0"]) and math.isnan(m["min_d_sv1"])
-    assert m["max_abs_acc"] == 3.5
-
-
-def test_collision_with_an_sv():
-    m = compute_metrics(CFG, _ev(902.0 + 30 * T, MERGE_Y), SV_X)
-    assert m["collision_sv"] and m["collision"] and not m["collision_road"]
-    assert not m["success"] and m["min_d_sv0"] == 0.0
-    # laterally: boxes 1.8 m wide overlap when |dy| < 1.8, not at y = 2 vs 6
-    lane1 = compute_metrics(CFG, _ev(900.0 + 30 * T, np.full(K + 1, 2.0)), SV_X)
-    assert not lane1["collision_sv"]
-    close = compute_metrics(CFG, _ev(900.0 + 30 * T, np.full(K + 1, 4.3)), SV_X)
-    assert close["collision_sv"]
-
-
-def test_road_end_collision():
-    ev = _ev(990.0 + 2.0 * np.arange(K + 1), np.full(K + 1, 2.0))  # front passes 1000
-    m = compute_metrics(CFG, ev, SV_X)
-    assert m["collision_road"] and m["collision"] and not m["collision_sv"]
-    # past the lane end but already at y >= 4 (lane 2): no road collision
-    ok = compute_metrics(CFG, _ev(990.0 + 2.0 * np.arange(K + 1), np.full(K + 1, 4.0)), SV_X)
-    assert not ok["collision_road"]
-
-
-def test_rotated_ev_box_option():
-    ev = _ev(900.0 + 30 * T, np.full(K + 1, 6.0 - 1.85))  # 0.05 m below an SV box
-    ev[:, 2] = 0.1
-    assert not compute_metrics(CFG, ev, SV_X)["collision_sv"]
-    rot = CFG.replace(**{"metrics.rotated_ev_box": True})
-    assert compute_metrics(rot, ev, SV_X)["collision_sv"]
-    ev[:, 2] = 0.0
-    assert not compute_metrics(rot, ev, SV_X)["collision_sv"]

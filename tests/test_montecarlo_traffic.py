@@ -24,7 +24,8 @@ from mcjax.traffic import make_params
 DIST = builtin_distribution()
 K = 20  # scenario.steps, shortened for speed
 # the follower starts at a time gap of exactly 1.2 s, so both follower rules occur
-CFG = Config().replace(**{"scenario.steps": K, "scenario.sv_x0_m": (812.5, 776.5)})
+# the paper variant: exact fine-grid reachability (Eq. 8) and the worst case mu g
+CFG = Config(variant="paper").replace(**{"scenario.steps": K, "scenario.sv_x0_m": (812.5, 776.5)})
 ARRAYS = ("sv_x", "sv_v", "sv_a", "acc_bounds", "needs_full")
 ONE = ("estimated",)  # fewer policies compile faster where one suffices
 

@@ -1,0 +1,343 @@
+"""Episode metrics: named functions of one episode's log (plus the config), in a registry.
+
+A metric is ``fn(log: EpisodeLog, cfg: Config)`` returning a scalar (one column named after
+the metric), an array f[S] over the SVs (columns ``{name}_sv{s}``) or a dict of columns. The
+built-ins below register themselves the same way a user's metric does::
+
+    from mcjax.metrics import register_metric
+
+    @register_metric("max_abs_steer")
+    def max_abs_steer(log, cfg):
+        return float(abs(log.step["delta"]).max())
+
+A sweep file names extra metrics by ``module:function`` (``metrics = ["mypkg.m:fn"]``); they
+are imported in every worker and appear as columns. The same code computes the metrics of a
+running episode and of a saved trace (:meth:`EpisodeLog.from_trace`), so any metric can be
+recomputed from a trace.
+
+Outcome definitions (spec §1.5, revised), with y_2 the lane-2 centre, l/w the vehicle length
+and width and x_ter the end of lane 1:
+
+- ``success``: (a) the final state is in lane 2, |y - y_2| <= ``metrics.lane2_tol_m``;
+  (b) at no step k = 0..K do the EV and an SV box overlap (|dx| < l and |dy| < w, or the EV
+  box rotated by phi with ``metrics.rotated_ev_box``); (c) the EV never passes x_ter in
+  lane 1: no step has x >= x_ter and y < w_lane, and where x crosses x_ter between two steps
+  the linearly interpolated y is >= w_lane. (c) also catches an EV that merged and steered
+  back below y = w_lane beyond the lane end. ``failure_cause`` is the first failed condition
+  in the order ``collision_sv``, ``lane_end``, ``not_in_lane2`` ("" on success).
+- ``min_d_sv{s}``: the minimum bumper gap |x_EV - x_SV| - l over the steps at which the two
+  boxes overlap laterally (|y_EV - y_SV| < w), NaN if they never do; with ``metrics.gap =
+  "lane2"`` over the steps with the EV in lane 2 instead. Negative in a collision.
+- ``min_box_sv{s}``, ``min_center_sv{s}``: minimum box-to-box and centre distance, all steps.
+- ``merge_time_s``: the first step time with the EV centre at or above the lane border
+  y = w_lane; ``lane2_time_s``: the first in lane 2; ``approach`` at that step: ``ahead`` of
+  every SV, ``after`` every SV or ``between`` (``merge_slot`` = number of SVs ahead).
+- ``max_abs_acc``, ``max_abs_jerk`` (from the states: (a_{k+1} - a_k)/T), ``min_speed``,
+  ``final_speed``; solver counts and per-step wall times.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from mcjax.config import Config, ConfigError
+
+__all__ = [
+    "EpisodeLog",
+    "register_metric",
+    "registered_metrics",
+    "resolve_metric",
+    "compute_metrics",
+    "step_geometry",
+    "box_distance",
+    "FAILURE_CAUSES",
+]
+
+FAILURE_CAUSES = ("collision_sv", "lane_end", "not_in_lane2")
+
+MetricFn = Callable[["EpisodeLog", Config], Any]
+_REGISTRY: dict[str, MetricFn] = {}
+
+
+def register_metric(name: str, fn: MetricFn | None = None):
+    """Register ``fn`` under ``name`` (usable as a decorator). Re-registering a name
+    replaces it (a module reloaded in a worker)."""
+
+    def deco(f: MetricFn) -> MetricFn:
+        _REGISTRY[name] = f
+        return f
+
+    return deco(fn) if fn is not None else deco
+
+
+def registered_metrics() -> list[str]:
+    return list(_REGISTRY)
+
+
+def resolve_metric(spec: str) -> str:
+    """Import a user metric ``module:function`` (registering it under ``function``'s name
+    unless the module registered it itself) and return its registry name."""
+    if ":" not in spec:
+        if spec in _REGISTRY:
+            return spec
+        raise ConfigError(f"metrics = {spec!r}: expected 'module:function'")
+    mod, _, attr = spec.partition(":")
+    try:
+        fn = getattr(importlib.import_module(mod), attr)
+    except (ImportError, AttributeError) as e:
+        raise ConfigError(f"metrics = {spec!r}: cannot import ({type(e).__name__}: {e})"
+                          ) from None
+    if not callable(fn):
+        raise ConfigError(f"metrics = {spec!r}: not a function")
+    for name, f in _REGISTRY.items():
+        if f is fn:
+            return name
+    register_metric(attr, fn)
+    return attr
+
+
+@dataclass(frozen=True, eq=False)
+class EpisodeLog:
+    """One episode as metrics see it. K = planner steps, S = SVs.
+
+    ev: f[K+1, 5] EV states [x, y, phi, v, a] at k = 0..K; sv_x, sv_v: f[K+1, S]; sv_y:
+    f[K+1, S] SV lateral positions; step: per planner call k = 0..K-1 arrays f[K] (``delta``,
+    ``eta``, ``t_decision_ms``, ``t_nmpc_ms``, ``t_step_ms``, ``nmpc_iter``, ``nmpc_success``,
+    ``fallback``, ``qp_infeasible``, ...; a trace's columns).
+    """
+
+    dt: float
+    ev: np.ndarray
+    sv_x: np.ndarray
+    sv_v: np.ndarray
+    sv_y: np.ndarray
+    step: Mapping[str, np.ndarray] = field(default_factory=dict)
+    _geometry: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def n_svs(self) -> int:
+        return self.sv_x.shape[1]
+
+    def geometry(self, cfg: Config) -> dict[str, np.ndarray]:
+        """:func:`step_geometry`, computed once per log and geometry settings."""
+        key = (cfg.vehicle, cfg.metrics, cfg.scenario)
+        if key not in self._geometry:
+            self._geometry[key] = step_geometry(self, cfg)
+        return self._geometry[key]
+
+    @classmethod
+    def from_trace(cls, trace, cfg: Config) -> EpisodeLog:
+        """The log of a saved per-step trace (``mcjax episode --trace-out``, ``--traces``):
+        rows k = 0..K, the last row the final state."""
+        n_sv = 0
+        while f"sv{n_sv}_x" in trace.columns:
+            n_sv += 1
+        ev = trace[["ev_x", "ev_y", "ev_phi", "ev_v", "ev_a"]].to_numpy(float)
+        sv_x = np.stack([trace[f"sv{s}_x"].to_numpy(float) for s in range(n_sv)], axis=1)
+        sv_v = np.stack([trace[f"sv{s}_v"].to_numpy(float) for s in range(n_sv)], axis=1)
+        y2 = cfg.scenario.lane_center_m(1)
+        sv_y = np.stack([trace[f"sv{s}_y"].to_numpy(float) if f"sv{s}_y" in trace
+                         else np.full(len(trace), y2) for s in range(n_sv)], axis=1)
+        body = trace.iloc[:-1]
+        step = {c: body[c].to_numpy() for c in body.columns}
+        return cls(cfg.scenario.dt_s, ev, sv_x, sv_v, sv_y, step)
+
+
+def box_distance(dx, dy, length: float, width: float):
+    """Distance between two axis-aligned length x width boxes whose centres differ by
+    (dx, dy): sqrt(max(|dx| - l, 0)^2 + max(|dy| - w, 0)^2); 0 when they overlap."""
+    ex = np.maximum(np.abs(dx) - length, 0.0)
+    ey = np.maximum(np.abs(dy) - width, 0.0)
+    return np.hypot(ex, ey)
+
+
+def _rotated_overlap(x, y, phi, sx, sy, length, width) -> bool:
+    """Separating-axis test: EV box rotated by phi vs an axis-aligned SV box."""
+    c, s = math.cos(phi), math.sin(phi)
+    hl, hw = length / 2, width / 2
+    corners = np.array([[x + c * a - s * b, y + s * a + c * b]
+                        for a in (-hl, hl) for b in (-hw, hw)])
+    sv = np.array([[sx + a, sy + b] for a in (-hl, hl) for b in (-hw, hw)])
+    for ax in (np.array([1.0, 0.0]), np.array([0.0, 1.0]), np.array([c, s]), np.array([-s, c])):
+        p1, p2 = corners @ ax, sv @ ax
+        if p1.max() <= p2.min() or p2.max() <= p1.min():
+            return False
+    return True
+
+
+def step_geometry(log: EpisodeLog, cfg: Config) -> dict[str, np.ndarray]:
+    """Per-step EV-SV geometry, the trace columns behind the gap and collision metrics.
+
+    Returns f[K+1, S] arrays ``gap`` (bumper gap |dx| - l), ``lat_overlap`` (|dy| < w),
+    ``box`` (box-to-box distance), ``center`` (centre distance), ``overlap`` (box overlap),
+    and f[K+1] ``in_lane2``.
+    """
+    veh = cfg.vehicle
+    x, y = log.ev[:, 0], log.ev[:, 1]
+    dx, dy = x[:, None] - log.sv_x, y[:, None] - log.sv_y
+    lat = np.abs(dy) < veh.width_m
+    if cfg.metrics.rotated_ev_box:
+        phi = log.ev[:, 2]
+        overlap = np.array([[_rotated_overlap(x[k], y[k], phi[k], log.sv_x[k, s],
+                                              log.sv_y[k, s], veh.length_m, veh.width_m)
+                             for s in range(log.n_svs)] for k in range(len(x))],
+                           dtype=bool).reshape(dx.shape)
+    else:
+        overlap = (np.abs(dx) < veh.length_m) & lat
+    return {
+        "gap": np.abs(dx) - veh.length_m,
+        "lat_overlap": lat,
+        "box": box_distance(dx, dy, veh.length_m, veh.width_m),
+        "center": np.hypot(dx, dy),
+        "overlap": overlap,
+        "in_lane2": np.abs(y - cfg.scenario.lane_center_m(1)) <= cfg.metrics.lane2_tol_m,
+    }
+
+
+def lane_end_violation(x: np.ndarray, y: np.ndarray, x_ter: float, y_border: float) -> bool:
+    """Spec §1.5 (c): a step with x >= x_ter and y < y_border, or a crossing of x_ter between
+    two steps where the linearly interpolated y is below y_border."""
+    if np.any((x >= x_ter) & (y < y_border)):
+        return True
+    cross = np.flatnonzero(np.sign(x[:-1] - x_ter) != np.sign(x[1:] - x_ter))
+    for k in cross:
+        f = (x_ter - x[k]) / (x[k + 1] - x[k])
+        if y[k] + f * (y[k + 1] - y[k]) < y_border:
+            return True
+    return False
+
+
+def _first(mask: np.ndarray) -> int:
+    return int(np.argmax(mask)) if mask.any() else -1
+
+
+@register_metric("outcome")
+def outcome(log: EpisodeLog, cfg: Config) -> dict[str, Any]:
+    """success, failure_cause, collision_sv, lane_end, collision (spec §1.5 (a)-(c))."""
+    g = log.geometry(cfg)
+    sc = cfg.scenario
+    hit = bool(g["overlap"].any())
+    end = lane_end_violation(log.ev[:, 0], log.ev[:, 1], sc.x_ter_m, sc.lane_width_m)
+    in2 = bool(g["in_lane2"][-1])
+    cause = ("collision_sv" if hit else "lane_end" if end else "" if in2 else "not_in_lane2")
+    return {"success": cause == "", "failure_cause": cause, "collision_sv": hit,
+            "lane_end": end, "collision": hit or end}
+
+
+@register_metric("approach")
+def approach(log: EpisodeLog, cfg: Config) -> dict[str, Any]:
+    """approach / merge_slot at the first step in lane 2; merge and lane-2 arrival times."""
+    g = log.geometry(cfg)
+    first = _first(g["in_lane2"])
+    cross = _first(log.ev[:, 1] >= cfg.scenario.lane_width_m)
+    out: dict[str, Any] = {
+        "merge_time_s": cross * log.dt if cross >= 0 else math.nan,
+        "lane2_time_s": first * log.dt if first >= 0 else math.nan,
+    }
+    if first < 0:
+        out.update(approach="none", merge_slot=-1)
+        return out
+    xe, xs = log.ev[first, 0], log.sv_x[first]
+    ahead = int(np.sum(xs > xe))  # SVs ahead of the EV when it arrives in lane 2
+    out["merge_slot"] = ahead
+    out["approach"] = ("ahead" if ahead == 0 else "after" if xe < xs.min() else "between")
+    return out
+
+
+def _masked_min(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Column-wise minimum of f[K+1, S] ``values`` over ``mask``; NaN where empty."""
+    v = np.where(mask, values, np.inf).min(axis=0)
+    return np.where(mask.any(axis=0), v, np.nan)
+
+
+@register_metric("min_d")
+def min_d(log: EpisodeLog, cfg: Config) -> np.ndarray:
+    """Minimum bumper gap per SV over the laterally overlapping steps (or the in-lane-2
+    steps with ``metrics.gap = "lane2"``), f[S]."""
+    g = log.geometry(cfg)
+    mask = g["lat_overlap"] if cfg.metrics.gap == "overlap" else np.broadcast_to(
+        g["in_lane2"][:, None], g["gap"].shape)
+    return _masked_min(g["gap"], mask)
+
+
+@register_metric("min_box")
+def min_box(log: EpisodeLog, cfg: Config) -> np.ndarray:
+    return log.geometry(cfg)["box"].min(axis=0)
+
+
+@register_metric("min_center")
+def min_center(log: EpisodeLog, cfg: Config) -> np.ndarray:
+    return log.geometry(cfg)["center"].min(axis=0)
+
+
+@register_metric("motion")
+def motion(log: EpisodeLog, cfg: Config) -> dict[str, float]:
+    v, a = log.ev[:, 3], log.ev[:, 4]
+    jerk = np.diff(a) / log.dt
+    return {"max_abs_acc": float(np.max(np.abs(a))),
+            "max_abs_jerk": float(np.max(np.abs(jerk))) if jerk.size else 0.0,
+            "min_speed": float(v.min()), "final_speed": float(v[-1])}
+
+
+def _col(log: EpisodeLog, name: str, default: float = 0.0) -> np.ndarray:
+    k = log.ev.shape[0] - 1
+    v = log.step.get(name)
+    return np.full(k, default) if v is None else np.asarray(v)
+
+
+@register_metric("solver")
+def solver(log: EpisodeLog, cfg: Config) -> dict[str, Any]:
+    """Solver outcomes over the planner calls."""
+    ok = _col(log, "nmpc_success", True).astype(bool)
+    fb = np.asarray([str(f) if f is not None else "" for f in _col(log, "fallback", "")])
+    fb = np.where(fb == "nan", "", fb)
+    it = _col(log, "nmpc_iter", 0).astype(float)
+    return {"qp_infeasible": int(_col(log, "qp_infeasible", 0).astype(float).sum()),
+            "nmpc_failures": int((~ok).sum()),
+            "fallbacks": int(((fb != "") & (fb != "relaxed")).sum()),
+            "relaxed_steps": int((fb == "relaxed").sum()),
+            "nmpc_iter_mean": float(it.mean()) if it.size else math.nan,
+            "steps": int(log.ev.shape[0] - 1)}
+
+
+@register_metric("timing")
+def timing(log: EpisodeLog, cfg: Config) -> dict[str, float]:
+    """Per-step wall times [ms]: decision layer, NMPC and their sum (Table IV)."""
+    dec, mpc = _col(log, "t_decision_ms").astype(float), _col(log, "t_nmpc_ms").astype(float)
+    out = {}
+    for part, v in (("decision", dec), ("nmpc", mpc), ("step", dec + mpc)):
+        out[f"{part}_ms_mean"] = float(v.mean()) if v.size else math.nan
+        out[f"{part}_ms_max"] = float(v.max()) if v.size else math.nan
+        out[f"{part}_ms_std"] = float(v.std()) if v.size else math.nan
+    return out
+
+
+BUILTIN = tuple(_REGISTRY)
+
+
+def _columns(name: str, value: Any, n_svs: int) -> dict[str, Any]:
+    if isinstance(value, Mapping):
+        return dict(value)
+    arr = np.asarray(value)
+    if arr.ndim == 1 and arr.shape[0] == n_svs and not isinstance(value, (str, bytes)):
+        return {f"{name}_sv{s}": float(arr[s]) if arr.dtype.kind == "f" else arr[s].item()
+                for s in range(n_svs)}
+    if arr.ndim == 0:
+        return {name: value.item() if hasattr(value, "item") else value}
+    raise ValueError(f"metric {name!r}: returned shape {arr.shape}; expected a scalar, f[S] "
+                     f"with S = {n_svs} or a dict")
+
+
+def compute_metrics(log: EpisodeLog, cfg: Config, names: tuple[str, ...] | None = None
+                    ) -> dict[str, Any]:
+    """Every registered metric (or ``names``) of one episode, as flat columns."""
+    out: dict[str, Any] = {}
+    for name in names if names is not None else tuple(_REGISTRY):
+        out.update(_columns(name, _REGISTRY[name](log, cfg), log.n_svs))
+    return out
