@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test test-all run bench lint clean
+.PHONY: venv test test-all run bench lint clean reproduction
 
 venv: $(STAMP)
 
@@ -23,6 +23,15 @@ test-all: $(STAMP)
 
 run: $(STAMP)
 	$(BIN)/mcjax run sweeps/demo.toml --out results/demo --overwrite
+
+# docs/reproduction.md: Table III (300 episodes x 3 planners) in each variant, then the page
+REPRO := results/reproduction
+reproduction: $(STAMP)
+	for v in code reference paper; do \
+	  $(BIN)/mcjax run sweeps/table3.toml --out $(REPRO)/$$v --set variant=$$v --overwrite --quiet \
+	    > /dev/null || exit 1; done
+	$(BIN)/python analysis/reproduction.py --code $(REPRO)/code --reference $(REPRO)/reference \
+	  --paper $(REPRO)/paper --out docs/reproduction.md
 
 bench: $(STAMP)
 	$(BIN)/mcjax bench traffic

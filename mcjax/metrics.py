@@ -28,7 +28,8 @@ and width and x_ter the end of lane 1:
 - ``min_d_sv{s}``: the minimum bumper gap |x_EV - x_SV| - l over the steps at which the two
   boxes overlap laterally (|y_EV - y_SV| < w), NaN if they never do; with ``metrics.gap =
   "lane2"`` over the steps with the EV in lane 2 instead. Negative in a collision.
-- ``min_box_sv{s}``, ``min_center_sv{s}``: minimum box-to-box and centre distance, all steps.
+- ``min_d_lane2_sv{s}``: the same over the in-lane-2 steps, whatever ``metrics.gap`` says;
+  ``min_box_sv{s}``, ``min_center_sv{s}``: minimum box-to-box and centre distance, all steps.
 - ``merge_time_s``: the first step time with the EV centre at or above the lane border
   y = w_lane; ``lane2_time_s``: the first in lane 2; ``approach`` at that step: ``ahead`` of
   every SV, ``after`` every SV or ``between`` (``merge_slot`` = number of SVs ahead).
@@ -261,9 +262,17 @@ def min_d(log: EpisodeLog, cfg: Config) -> np.ndarray:
     """Minimum bumper gap per SV over the laterally overlapping steps (or the in-lane-2
     steps with ``metrics.gap = "lane2"``), f[S]."""
     g = log.geometry(cfg)
-    mask = g["lat_overlap"] if cfg.metrics.gap == "overlap" else np.broadcast_to(
-        g["in_lane2"][:, None], g["gap"].shape)
-    return _masked_min(g["gap"], mask)
+    if cfg.metrics.gap == "lane2":
+        return min_d_lane2(log, cfg)
+    return _masked_min(g["gap"], g["lat_overlap"])
+
+
+@register_metric("min_d_lane2")
+def min_d_lane2(log: EpisodeLog, cfg: Config) -> np.ndarray:
+    """The first reading of §1.5 whatever ``metrics.gap`` says: the minimum bumper gap over
+    the steps with the EV in lane 2, f[S] (NaN if it never is)."""
+    g = log.geometry(cfg)
+    return _masked_min(g["gap"], np.broadcast_to(g["in_lane2"][:, None], g["gap"].shape))
 
 
 @register_metric("min_box")

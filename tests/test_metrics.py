@@ -68,6 +68,7 @@ def test_closest_approach_mid_lane_change_counts():
     lane2 = compute_metrics(log, CFG.replace(**{"metrics.gap": "lane2"}))
     assert lane2["min_d_sv0"] == pytest.approx(_gap_by_definition(x, y, SV_X, in2)[0])
     assert lane2["min_d_sv0"] == pytest.approx(2.2)  # from k = 7 on: it skips k = 6
+    assert m["min_d_lane2_sv0"] == lane2["min_d_sv0"]  # reported beside the default
     assert m["success"] and m["failure_cause"] == "" and m["approach"] == "ahead"
 
 
