@@ -16,7 +16,9 @@ from mcjax.stats import metrics3  # noqa: E402
 
 ap = argparse.ArgumentParser(description=__doc__)
 ap.add_argument("out_dir")
-ap.add_argument("--out", default=None, help="file prefix (default DIR/convergence)")
+ap.add_argument("--out", default=None,
+                help="file prefix: writes PREFIX.png and PREFIX.pdf (default DIR/convergence); "
+                     "a name ending in .svg/.png/.pdf writes that file only")
 a = ap.parse_args()
 df = mcjax.load(a.out_dir)
 key = "estimation.initial_size"
@@ -40,6 +42,8 @@ axes[-1].set_xlabel("|I_0| (initial information-set size)")
 fig.suptitle("proposed planner vs |I_0| (success rate annotated)", fontsize=10)
 fig.tight_layout()
 prefix = Path(a.out) if a.out else Path(a.out_dir) / "convergence"
-for ext in (".png", ".pdf"):
-    save_figure(fig, prefix.with_suffix(ext))
-print(f"wrote {prefix}.png and {prefix}.pdf")
+files = [prefix] if prefix.suffix in (".svg", ".png", ".pdf") else [
+    prefix.with_name(prefix.name + ext) for ext in (".png", ".pdf")]
+for f in files:
+    save_figure(fig, f)
+print("wrote " + " and ".join(map(str, files)))

@@ -64,7 +64,7 @@ def _row_sentence(planner: str, variant: str, g: pd.DataFrame, paper: pd.Series,
     out = []
     ps = paper.get("success_rate")
     if isinstance(ps, float) and math.isfinite(ps):
-        inside = lo <= ps <= hi
+        inside = lo - 1e-9 <= ps <= hi + 1e-9  # Wilson's 1.0 is 1 - 1e-16 in floats
         out.append(f"success {100 * k / n:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] "
                    f"{'agrees with' if inside else 'differs from'} the paper's {100 * ps:.0f} %")
     ok = g[g["success"]]
@@ -111,7 +111,7 @@ def main() -> None:
     paper = pd.read_csv(HERE / "paper_table3.csv", comment="#").set_index("planner")
     quoted = pd.read_csv(HERE / "paper_table3.csv", comment="#", dtype=str).set_index("planner")
     runs = {v: _read(getattr(a, v)) for v in VARIANTS}
-    for v, (df, man) in runs.items():
+    for v, (_, man) in runs.items():
         if man["points"][0]["config"]["variant"] != v:
             raise SystemExit(f"--{v}: that directory ran variant "
                              f"{man['points'][0]['config']['variant']!r}")

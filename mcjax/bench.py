@@ -144,7 +144,7 @@ def bench_step(cfg: Config, planners=("proposed", "dmpc", "rmpc", "ia-bmpc"),
     return out
 
 
-def bench_sweep(episodes: int = 24, dask: bool = True) -> dict:
+def bench_sweep(episodes: int = 24, dask: bool = True, steps: int | None = None) -> dict:
     """The same small sweep with 1 and 2 process workers (and Dask LocalCluster with 2).
     Wall times include starting the executor (pool or cluster), not the JAX compilation."""
     import tempfile
@@ -152,8 +152,9 @@ def bench_sweep(episodes: int = 24, dask: bool = True) -> dict:
     from mcjax.study import run_study
     from mcjax.sweep import from_data
 
+    base = {"scenario": {"steps": steps}} if steps else {}
     sw = from_data({"name": "bench", "planners": ["proposed", "dmpc", "rmpc"],
-                    "episodes": episodes, "seed": 11})
+                    "episodes": episodes, "seed": 11, "base": base})
     n = len(sw.planners) * episodes
     from mcjax.montecarlo import POLICIES, traffic_for_episodes
 

@@ -64,7 +64,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mcjax.config import Config, ConfigError
+from mcjax.config import Config
 from mcjax.dynamics import ev_step_casadi
 from mcjax.nmpc import (
     RETRY_MAX_ITER,
@@ -367,7 +367,8 @@ class BranchNMPC:
         nlp = {"x": w, "p": p, "f": cost, "g": ca.vertcat(*g)}
         # always IPOPT: the branches share u_0, so the NLP is a tree, not fatrop's chain
         self._nlp = nlp
-        self.solver = ca.nlpsol("ia_bmpc", "ipopt", nlp, ipopt_options(c, c.warm_start == "shift"))
+        self.solver = ca.nlpsol("ia_bmpc", "ipopt", nlp,
+                                ipopt_options(cfg, c.warm_start == "shift"))
         self._cold_solver = None  # built on the first retry (cold options, bounded effort)
         self.nw = nw
         self._w_idx = w_idx
@@ -482,7 +483,7 @@ class BranchNMPC:
                 import casadi as ca
 
                 self._cold_solver = ca.nlpsol("ia_bmpc_cold", "ipopt", self._nlp, ipopt_options(
-                    self.cfg.nmpc, False, min(self.cfg.nmpc.max_iter, RETRY_MAX_ITER)))
+                    self.cfg, False, min(self.cfg.nmpc.max_iter, RETRY_MAX_ITER)))
             sol2, st2, wall2 = self._call(args, self._cold_solver)
             st2 = {**st2, "iter_count": max(int(st.get("iter_count", 0)), 0)
                    + int(st2.get("iter_count", 0))}
@@ -545,10 +546,6 @@ class BranchPlanner:
     """IA-BMPC (spec §7): mode prediction + the branch NMPC; the target lane is always 2."""
 
     def __init__(self, cfg: Config, spec: PlannerSpec, n_svs: int):
-        if cfg.nmpc.horizon > cfg.scenario.horizon:
-            raise ConfigError(f"nmpc.horizon = {cfg.nmpc.horizon}: ia-bmpc needs it <= "
-                              f"scenario.horizon = {cfg.scenario.horizon} (the SV modes' "
-                              "prediction)")
         self.cfg, self.spec, self.n_svs = cfg, spec, n_svs
         self.nmpc = BranchNMPC(cfg, n_svs)
         self.names = branch_names(n_svs)

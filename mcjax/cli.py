@@ -1,13 +1,21 @@
-"""The ``mcjax`` command line (click: subcommands, typed options and help for free)."""
+"""The ``mcjax`` command line (click: subcommands, typed options and help for free).
+
+Every input error is one line ``mcjax: error: ...`` naming the field and the value, exit
+code 2. Ctrl-C and SIGTERM stop a run cleanly at the next safe point (workers stopped, rows
+written so far kept, ``--resume`` continues): exit codes 130 and 143; a second one exits at
+once.
+"""
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 
 import click
 
-from mcjax.config import ConfigError, load_config, parse_override, to_toml
+from mcjax.config import MAX_EPISODES, MAX_SEED, ConfigError, load_config, parse_override, to_toml
+from mcjax.executors import Terminated, install_signal_handlers
 
 
 def _overrides(sets: tuple[str, ...]) -> dict:
@@ -24,13 +32,38 @@ def _fail(msg: str) -> None:
 
 
 class _Group(click.Group):
-    """Turns configuration and input errors into one clear line and exit code 2."""
+    """Turns configuration and input errors into one clear line and exit code 2, and an
+    interruption into one line and exit code 130 (Ctrl-C) or 143 (SIGTERM)."""
+
+    def main(self, *args, **kwargs):
+        """Click's own usage errors (a bad option value) as one line too."""
+        install_signal_handlers()
+        try:
+            return super().main(*args, standalone_mode=False, **kwargs)
+        except click.exceptions.Exit as e:
+            sys.exit(e.exit_code)
+        except click.Abort:
+            sys.exit(130)
+        except click.ClickException as e:
+            _fail(e.format_message().replace("\n", " "))
 
     def invoke(self, ctx):
+        from mcjax.executors import ExecutorError
+        from mcjax.io import OutputError
+
         try:
             return super().invoke(ctx)
-        except (ConfigError, FileNotFoundError) as e:
+        except (ConfigError, FileNotFoundError, OutputError, ExecutorError) as e:
             _fail(str(e))
+        except KeyboardInterrupt as e:
+            term = isinstance(e, Terminated)
+            click.echo(f"mcjax: {'terminated' if term else 'interrupted'}; rows written so far "
+                       "are kept (mcjax run --resume continues)", err=True)
+            sys.stderr.flush()
+            sys.stdout.flush()
+            # skip interpreter finalisation: JAX/XLA threads may still be compiling, and
+            # tearing them down mid-compile can crash the process
+            os._exit(143 if term else 130)
 
 
 @click.group(cls=_Group)
@@ -85,6 +118,16 @@ def traffic_cmd(path, episodes, sets):
         click.echo(f"  occupancy {pol:>10}: mean width at the horizon end {width.mean():7.2f} m")
 
 
+SUFFIXES = {"--trace-out": (".parquet", ".csv"), "--plot": (".png", ".pdf", ".svg")}
+
+
+def _check_suffix(opt: str, path: str) -> None:
+    from pathlib import Path
+
+    if Path(path).suffix not in SUFFIXES[opt]:
+        raise ConfigError(f"{opt} {path!r}: must end in {' or '.join(SUFFIXES[opt])}")
+
+
 def _write_table(df, path: str) -> None:
     """Write a DataFrame as .parquet or .csv atomically (temp file + rename)."""
     from pathlib import Path
@@ -92,8 +135,6 @@ def _write_table(df, path: str) -> None:
     from mcjax.io import atomic_write
 
     p = Path(path)
-    if p.suffix not in (".parquet", ".csv"):
-        raise ConfigError(f"--trace-out {path!r}: must end in .parquet or .csv")
     if p.suffix == ".csv":
         atomic_write(p, lambda t: df.to_csv(t, index=False))
     else:
@@ -104,8 +145,9 @@ def _write_table(df, path: str) -> None:
 @click.option("--config", "config_path", type=click.Path(dir_okay=False),
               help="Config or sweep file (a sweep's base config is used).")
 @click.option("--planner", default="proposed", show_default=True)
-@click.option("--seed", type=click.IntRange(min=0), default=None, help="Master seed (run.seed).")
-@click.option("--index", type=click.IntRange(min=0), default=0, show_default=True,
+@click.option("--seed", type=click.IntRange(0, MAX_SEED), default=None,
+              help="Master seed (run.seed).")
+@click.option("--index", type=click.IntRange(0, MAX_EPISODES - 1), default=0, show_default=True,
               help="Episode index: its traffic is fold_in(PRNGKey(seed), index).")
 @click.option("--replay", type=click.Path(dir_okay=False), default=None,
               help="Drive the SVs by a recorded file (t, sv, x, v[, a]) instead.")
@@ -118,6 +160,7 @@ def episode_cmd(config_path, planner, seed, index, replay, sets, trace_out, plot
     import math
 
     from mcjax.episode import read_replay, run_episode
+    from mcjax.io import check_writable
     from mcjax.montecarlo import episode_slice, traffic_batch, traffic_from_record
     from mcjax.planners import get_spec
 
@@ -129,6 +172,10 @@ def episode_cmd(config_path, planner, seed, index, replay, sets, trace_out, plot
         spec = get_spec(planner)
     except KeyError as e:
         raise ConfigError(str(e.args[0])) from None
+    for opt, path in (("--trace-out", trace_out), ("--plot", plot_path)):
+        if path:  # before any work: an unwritable target fails now, not after the episode
+            _check_suffix(opt, path)
+            check_writable(path, opt)
     if replay:
         sv_x, sv_v, sv_a = read_replay(replay, cfg.scenario.dt_s)
         cfg = cfg.replace(**{"scenario.steps": int(sv_a.shape[0]),
@@ -180,7 +227,6 @@ def run_cmd(sweep_path, out_dir, episodes, executor, workers, scheduler, dask_lo
     """Run the study SWEEP_PATH into --out, then print its Table-III summary and draw it."""
     from pathlib import Path
 
-    from mcjax.io import OutputError
     from mcjax.report import summary_figure
     from mcjax.stats import render, table3
     from mcjax.study import run_study
@@ -189,11 +235,8 @@ def run_cmd(sweep_path, out_dir, episodes, executor, workers, scheduler, dask_lo
     if scheduler or dask_local:
         executor = "dask"
     sw = load_sweep(sweep_path, episodes, _overrides(sets))
-    try:
-        df = run_study(sw, out_dir, executor, workers, scheduler, dask_local, resume, overwrite,
-                       traces, fmt, quiet)
-    except OutputError as e:
-        raise ConfigError(str(e)) from None
+    df = run_study(sw, out_dir, executor, workers, scheduler, dask_local, resume, overwrite,
+                   traces, fmt, quiet)
     click.echo(render(table3(df), "markdown", "3"))
     summary_figure(df, Path(out_dir) / "summary.png")
     click.echo(f"wrote {out_dir}/episodes/ ({len(df)} rows), manifest.json, summary.png")
@@ -208,16 +251,25 @@ def run_cmd(sweep_path, out_dir, episodes, executor, workers, scheduler, dask_lo
               help="Paired differences A - B on the same episodes.")
 def report_cmd(out_dir, fmt, table, compare):
     """Print a study's Table III (or IV) with confidence intervals."""
-    from mcjax.io import OutputError, load
+    from mcjax.io import load, read_manifest
     from mcjax.stats import paired, render, table3, table4
 
-    try:
-        df = load(out_dir)
-    except OutputError as e:
-        raise ConfigError(str(e)) from None
+    man = read_manifest(out_dir) or {}
+    df = load(out_dir)
+    if man.get("status") != "complete":
+        total = man.get("counts", {}).get("total", "?")
+        click.echo(f"note: this run is not complete (status {man.get('status', 'unknown')}, "
+                   f"{len(df)} of {total} episodes); the table covers the rows so far")
     if df.empty:
         raise ConfigError(f"{out_dir!r}: no episode rows yet")
     if compare:
+        known = sorted(set(df["planner"]))
+        for p in compare:
+            if p not in known:
+                raise ConfigError(f"--compare {p!r}: no such planner in this run "
+                                  f"(it has {', '.join(known)})")
+        if compare[0] == compare[1]:
+            raise ConfigError(f"--compare {compare[0]!r} {compare[1]!r}: two different planners")
         click.echo(render(paired(df, *compare), fmt, "paired"))
         return
     t = table3(df) if table == "3" else table4(df)
@@ -291,13 +343,15 @@ def bench_step_cmd(episodes, planners, as_json, sets):
 
 @bench.command("sweep")
 @click.option("--episodes", type=click.IntRange(min=1), default=24, show_default=True)
+@click.option("--steps", type=click.IntRange(min=1), default=None,
+              help="Planner steps per episode (default: the scenario's 51; a smoke test).")
 @click.option("--no-dask", is_flag=True)
 @click.option("--json", "as_json", is_flag=True, help="End with one JSON line of the figures.")
-def bench_sweep_cmd(episodes, no_dask, as_json):
+def bench_sweep_cmd(episodes, steps, no_dask, as_json):
     """The same small sweep with 1 and 2 workers (and Dask with 2): episodes/s, speed-ups."""
     from mcjax.bench import bench_sweep
 
-    r = bench_sweep(episodes, not no_dask)
+    r = bench_sweep(episodes, not no_dask, steps)
     for k, v in r.items():
         if isinstance(v, dict):
             click.echo(f"  {k:12s} {v['episodes_per_s']:8.2f} episodes/s ({v['wall_s']} s, "

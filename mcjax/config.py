@@ -340,12 +340,16 @@ class MetricsConfig:
 
 @dataclass(frozen=True)
 class RunConfig:
-    seed: int = 0
+    seed: int = 0  # master seed: episode i's key is fold_in(PRNGKey(seed), i)
     chunk_size: int = 1024  # episodes per vmapped traffic call
+    # wall-clock limit of one episode [s]; past it the episode is recorded as failed
+    # (cause episode_timeout). 0 = no limit
+    episode_timeout_s: float = 600.0
 
     def __post_init__(self) -> None:
-        _check(self.seed >= 0, "run.seed", self.seed, "must be >= 0")
+        _check(0 <= self.seed <= MAX_SEED, "run.seed", self.seed, f"must be in 0..{MAX_SEED}")
         _check(self.chunk_size >= 1, "run.chunk_size", self.chunk_size, "must be >= 1")
+        _nonneg("run.episode_timeout_s", self.episode_timeout_s)
 
 
 @dataclass(frozen=True)
@@ -390,8 +394,40 @@ class Config:
         return from_dict(apply_overrides(explicit_dict(self), dotted))
 
 
+# JAX's PRNGKey takes a signed 64-bit seed; fold_in takes the episode index as uint32
+MAX_SEED = 2**63 - 1
+MAX_EPISODES = 2**32
+# IPOPT's linear solvers (MUMPS ships with CasADi; the HSL ones need libhsl)
+LINEAR_SOLVERS = ("mumps", "ma27", "ma57", "ma77", "ma86", "ma97", "pardiso", "pardisomkl",
+                  "spral")
+
+
 def _cross_check(cfg: Config) -> None:
-    """Relations between fields, checked before any work."""
+    """Every number finite, and the relations between fields, checked before any work."""
+    for key, v in _flatten(to_dict(cfg)).items():
+        for x in v if isinstance(v, list) else [v]:
+            if isinstance(x, float) and not math.isfinite(x):
+                _fail(key, v, "must be finite")
+    sc, nm, veh = cfg.scenario, cfg.nmpc, cfg.vehicle
+    _check(nm.horizon <= sc.horizon, "nmpc.horizon", nm.horizon,
+           f"must be <= scenario.horizon = {sc.horizon} (the occupancies it avoids)")
+    _check(nm.linear_solver in LINEAR_SOLVERS, "nmpc.linear_solver", nm.linear_solver,
+           f"unknown; IPOPT's are {list(LINEAR_SOLVERS)}")
+    w = sc.lane_width_m
+    _check(w < nm.y_max_m <= 2 * w, "nmpc.y_max_m", nm.y_max_m,
+           f"must lie in lane 2, ({w}, {2 * w}]")
+    _check(0 <= nm.lane_margin_m < w, "nmpc.lane_margin_m", nm.lane_margin_m,
+           f"must be in [0, lane width {w})")
+    _check(nm.lane2_lock_m >= 0, "nmpc.lane2_lock_m", nm.lane2_lock_m, "must be >= 0")
+    xs = sc.sv_x0_m
+    for s in range(1, len(xs)):
+        _check(xs[s] <= xs[s - 1] - veh.length_m, "scenario.sv_x0_m", list(xs),
+               f"SV {s} must be at least a vehicle length ({veh.length_m} m) behind SV {s - 1} "
+               "(SV 0 leads, each SV follows the one before it)")
+    _check(sc.ev_init[3] >= 0, "scenario.ev_init", list(sc.ev_init), "speed must be >= 0")
+    if cfg.reachability.method == "coarse_spline":
+        _check(cfg.reachability.coarse_steps <= sc.horizon, "reachability.coarse_steps",
+               cfg.reachability.coarse_steps, f"must be <= scenario.horizon = {sc.horizon}")
 
 
 # The spec's §9 table (revised): what each variant sets on top of the dataclass defaults,
@@ -594,6 +630,11 @@ def read_toml(path: str | Path) -> dict[str, Any]:
             return tomllib.load(fh)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"config file {str(p)!r}: malformed TOML: {e}") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"config file {str(p)!r}: not a UTF-8 text file (byte "
+                          f"{e.start}: {e.reason})") from None
+    except OSError as e:
+        raise ConfigError(f"config file {str(p)!r}: unreadable ({e.strerror})") from None
 
 
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:

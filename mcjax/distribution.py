@@ -33,6 +33,11 @@ __all__ = [
 ]
 
 BUILTIN_FILE = "highd_acceleration_cdf.csv"
+# Physically meaningful accelerations: tyres give about 1 g; 3 g bounds any road vehicle.
+MAX_ABS_ACC = 30.0  # [m/s^2]
+# A CDF table must cover the distribution: its last value >= 1 - CDF_COVER (the highD table
+# ends at 0.9999968).
+CDF_COVER = 1e-3
 
 
 class DistributionError(ConfigError):
@@ -89,6 +94,15 @@ def _validate(xi: np.ndarray, cdf: np.ndarray, source: str) -> Distribution:
         i = 0 if cdf[0] < 0 else cdf.size - 1
         raise DistributionError(
             f"distribution {source}: cdf[{i}] = {float(cdf[i])!r}: cdf must lie within [0, 1]")
+    if cdf[-1] < 1 - CDF_COVER:  # the grid must cover the distribution
+        raise DistributionError(
+            f"distribution {source}: cdf[{cdf.size - 1}] = {float(cdf[-1])!r}: the CDF must "
+            f"reach 1 (within {CDF_COVER})")
+    big = np.flatnonzero(np.abs(xi) > MAX_ABS_ACC)
+    if big.size:
+        raise DistributionError(
+            f"distribution {source}: xi[{big[0]}] = {float(xi[big[0]])!r}: accelerations must "
+            f"lie within ±{MAX_ABS_ACC} m/s² (physically meaningful)")
     return Distribution(xi=xi.astype(np.float64), cdf=cdf.astype(np.float64), source=source)
 
 
@@ -125,9 +139,9 @@ def load_cdf_csv(path: str | Path) -> Distribution:
         raise DistributionError(
             f"distribution {src}: header {header!r}: needs columns 'xi' and 'cdf'") from None
     for n, r in enumerate(rows):
-        if len(r) <= max(ix, ic):
-            raise DistributionError(f"distribution {src}: row {n + 2} = {','.join(r)!r}: "
-                                    f"needs {len(header)} cells like the header")
+        if len(r) != len(header):
+            raise DistributionError(f"distribution {src}: row {n + 2} = {','.join(r)!r}: has "
+                                    f"{len(r)} cells, the header {len(header)}")
     xi = np.array([_to_float(r[ix], src, "xi", n + 2) for n, r in enumerate(rows)])
     cdf = np.array([_to_float(r[ic], src, "cdf", n + 2) for n, r in enumerate(rows)])
     return _validate(xi, cdf, src)
@@ -143,6 +157,10 @@ def load_samples_csv(path: str | Path) -> Distribution:
     src = str(p)
     first = header[0]
     values = [] if not _isnum(first) else [float(first)]
+    for n, r in enumerate(rows):
+        if len(r) != len(header):
+            raise DistributionError(f"distribution {src}: row {n + 2} = {','.join(r)!r}: has "
+                                    f"{len(r)} cells, the first row {len(header)}")
     values += [_to_float(r[0], src, "sample", n + 2) for n, r in enumerate(rows)]
     a = np.asarray(values, dtype=np.float64)
     if a.size and not np.all(np.isfinite(a)):

@@ -24,11 +24,12 @@ import pandas as pd
 
 from mcjax.config import Config, ConfigError
 from mcjax.dynamics import ev_step
+from mcjax.executors import check_stop
 from mcjax.metrics import EpisodeLog, compute_metrics
 from mcjax.planners import build_planner, get_spec
 
-__all__ = ["EpisodeResult", "run_episode", "read_replay", "ReplayError", "episode_log",
-           "STEP_COLUMNS"]
+__all__ = ["EpisodeResult", "run_episode", "read_replay", "ReplayError", "EpisodeTimeout",
+           "episode_log", "STEP_COLUMNS"]
 
 # per planner call, in every trace and behind the solver/timing metrics
 STEP_COLUMNS = ("delta", "eta", "nmpc_success", "nmpc_status", "nmpc_iter", "fallback",
@@ -37,6 +38,14 @@ STEP_COLUMNS = ("delta", "eta", "nmpc_success", "nmpc_status", "nmpc_iter", "fal
 
 class ReplayError(ConfigError):
     """A replay file that cannot be used."""
+
+
+class EpisodeTimeout(RuntimeError):
+    """The episode ran past ``run.episode_timeout_s``."""
+
+
+# physically meaningful values of a recorded SV (positions along a road of <= 100 km)
+REPLAY_RANGES = {"t": (0.0, 1e5), "x": (-1e5, 1e5), "v": (-100.0, 150.0), "a": (-30.0, 30.0)}
 
 
 @dataclass
@@ -66,8 +75,14 @@ def run_episode(cfg: Config, planner: str, traffic, planner_obj=None,
     ev[0] = cfg.scenario.ev_init
     cols: dict[str, list] = {c: [] for c in STEP_COLUMNS}
     infos: list[dict] = []
+    limit = cfg.run.episode_timeout_s
+    start = time.perf_counter()
     for k in range(k_steps):
+        check_stop()  # a Ctrl-C of the command line, acted upon between steps
         t0 = time.perf_counter()
+        if limit > 0 and t0 - start > limit:
+            raise EpisodeTimeout(f"{t0 - start:.1f} s > run.episode_timeout_s = {limit:g} s "
+                                 f"before step {k} of {k_steps}")
         plan = obj.plan(ev[k], sv_x[k], sv_v[k], occ[k] if occ is not None else None)
         res = plan.nmpc
         if cfg.nmpc.advance == "prediction":
@@ -146,6 +161,22 @@ def read_replay(path: str | Path, dt: float) -> tuple[np.ndarray, np.ndarray, np
             i = int(np.flatnonzero(bad.to_numpy())[0])
             raise ReplayError(f"replay file {str(p)!r}: {c} at row {i + 2} = {df[c].iloc[i]!r}: "
                               "must be a finite number")
+    sv = pd.to_numeric(df["sv"], errors="coerce")
+    bad = sv.isna() | (sv != np.round(sv))
+    if bad.any():
+        i = int(np.flatnonzero(bad.to_numpy())[0])
+        raise ReplayError(f"replay file {str(p)!r}: sv at row {i + 2} = {df['sv'].iloc[i]!r}: "
+                          "must be an integer SV index")
+    df = df.assign(sv=sv.astype(int))
+    for c, (lo, hi) in REPLAY_RANGES.items():
+        if c not in df.columns:
+            continue
+        vals = pd.to_numeric(df[c], errors="coerce")
+        out = (vals < lo) | (vals > hi)
+        if out.any():
+            i = int(np.flatnonzero(out.to_numpy())[0])
+            raise ReplayError(f"replay file {str(p)!r}: {c} at row {i + 2} = {vals.iloc[i]!r}: "
+                              f"must lie within [{lo:g}, {hi:g}] (physically meaningful)")
     svs = sorted(int(v) for v in df["sv"].unique())
     if svs != list(range(len(svs))):
         raise ReplayError(f"replay file {str(p)!r}: sv = {svs}: must be 0..S-1")

@@ -6,11 +6,23 @@ process builds its CasADi solvers once per (config, planner) and keeps them (a p
 cache filled by the initializer and on first use). A crashed solver in one episode becomes
 that episode's failure row; a worker process that dies (e.g. SIGKILL) is detected, its
 in-flight tasks are retried once and then recorded as failed with the reason.
+
+Episode time limit (``run.episode_timeout_s``): the episode loop checks it between steps,
+and in pool workers a watchdog thread ends the process if a single solver call overruns it
+by a grace period (a C call cannot be interrupted); that episode is then recorded as failed
+with cause ``episode_timeout``, not retried. Pool workers ignore Ctrl-C (the main process
+stops them) and die with the main process (Linux ``PR_SET_PDEATHSIG``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
+import os
+import signal
+import tempfile
+import threading
+import time
 import traceback
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -19,7 +31,39 @@ from types import SimpleNamespace
 from typing import Any
 
 __all__ = ["run_task", "failure_row", "SerialExecutor", "ProcessExecutor", "DaskExecutor",
-           "make_executor"]
+           "ExecutorError", "make_executor"]
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM: stops a run like Ctrl-C does."""
+
+
+_STOP: dict[str, int | None] = {"signal": None}
+
+
+def install_signal_handlers() -> None:
+    """For the command line: Ctrl-C and SIGTERM request a clean stop, acted upon at the next
+    safe point (:func:`check_stop`: between tasks and episode steps, while waiting for
+    workers). Raising from the handler itself is not safe: it may land inside an import of
+    JAX (a crash) or a garbage-collector callback (silently ignored). A second signal exits
+    at once (pool workers die with the process)."""
+
+    def handler(signum, frame):  # noqa: ARG001
+        if _STOP["signal"] is not None:
+            os._exit(128 + signum)
+        _STOP["signal"] = signum
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def check_stop() -> None:
+    """Raise KeyboardInterrupt (Ctrl-C) or :class:`Terminated` (SIGTERM) if one was asked."""
+    s = _STOP["signal"]
+    if s is not None:
+        raise Terminated() if s == signal.SIGTERM else KeyboardInterrupt()
+
+
+POLL_S = 0.25  # how often a waiting main process looks for a stop request
 
 _CACHE: dict[tuple[str, str, int], Any] = {}
 _CONFIGS: dict[str, Any] = {}
@@ -42,10 +86,52 @@ def _planner(cfg_key: str, cfg, planner: str, n_svs: int):
     return _CACHE[k]
 
 
-def init_worker(prebuild: list[tuple[str, dict, str, int]]) -> None:
-    """Build the CasADi solvers of the given (config key, config, planner, SVs) once."""
+TIMEOUT_GRACE_S = 30.0  # a stuck solver call may overrun the episode limit by this much
+_WATCHDOG_DIR: str | None = None  # pool workers: where a timed-out task leaves its marker
+
+
+def _die_with_parent() -> None:
+    """Linux: deliver SIGKILL to this worker when the process that started it dies."""
+    with contextlib.suppress(Exception):
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+
+
+def init_worker(prebuild: list[tuple[str, dict, str, int]], watchdog_dir: str | None = None
+                ) -> None:
+    """Build the CasADi solvers of the given (config key, config, planner, SVs) once. In a
+    pool worker (``watchdog_dir`` set): ignore Ctrl-C and die with the main process."""
+    global _WATCHDOG_DIR
+    if watchdog_dir is not None:
+        _WATCHDOG_DIR = watchdog_dir
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        _die_with_parent()
     for key, data, planner, n_svs in prebuild:
         _planner(key, _config(key, data), planner, n_svs)
+
+
+def _marker(task: dict) -> str:
+    return f"timeout-{task['point']}-{task['planner']}-{task['episode']}"
+
+
+def _watchdog(task: dict, limit_s: float):
+    """In a pool worker: a timer that, if the task overruns its limit by the grace period,
+    leaves a marker naming the task and kills this process."""
+    if _WATCHDOG_DIR is None or limit_s <= 0:
+        return None
+
+    def fire():
+        with contextlib.suppress(OSError), open(os.path.join(_WATCHDOG_DIR, _marker(task)),
+                                                "w") as fh:
+            fh.write(f"{limit_s}")
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    grace = float(os.environ.get("MCJAX_TIMEOUT_GRACE_S", TIMEOUT_GRACE_S))
+    t = threading.Timer(limit_s + grace, fire)
+    t.daemon = True
+    t.start()
+    return t
 
 
 def failure_row(task: dict, reason: str) -> dict:
@@ -56,26 +142,35 @@ def failure_row(task: dict, reason: str) -> dict:
 def run_task(task: dict) -> dict:
     """Run one episode task; never raises. Returns {"row": ..., "trace": DataFrame | None}."""
     if task.get("die"):  # fault-injection hook for tests: the worker process dies
-        import os
-        import signal
-
         os.kill(os.getpid(), signal.SIGKILL)
+    timer = None
     try:
-        from mcjax.episode import run_episode
+        from mcjax.episode import EpisodeTimeout, run_episode
+        from mcjax.metrics import resolve_metric
 
         cfg = _config(task["cfg_key"], task["cfg"])
+        for spec in task.get("metrics", ()):
+            resolve_metric(spec)  # a user metric, imported in this worker
         tr = task["traffic"]
         n_svs = tr["sv_x"].shape[1]
         obj = _planner(task["cfg_key"], cfg, task["planner"], n_svs)
+        timer = _watchdog(task, cfg.run.episode_timeout_s)
+        if task.get("hang_s"):  # fault-injection hook for tests: a call that never returns
+            time.sleep(task["hang_s"])
         res = run_episode(cfg, task["planner"], SimpleNamespace(**tr), obj,
                           trace=task.get("trace", False))
         row = {"point": task["point"], "planner": task["planner"], "episode": task["episode"],
                "failed": False, "error": ""}
         row.update(res.metrics)
         return {"row": row, "trace": res.trace}
+    except EpisodeTimeout as e:
+        return {"row": failure_row(task, f"episode_timeout: {e}"), "trace": None}
     except Exception as e:  # noqa: BLE001 - one episode's crash is that episode's failure
         msg = f"{type(e).__name__}: {e} | {traceback.format_exc(limit=3)}"
         return {"row": failure_row(task, msg), "trace": None}
+    finally:
+        if timer is not None:
+            timer.cancel()
 
 
 class SerialExecutor:
@@ -87,9 +182,10 @@ class SerialExecutor:
 
     def run(self, tasks: Iterable[dict], on_result: Callable[[dict], None]) -> None:
         for t in tasks:
+            check_stop()
             on_result(run_task(t))
 
-    def close(self) -> None:
+    def close(self, kill: bool = False) -> None:
         pass
 
 
@@ -103,11 +199,17 @@ class ProcessExecutor:
         self.workers = workers
         self.prebuild = list(prebuild)
         self.max_retries = max_retries
+        self._markers = tempfile.TemporaryDirectory(prefix="mcjax-watchdog-")
         self._pool = self._new_pool()
 
     def _new_pool(self) -> ProcessPoolExecutor:
         return ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
-                                   initializer=init_worker, initargs=(self.prebuild,))
+                                   initializer=init_worker,
+                                   initargs=(self.prebuild, self._markers.name))
+
+    def _timed_out(self, t: dict) -> bool:
+        """The task's watchdog killed its worker (it left a marker)."""
+        return os.path.exists(os.path.join(self._markers.name, _marker(t)))
 
     def run(self, tasks: Iterable[dict], on_result: Callable[[dict], None]) -> None:
         """Run all tasks; when a worker dies, the tasks that were in flight are rerun one at a
@@ -130,7 +232,10 @@ class ProcessExecutor:
                 inflight[self._pool.submit(run_task, t)] = t
             if not inflight:
                 return
-            done, _ = wait(list(inflight), return_when=FIRST_COMPLETED)
+            done: set = set()
+            while not done:
+                check_stop()
+                done, _ = wait(list(inflight), timeout=POLL_S, return_when=FIRST_COMPLETED)
             broken = False
             for f in done:
                 try:
@@ -144,8 +249,14 @@ class ProcessExecutor:
                 continue
             lost = list(inflight.values())
             inflight.clear()
-            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._kill_pool()
             self._pool = self._new_pool()
+            for t in [t for t in lost if self._timed_out(t)]:  # not retried: it would hang again
+                lost.remove(t)
+                on_result({"row": failure_row(t, "episode_timeout: a solver call exceeded "
+                                                 "run.episode_timeout_s + "
+                                                 f"{TIMEOUT_GRACE_S:g} s; worker ended"),
+                           "trace": None})
             if len(lost) == 1 and solo:  # died alone: this task kills its worker
                 t = lost[0]
                 k = (t["point"], t["planner"], t["episode"])
@@ -158,8 +269,25 @@ class ProcessExecutor:
             else:
                 suspects.extend(lost)
 
-    def close(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
+    def _kill_pool(self) -> None:
+        """Stop the pool now: cancel what has not started, terminate the workers."""
+        procs = list((getattr(self._pool, "_processes", None) or {}).values())
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        for p in procs:
+            with contextlib.suppress(Exception):
+                p.terminate()
+        for p in procs:
+            with contextlib.suppress(Exception):
+                p.join(timeout=5)
+                if p.is_alive():
+                    p.kill()
+
+    def close(self, kill: bool = False) -> None:
+        if kill:
+            self._kill_pool()
+        else:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+        self._markers.cleanup()
 
 
 class DaskExecutor:
@@ -173,7 +301,12 @@ class DaskExecutor:
 
         self._cluster = None
         if scheduler:
-            self._client = Client(scheduler)
+            try:
+                self._client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
+            except (OSError, TimeoutError) as e:
+                raise ExecutorError(f"--scheduler {scheduler!r}: no Dask scheduler answered "
+                                    f"within {CONNECT_TIMEOUT_S:g} s ({type(e).__name__})"
+                                    ) from None
         else:
             self._cluster = LocalCluster(n_workers=local_workers or 2, threads_per_worker=1,
                                          processes=True, dashboard_address=None)
@@ -183,36 +316,50 @@ class DaskExecutor:
             self._client.run(init_worker, list(prebuild))
 
     def run(self, tasks: Iterable[dict], on_result: Callable[[dict], None]) -> None:
-        from dask.distributed import as_completed
+        from dask.distributed import wait as dask_wait
 
         window = 4 * max(self.workers, 1)
         it = iter(tasks)
-        futs = as_completed()
-        task_of: dict[str, dict] = {}
+        inflight: dict = {}
 
-        def submit(t):
-            fut = self._client.submit(run_task, t, pure=False)
-            task_of[fut.key] = t
-            futs.add(fut)
+        def submit() -> None:
+            t = next(it, None)
+            if t is not None:
+                inflight[self._client.submit(run_task, t, pure=False)] = t
 
-        for _, t in zip(range(window), it, strict=False):
-            submit(t)
-        for f in futs:
-            t = task_of.pop(f.key)
+        for _ in range(window):
+            submit()
+        while inflight:
+            check_stop()
             try:
-                on_result(f.result())
-            except Exception as e:  # noqa: BLE001 - e.g. KilledWorker after dask's retries
-                on_result({"row": failure_row(t, f"dask: {type(e).__name__}: {e}"),
-                           "trace": None})
-            nxt = next(it, None)
-            if nxt is not None:
-                submit(nxt)
-            f.release()
+                done, _ = dask_wait(list(inflight), timeout=POLL_S,
+                                    return_when="FIRST_COMPLETED")
+            except TimeoutError:
+                continue
+            for f in done:
+                t = inflight.pop(f)
+                try:
+                    res = f.result()
+                except Exception as e:  # noqa: BLE001 - e.g. KilledWorker after dask's retries
+                    res = {"row": failure_row(t, f"dask: {type(e).__name__}: {e}"),
+                           "trace": None}
+                f.release()
+                on_result(res)
+                submit()
 
-    def close(self) -> None:
-        self._client.close()
+    def close(self, kill: bool = False) -> None:
+        with contextlib.suppress(Exception):
+            self._client.close()
         if self._cluster is not None:
-            self._cluster.close()
+            with contextlib.suppress(Exception):
+                self._cluster.close()
+
+
+class ExecutorError(RuntimeError):
+    """An executor that cannot start (e.g. an unreachable Dask scheduler)."""
+
+
+CONNECT_TIMEOUT_S = 5.0
 
 
 def make_executor(kind: str, workers: int | None = None, scheduler: str | None = None,

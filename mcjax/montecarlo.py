@@ -32,7 +32,7 @@ import numpy as np
 
 from mcjax._jax import jax, jnp
 from mcjax.bounds import initial_bounds, running_bounds
-from mcjax.config import Config
+from mcjax.config import MAX_EPISODES, Config, ConfigError
 from mcjax.distribution import Distribution, load_distribution
 from mcjax.reachability import occupancy
 from mcjax.traffic import SVState, TrafficParams, make_params, rollout, sampler_window
@@ -174,6 +174,22 @@ def _sharded(idx: np.ndarray):
     return jax.device_put(jnp.asarray(full), spec)
 
 
+def check_indices(indices) -> np.ndarray:
+    """Episode indices as int64, each in 0..2^32-1: the key of episode i is
+    fold_in(PRNGKey(seed), i) with a uint32 i, so larger indices would wrap onto others."""
+    if isinstance(indices, np.ndarray) and indices.dtype.kind in "iu":
+        idx = indices.astype(np.int64)
+        bad = idx[(idx < 0) | (idx >= MAX_EPISODES)]
+        first = int(bad[0]) if bad.size else None
+    else:
+        vals = [int(i) for i in indices]
+        first = next((i for i in vals if not 0 <= i < MAX_EPISODES), None)
+        idx = np.asarray(vals if first is None else [], np.int64)
+    if first is not None:
+        raise ConfigError(f"episode index = {first}: must be in 0..{MAX_EPISODES - 1}")
+    return idx
+
+
 def traffic_batch(cfg: Config, indices: Sequence[int] | np.ndarray,
                   policies: Sequence[str] = POLICIES, dist: Distribution | None = None
                   ) -> EpisodeTraffic:
@@ -186,7 +202,7 @@ def traffic_batch(cfg: Config, indices: Sequence[int] | np.ndarray,
     dist = dist or load_distribution(cfg.distribution)
     spec = TrafficSpec.from_config(cfg, policies)
     params = make_params(cfg, dist)
-    idx = np.asarray(indices, np.int64)
+    idx = check_indices(indices)
     out = jax.tree_util.tree_map(_to_numpy, _batch(cfg.run.seed, _sharded(idx), params, spec))
     if out.sv_x.shape[0] != idx.size:  # padded for the devices
         out = jax.tree_util.tree_map(lambda a: a[: idx.size], out)
@@ -214,7 +230,7 @@ def traffic_for_episodes(cfg: Config, indices: Sequence[int], policies: Sequence
     """
     dist = dist or load_distribution(cfg.distribution)
     size = chunk_size or cfg.run.chunk_size
-    idx = np.asarray(list(indices), np.int64)
+    idx = check_indices(list(indices))
     size = max(1, min(size, len(idx))) if len(idx) else 1
     for start in range(0, len(idx), size):
         chunk = idx[start:start + size]

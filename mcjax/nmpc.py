@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mcjax.config import Config, NMPCConfig
+from mcjax.config import Config
 from mcjax.dynamics import ev_step, ev_step_casadi
 
 __all__ = ["NMPCResult", "NMPC", "make_nmpc", "lane_low", "dual_collision", "emergency_input"]
@@ -84,12 +84,16 @@ def emergency_input(x0: np.ndarray, cfg: Config) -> np.ndarray:
     return np.array([0.0, max(brake, no_reverse)])
 
 
-def ipopt_options(c: NMPCConfig, warm: bool, max_iter: int | None = None) -> dict:
+def ipopt_options(cfg: Config, warm: bool, max_iter: int | None = None) -> dict:
     """nlpsol options with IPOPT for the NMPC and the branch MPC alike (``warm`` adds the
-    warm-start ones: a small initial barrier and bound pushes)."""
+    warm-start ones: a small initial barrier and bound pushes). One solve never runs longer
+    than the episode's time limit (``max_wall_time``)."""
+    c = cfg.nmpc
     opts: dict = {"print_time": False, "error_on_fail": False}
     ip = {"print_level": 0, "linear_solver": c.linear_solver,
           "max_iter": max_iter or c.max_iter, "tol": c.tol, "sb": "yes"}
+    if cfg.run.episode_timeout_s > 0:
+        ip["max_wall_time"] = cfg.run.episode_timeout_s
     if warm:
         ip.update({"warm_start_init_point": "yes", "mu_init": 1e-4,
                    "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
@@ -242,7 +246,7 @@ class NMPC:
         max_iter = max_iter or c.max_iter
         opts: dict = {"print_time": False, "error_on_fail": False}
         if c.solver == "ipopt":
-            return ca.nlpsol("nmpc", "ipopt", self._nlp, ipopt_options(c, warm, max_iter))
+            return ca.nlpsol("nmpc", "ipopt", self._nlp, ipopt_options(self.cfg, warm, max_iter))
         opts.update({"structure_detection": "manual", **self._layout,
                      "fatrop": {"print_level": 0, "max_iter": max_iter, "tol": c.tol,
                                 **({"mu_init": 1e-4, "bound_push": 1e-6} if warm else {})}})

@@ -15,10 +15,15 @@ __all__ = ["plot_episode", "save_figure"]
 
 def save_figure(fig, path: str | Path) -> None:
     """Write a figure atomically (temp file + rename): a crash leaves no partial image."""
+    import matplotlib
+
     from mcjax.io import atomic_write
 
     p = Path(path)
-    atomic_write(p, lambda t: fig.savefig(t, dpi=130, bbox_inches="tight", format=p.suffix[1:]))
+    # SVG keeps its text as text (searchable, and checked by the tests)
+    with matplotlib.rc_context({"svg.fonttype": "none"}):
+        atomic_write(p, lambda t: fig.savefig(t, dpi=130, bbox_inches="tight",
+                                              format=p.suffix[1:]))
 
 
 def plot_episode(trace: pd.DataFrame, cfg: Config, title: str = "", occupancy=None,

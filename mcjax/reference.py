@@ -30,15 +30,18 @@ __all__ = ["OptiQP", "OptiNMPC", "PLACEHOLDER", "box_hrep"]
 PLACEHOLDER = 1e6  # the authors' stand-in for an inactive (infinite) QP bound
 
 
-def _ipopt(opti, max_iter: int, tol: float, linear_solver: str) -> None:
+def _ipopt(opti, cfg: Config) -> None:
     """IPOPT as the authors call it: print level 0, every other option at its default
     (``max_iter``/``tol`` are the defaults unless the config says otherwise); failures are
-    returned, not raised."""
-    ip = {"print_level": 0, "sb": "yes", "linear_solver": linear_solver}
-    if max_iter != 3000:
-        ip["max_iter"] = max_iter
-    if tol != 1e-8:
-        ip["tol"] = tol
+    returned, not raised. ``max_wall_time`` (the episode's limit) changes no iterate."""
+    c = cfg.nmpc
+    ip = {"print_level": 0, "sb": "yes", "linear_solver": c.linear_solver}
+    if c.max_iter != 3000:
+        ip["max_iter"] = c.max_iter
+    if c.tol != 1e-8:
+        ip["tol"] = c.tol
+    if cfg.run.episode_timeout_s > 0:
+        ip["max_wall_time"] = cfg.run.episode_timeout_s
     opti.solver("ipopt", {"print_time": False, "error_on_fail": False}, ip)
 
 
@@ -58,7 +61,7 @@ class OptiQP:
         opti.minimize((v_x - v) ** 2)
         opti.subject_to(lo + clearance <= alpha * v + beta)
         opti.subject_to(alpha * v + beta <= up - clearance)
-        _ipopt(opti, cfg.nmpc.max_iter, cfg.nmpc.tol, cfg.nmpc.linear_solver)
+        _ipopt(opti, cfg)
         self._fn = opti.to_function("ref_speed_qp", [alpha, beta, lo, up, v_x], [v])
 
     def solve(self, alpha, beta, lo, up, v_x: float) -> tuple[float, bool, str]:
@@ -130,7 +133,7 @@ class OptiNMPC:
         d, e = big_u[0, :], big_u[1, :]
         opti.minimize(ca.mtimes(d * q1, d.T) + ca.mtimes(e * q2, e.T)
                       + q3 * (big_x[1, n] - y_ref) ** 2 + q4 * (big_x[3, n] - v_ref) ** 2)
-        _ipopt(opti, c.max_iter, c.tol, c.linear_solver)
+        _ipopt(opti, cfg)
         params = [p for pair in hs for p in pair] + [x_init, v_ref, y_ref, low]
         self._fn = opti.to_function("nmpc_reference", params, [big_x, big_u])
         self._y_box = cfg.reachability.occupancy_y_m

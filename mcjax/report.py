@@ -19,8 +19,9 @@ def summary_figure(df: pd.DataFrame, path: str | Path) -> None:
     import matplotlib.pyplot as plt
 
     from mcjax.plots import save_figure
-    from mcjax.stats import metrics3
+    from mcjax.stats import metrics3, with_outcome_columns
 
+    df = with_outcome_columns(df)
     planners = list(dict.fromkeys(df["planner"]))
     metrics = [(m, f"min d(EV, SV{m.rsplit('sv', 1)[1]}) [m]" if m.startswith("min_d_sv")
                 else "max |a| [m/s²]") for m in metrics3(df)]

@@ -71,12 +71,22 @@ def _groups(df: pd.DataFrame):
         yield dict(zip(cols, keys if isinstance(keys, tuple) else (keys,), strict=True)), g
 
 
+def with_outcome_columns(df: pd.DataFrame) -> pd.DataFrame:
+    """``df`` with the outcome columns present even if no episode produced them (every row
+    a failed run): an episode that did not run did not succeed."""
+    add = {c: v for c, v in (("failed", False), ("success", False), ("approach", "none"),
+                             ("failure_cause", "")) if c not in df.columns}
+    df = df.assign(**add) if add else df
+    return df.assign(success=df["success"].fillna(False).astype(bool))
+
+
 def table3(df: pd.DataFrame) -> pd.DataFrame:
     rows = []
+    df = with_outcome_columns(df)
     for r, g in _groups(df):
-        ok = g[~g["failed"].astype(bool)] if "failed" in g else g
+        ok = g[~g["failed"].astype(bool)]
         n = len(g)
-        succ = ok["success"].astype(bool) if "success" in ok else pd.Series(dtype=bool)
+        succ = ok["success"]
         k = int(succ.sum())
         lo, hi = wilson(k, n)
         r.update({"episodes": n, "failed_runs": int(n - len(ok)), "success_rate": k / n if n
@@ -136,15 +146,20 @@ def table4(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def paired(df: pd.DataFrame, a: str, b: str) -> pd.DataFrame:
-    """Per-metric paired differences a - b on the same episodes (common random numbers)."""
+    """Per-metric paired differences a - b on the same episodes (common random numbers):
+    the episodes that both planners ran without a crash (``excluded``: the others)."""
     rows = []
+    df = with_outcome_columns(df)
     for pt, g in df.groupby("point", sort=True):
         ga = g[g["planner"] == a].set_index("episode")
         gb = g[g["planner"] == b].set_index("episode")
-        common = ga.index.intersection(gb.index)
+        both = ga.index.intersection(gb.index)
+        common = both[~(ga.loc[both, "failed"].astype(bool).to_numpy()
+                        | gb.loc[both, "failed"].astype(bool).to_numpy())]
         ga, gb = ga.loc[common], gb.loc[common]
-        sa, sb = ga["success"].astype(bool), gb["success"].astype(bool)
+        sa, sb = ga["success"], gb["success"]
         r = {"point": pt, "pair": f"{a} - {b}", "episodes": len(common),
+             "excluded": int(len(both) - len(common)),
              f"{a}_only_success": int((sa & ~sb).sum()), f"{b}_only_success": int((~sa & sb).sum())}
         for m in metrics3(df) + ["step_ms_mean"]:
             if m not in ga:

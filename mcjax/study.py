@@ -1,9 +1,20 @@
 """Run a sweep end to end: phase 1 (vmapped traffic per chunk, in this process) feeds
 phase 2 (one task per (point, planner, episode) on an executor); rows stream to the output
-directory as they arrive."""
+directory as they arrive.
+
+Order of work, so that a run that cannot succeed touches nothing: every point's config and
+input file is validated (when the sweep is loaded), the output directory's preconditions
+are checked (:meth:`mcjax.io.OutputDir.check`), a resume is compared with the run it
+continues (sweep, input files by content hash, mcjax's code), the output is locked, the
+executor is started (a Dask scheduler must answer within a few seconds); only then is the
+first manifest written. An interrupted run keeps the rows it wrote (``--resume``
+continues it); an interrupted overwrite leaves the old output as it was.
+"""
 
 from __future__ import annotations
 
+import hashlib
+import inspect
 import json
 import logging
 import time
@@ -12,11 +23,11 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from mcjax.config import config_hash, to_dict
-from mcjax.io import OutputDir, OutputError, provenance
+from mcjax.io import OutputDir, OutputError, code_fingerprint, file_sha256, provenance
 from mcjax.planners import get_spec
 from mcjax.sweep import Sweep
 
-__all__ = ["run_study"]
+__all__ = ["run_study", "input_hashes"]
 
 log = logging.getLogger("mcjax")
 
@@ -25,9 +36,35 @@ def _now() -> str:
     return datetime.now(UTC).isoformat(timespec="seconds")
 
 
+def input_hashes(sweep: Sweep, points) -> dict[str, str]:
+    """sha256 of everything outside the sweep file that shapes the results: each
+    distribution file (the shipped one too), each user metric's module and mcjax's code."""
+    from importlib import resources
+
+    from mcjax.distribution import BUILTIN_FILE
+    from mcjax.metrics import resolve_metric
+
+    out: dict[str, str] = {"mcjax code": code_fingerprint()}
+    for pt in points:
+        d = pt.config.distribution
+        if d.path:
+            out[f"distribution {d.path}"] = file_sha256(d.path)
+        else:
+            ref = resources.files("mcjax").joinpath("data", BUILTIN_FILE)
+            out["distribution (built in)"] = hashlib.sha256(ref.read_bytes()).hexdigest()
+    for spec in sweep.metrics:
+        from mcjax import metrics
+
+        fn = metrics._REGISTRY[resolve_metric(spec)]
+        src = inspect.getsourcefile(fn)
+        out[f"metric {spec}"] = file_sha256(src) if src else "unknown"
+    return out
+
+
 def _tasks(sweep: Sweep, points, done: set, traces: bool, chunk: int | None) -> Iterator[dict]:
     """One task per (point, planner, episode) not yet done; the traffic of each chunk of
     episodes comes from one vmapped call, shared by every planner (common random numbers)."""
+    from mcjax.executors import check_stop
     from mcjax.montecarlo import POLICIES, traffic_for_episodes
 
     for pt in points:
@@ -41,6 +78,7 @@ def _tasks(sweep: Sweep, points, done: set, traces: bool, chunk: int | None) -> 
         policies = sorted({get_spec(p).policy for p in sweep.planners if get_spec(p).policy},
                           key=POLICIES.index) or ["estimated"]
         for idx, batch in traffic_for_episodes(cfg, todo, policies, chunk):
+            check_stop()
             for j, e in enumerate(idx):
                 shared = {"sv_x": batch.sv_x[j], "sv_v": batch.sv_v[j], "sv_a": batch.sv_a[j],
                           "acc_bounds": batch.acc_bounds[j]}
@@ -51,7 +89,24 @@ def _tasks(sweep: Sweep, points, done: set, traces: bool, chunk: int | None) -> 
                     occ = {pol: batch.occupancy[pol][j]} if pol else {}
                     yield {"point": pt.index, "planner": planner, "episode": int(e),
                            "cfg_key": key, "cfg": data, "trace": traces,
+                           "metrics": list(sweep.metrics),
                            "traffic": {**shared, "occupancy": occ}}
+
+
+def _check_resume(old: dict | None, sweep: Sweep, inputs: dict[str, str], root: Path) -> None:
+    """A resume continues only the same sweep on the same inputs."""
+    if old is None:
+        return
+    if old.get("sweep") != json.loads(json.dumps(sweep.to_dict())):
+        raise OutputError(f"--resume {str(root)!r}: the sweep differs from the one this "
+                          "directory was started with")
+    before = old.get("inputs", {})
+    for k in sorted(set(before) | set(inputs)):
+        if before.get(k) != inputs.get(k):
+            was, now = (str(x)[:12] if x else "absent" for x in (before.get(k), inputs.get(k)))
+            raise OutputError(f"--resume {str(root)!r}: {k} changed since the run started "
+                              f"(sha256 {was}… -> {now}…); rows of two inputs would mix "
+                              "(use a new --out, or --overwrite)")
 
 
 def run_study(sweep: Sweep, out_dir: str | Path, executor: str = "process",
@@ -62,80 +117,112 @@ def run_study(sweep: Sweep, out_dir: str | Path, executor: str = "process",
     """Run ``sweep`` into ``out_dir``; returns the final episode DataFrame."""
     from tqdm import tqdm
 
-    from mcjax.executors import make_executor
+    from mcjax.executors import check_stop, make_executor
 
     points = sweep.points()
+    inputs = input_hashes(sweep, points)
     out = OutputDir(out_dir, resume=resume, overwrite=overwrite)
-    old = out.read_manifest() if resume else None
-    if old is not None and old.get("sweep") != json.loads(json.dumps(sweep.to_dict())):
-        raise OutputError(f"--resume {str(out.root)!r}: the sweep differs from the one this "
-                          "directory was started with")
-    done = out.done_keys() if resume else set()
+    old = out.check()
+    _check_resume(old, sweep, inputs, out.root)
     total = len(points) * len(sweep.planners) * sweep.episodes
-    manifest = {
-        "sweep": sweep.to_dict(),
-        "points": [{"point": p.index, "params": p.params, "config_hash": config_hash(p.config),
-                    "config": to_dict(p.config)} for p in points],
-        "master_seed": sweep.seed, "executor": executor,
-        "started": (old or {}).get("started", _now()), "resumed": _now() if resume else None,
-        "status": "running", "counts": {"total": total, "done_before": len(done)},
-        **provenance(),
-    }
-    out.write_manifest(manifest)
-    meta = {"mcjax.provenance": json.dumps({k: manifest[k] for k in
-                                            ("sweep", "master_seed", "mcjax", "git_commit",
-                                             "python", "jax", "casadi", "numpy", "host")},
-                                           default=str)}
-    params_of = {p.index: p.params for p in points}
-    prebuild = []
-    for p in points:
-        for planner in sweep.planners:
-            prebuild.append((config_hash(p.config), to_dict(p.config), planner,
-                             p.config.scenario.n_svs))
-    ex = make_executor(executor, workers, scheduler, dask_local, prebuild)
-    manifest["workers"] = ex.workers
-    buf: list[dict] = []
-    last_flush = time.monotonic()
-    failures = 0
-    remaining = {p.index: sum((p.index, pl, e) not in done for pl in sweep.planners
-                              for e in range(sweep.episodes)) for p in points}
-    bar = tqdm(total=total, initial=len(done), disable=quiet, unit="ep", dynamic_ncols=True,
-               desc=sweep.name)
+    prebuild = [(config_hash(p.config), to_dict(p.config), planner, p.config.scenario.n_svs)
+                for p in points for planner in sweep.planners]
+    out.open()
+    wrote = False
+    ex = None
+    try:
+        done = out.done_keys() if resume else set()
+        ex = make_executor(executor, workers, scheduler, dask_local, prebuild)
+        manifest = {
+            "sweep": sweep.to_dict(),
+            "points": [{"point": p.index, "params": p.params,
+                        "config_hash": config_hash(p.config), "config": to_dict(p.config)}
+                       for p in points],
+            "master_seed": sweep.seed, "executor": executor, "workers": ex.workers,
+            "inputs": inputs,
+            "started": (old or {}).get("started", _now()), "resumed": _now() if resume else None,
+            "status": "running", "counts": {"total": total, "done_before": len(done)},
+            **provenance(),
+        }
+        out.write_manifest(manifest)
+        wrote = bool(done)
+        meta = {"mcjax.provenance": json.dumps(
+            {k: manifest[k] for k in ("sweep", "master_seed", "inputs", "mcjax", "git_commit",
+                                      "python", "jax", "casadi", "numpy", "host")},
+            default=str)}
+        params_of = {p.index: p.params for p in points}
+        buf: list[dict] = []
+        tbuf: list = []
+        last_flush = time.monotonic()
+        failures = 0
+        remaining = {p.index: sum((p.index, pl, e) not in done for pl in sweep.planners
+                                  for e in range(sweep.episodes)) for p in points}
+        bar = tqdm(total=total, initial=len(done), disable=quiet, unit="ep",
+                   dynamic_ncols=True, desc=sweep.name)
 
-    def on_result(res: dict) -> None:
-        nonlocal last_flush, failures
-        row = res["row"]
-        row = {**params_of[row["point"]], **row}
-        buf.append(row)
-        failures += bool(row.get("failed"))
-        if res.get("trace") is not None:
-            out.write_trace(row["planner"], row["point"], row["episode"], res["trace"])
-        bar.update(1)
-        bar.set_postfix(failures=failures, refresh=False)
-        remaining[row["point"]] -= 1
-        if remaining[row["point"]] == 0 and not quiet:
-            params = ", ".join(f"{k}={v}" for k, v in params_of[row["point"]].items())
-            bar.write(f"point {row['point']}{f' ({params})' if params else ''}: done")
-        if len(buf) >= flush_rows or time.monotonic() - last_flush > flush_s:
-            out.write_rows(buf, meta)
+        def flush() -> None:
+            nonlocal last_flush, wrote
+            if buf or tbuf:
+                out.write_rows(buf, meta, tbuf)
+                wrote = True
             buf.clear()
+            tbuf.clear()
             last_flush = time.monotonic()
 
-    t0 = time.perf_counter()
-    try:
-        ex.run(_tasks(sweep, points, done, traces, None), on_result)
+        def on_result(res: dict) -> None:
+            nonlocal failures
+            check_stop()
+            row = {**params_of[res["row"]["point"]], **res["row"]}
+            buf.append(row)
+            failures += bool(row.get("failed"))
+            if res.get("trace") is not None:
+                tr = res["trace"]
+                tr.insert(0, "episode", row["episode"])
+                tr.insert(0, "planner", row["planner"])
+                tr.insert(0, "point", row["point"])
+                tbuf.append(tr)
+            bar.update(1)
+            bar.set_postfix(failures=failures, refresh=False)
+            remaining[row["point"]] -= 1
+            if remaining[row["point"]] == 0 and not quiet:
+                params = ", ".join(f"{k}={v}" for k, v in params_of[row["point"]].items())
+                bar.write(f"point {row['point']}{f' ({params})' if params else ''}: done")
+            if len(buf) >= flush_rows or time.monotonic() - last_flush > flush_s:
+                flush()
+
+        t0 = time.perf_counter()
+        try:
+            ex.run(_tasks(sweep, points, done, traces, None), on_result)
+        finally:
+            flush()
+            bar.close()
+        wall = time.perf_counter() - t0
+        df = out.compact(meta)
+        if fmt == "csv":
+            out.write_csv(df)
+        manifest.update({"status": "complete", "finished": _now(), "wall_s": round(wall, 2),
+                         "counts": {"total": total, "done_before": len(done),
+                                    "rows": int(len(df)),
+                                    "failed": int(df["failed"].sum()) if len(df) else 0}})
+        out.write_manifest(manifest)
+        out.finish()
+        return df
+    except BaseException as e:
+        if ex is not None:
+            ex.close(kill=True)
+            ex = None
+        if out.work != out.root or not wrote:  # an overwrite, or nothing written yet
+            out.abort(wrote)
+        else:
+            try:
+                m = out.read_manifest() or {}
+                m.update({"status": "interrupted", "error": f"{type(e).__name__}: {e}"[:300],
+                          "stopped": _now()})
+                out.write_manifest(m)
+            except OutputError:
+                pass
+        raise
     finally:
-        out.write_rows(buf, meta)
-        buf.clear()
-        bar.close()
-        ex.close()
-    wall = time.perf_counter() - t0
-    df = out.compact(meta)
-    if fmt == "csv":
-        out.write_csv(df)
-    manifest.update({"status": "complete", "finished": _now(), "wall_s": round(wall, 2),
-                     "counts": {"total": total, "done_before": len(done),
-                                "rows": int(len(df)),
-                                "failed": int(df["failed"].sum()) if len(df) else 0}})
-    out.write_manifest(manifest)
-    return df
+        if ex is not None:
+            ex.close()
+        out.close()

@@ -5,7 +5,8 @@ parameters (``grid``: cartesian product; ``zip``: paired lists) over dotted keys
 name = "my-study"
 planners = ["proposed", "dmpc"]
 episodes = 50
-seed = 0
+seed = 0                    # the master seed, i.e. base run.seed
+metrics = ["mypkg.metrics:lateral_jerk"]   # extra metric columns (module:function)
 [base]                      # any config field
 variant = "paper"
 [grid]                      # every combination
@@ -14,7 +15,9 @@ variant = "paper"
 "traffic.lead_acc_window_mps2" = [[0.9, 1.05], [0.5, 0.7]]
 ```
 
-Every point's config is built (and validated) before any work starts.
+``seed`` is the base config's ``run.seed``; a grid or zip over ``run.seed`` gives each point
+its own seed (replications with other traffic). Every point's config is built (and
+validated) before any work starts.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from mcjax.config import (
+    MAX_EPISODES,
     Config,
     ConfigError,
     apply_overrides,
@@ -37,7 +41,8 @@ from mcjax.planners import PLANNERS
 
 __all__ = ["Sweep", "SweepPoint", "load_sweep"]
 
-_KEYS = {"name", "description", "planners", "episodes", "seed", "base", "grid", "zip"}
+_KEYS = {"name", "description", "planners", "episodes", "seed", "base", "grid", "zip",
+         "metrics"}
 
 
 @dataclass(frozen=True)
@@ -57,6 +62,7 @@ class Sweep:
     grid: dict[str, list] = field(default_factory=dict)
     zip: dict[str, list] = field(default_factory=dict)
     description: str = ""
+    metrics: tuple[str, ...] = ()  # user metrics, module:function
 
     def points(self) -> list[SweepPoint]:
         """All sweep points (grid x zip), each with its validated config."""
@@ -68,14 +74,15 @@ class Sweep:
             for zi in range(z_len):
                 params = dict(zip(g_keys, combo, strict=True))
                 params.update({k: self.zip[k][zi] for k in z_keys})
-                data = apply_overrides(self.base, {**params, "run.seed": self.seed})
+                data = apply_overrides(self.base, params)
                 out.append(SweepPoint(len(out), _hashable(params), from_dict(data)))
         return out
 
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name, "description": self.description,
                 "planners": list(self.planners), "episodes": self.episodes, "seed": self.seed,
-                "base": self.base, "grid": self.grid, "zip": self.zip}
+                "base": self.base, "grid": self.grid, "zip": self.zip,
+                "metrics": list(self.metrics)}
 
 
 def _hashable(params: dict[str, Any]) -> dict[str, Any]:
@@ -90,17 +97,30 @@ def from_data(raw: dict[str, Any], source: str = "sweep") -> Sweep:
     if not isinstance(planners, list) or not planners:
         raise ConfigError(f"planners = {planners!r}: must be a non-empty list")
     for p in planners:
-        if p not in PLANNERS:
+        if not isinstance(p, str) or p not in PLANNERS:
             raise ConfigError(f"planners = {p!r}: unknown planner (known: {', '.join(PLANNERS)})")
+    dup = sorted({p for p in planners if planners.count(p) > 1})
+    if dup:
+        raise ConfigError(f"planners = {planners!r}: {dup[0]!r} is listed twice")
     episodes = raw.get("episodes", 10)
-    if not isinstance(episodes, int) or isinstance(episodes, bool) or episodes < 1:
-        raise ConfigError(f"episodes = {episodes!r}: must be an integer >= 1")
-    seed = raw.get("seed", 0)
-    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-        raise ConfigError(f"seed = {seed!r}: must be an integer >= 0")
+    if (not isinstance(episodes, int) or isinstance(episodes, bool)
+            or not 1 <= episodes <= MAX_EPISODES):
+        raise ConfigError(f"episodes = {episodes!r}: must be an integer in 1..{MAX_EPISODES}")
     base = raw.get("base", {})
     if not isinstance(base, dict):
         raise ConfigError(f"base = {base!r}: must be a table")
+    # ``seed`` is sugar for base run.seed; both given and different is a contradiction
+    base_seed = base.get("run", {}).get("seed") if isinstance(base.get("run"), dict) else None
+    base_seed = base.get("run.seed", base_seed)
+    seed = raw.get("seed", base_seed if base_seed is not None else 0)
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ConfigError(f"seed = {seed!r}: must be an integer >= 0")
+    if base_seed is not None and base_seed != seed:
+        raise ConfigError(f"seed = {seed!r}: contradicts base run.seed = {base_seed!r} (give one)")
+    base = apply_overrides(base, {"run.seed": seed})
+    metrics = raw.get("metrics", [])
+    if not isinstance(metrics, list) or not all(isinstance(m, str) for m in metrics):
+        raise ConfigError(f"metrics = {metrics!r}: must be a list of 'module:function' strings")
     for table in ("grid", "zip"):
         t = raw.get(table, {})
         if not isinstance(t, dict):
@@ -112,15 +132,21 @@ def from_data(raw: dict[str, Any], source: str = "sweep") -> Sweep:
     lens = {len(v) for v in z.values()}
     if len(lens) > 1:
         raise ConfigError(f"zip = {z!r}: all lists must have the same length")
+    both = sorted(set(raw.get("grid", {})) & set(z))
+    if both:
+        raise ConfigError(f"{both[0]} = {z[both[0]]!r}: swept in both grid and zip (choose one)")
     sw = Sweep(name=str(raw.get("name", Path(source).stem)), planners=tuple(planners),
                episodes=episodes, seed=seed, base=base, grid=raw.get("grid", {}), zip=z,
-               description=str(raw.get("description", "")))
+               description=str(raw.get("description", "")), metrics=tuple(metrics))
     known = _config_keys()
     for key in (*sw.grid, *sw.zip):  # a bare sweep key must be a config field
         if key not in known:
             raise ConfigError(f"{key}: unknown config key in grid/zip")
     from mcjax.distribution import load_distribution
+    from mcjax.metrics import resolve_metric
 
+    for m in sw.metrics:  # importable now, not in the middle of the run
+        resolve_metric(m)
     seen = set()
     for pt in sw.points():  # validates every point now, before any work starts
         if pt.config.distribution not in seen:  # and every distribution file it names
@@ -149,4 +175,6 @@ def load_sweep(path: str | Path, episodes: int | None = None,
         raw["episodes"] = episodes
     if overrides:
         raw["base"] = apply_overrides(raw.get("base", {}), overrides)
+        if "run.seed" in overrides:  # --set run.seed wins over the file's seed
+            raw["seed"] = overrides["run.seed"]
     return from_data(raw, str(path))

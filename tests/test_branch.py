@@ -272,9 +272,8 @@ def test_solver_exception_is_a_failure(vb_cfg, vb_traffic):
 
 
 def test_nmpc_horizon_longer_than_prediction_is_rejected():
-    cfg = Config().replace(**{"nmpc.horizon": 21})
-    with pytest.raises(ConfigError, match="nmpc.horizon"):
-        build_planner(cfg, "ia-bmpc", 2)
+    with pytest.raises(ConfigError, match="nmpc.horizon"):  # by the config, before any work
+        Config().replace(**{"nmpc.horizon": 21})
 
 
 @pytest.mark.parametrize("n_svs", [1, 3])
@@ -327,13 +326,8 @@ PAPER_VB = ("paper §V-B: not reproduced with converged solves; the EV mostly du
             "SV0 (see tests/test_branch.py)")
 
 
-@pytest.mark.xfail(reason=PAPER_VB, strict=False)
-def test_vb_merges_ahead_of_sv0(vb_episode):
-    assert vb_episode.metrics["approach"] == "ahead"
-
-
 @pytest.mark.slow
-@pytest.mark.xfail(reason=PAPER_VB, strict=False)
+@pytest.mark.xfail(reason=PAPER_VB, strict=True)
 def test_vb_min_distance_to_sv0_below_proposed(vb_cfg):
     idx = list(range(6))
     batch = traffic_batch(vb_cfg, idx)

@@ -124,7 +124,7 @@ def test_seed_changes_the_traffic(batch7):
 
 
 def test_jit_equals_eager_for_one_episode():
-    cfg = Config().replace(**{"scenario.steps": 2, "scenario.horizon": 4})
+    cfg = Config().replace(**{"scenario.steps": 2, "scenario.horizon": 4, "nmpc.horizon": 4})
     pol = ("estimated",)
     spec = TrafficSpec.from_config(cfg, pol)
     params = make_params(cfg, DIST)
@@ -196,7 +196,8 @@ def test_unknown_policy():
 
 def test_three_svs():
     cfg = CFG.replace(**{"scenario.sv_x0_m": (812.5, 772.5, 732.5),
-                         "scenario.sv_v0_mps": (30.0, 30.0, 30.0), "scenario.horizon": 5})
+                         "scenario.sv_v0_mps": (30.0, 30.0, 30.0), "scenario.horizon": 5,
+                         "nmpc.horizon": 5})
     out = traffic_batch(cfg, np.arange(2), policies=ONE, dist=DIST)
     assert set(out.occupancy) == set(out.occupancy_empty) == {"estimated"}
     assert out.sv_x.shape == (2, K + 1, 3)
@@ -243,7 +244,8 @@ def test_sampled_initial_set(batch7):
 # horizon keeps the compilation of that sweep cheap.
 H = 8
 MIXED = Config().replace(**{
-    "scenario.steps": 3, "scenario.horizon": H, "scenario.sv_v0_mps": (30.0, 49.5),
+    "scenario.steps": 3, "scenario.horizon": H, "nmpc.horizon": min(H, 10),
+    "scenario.sv_v0_mps": (30.0, 49.5),
     "estimation.initial": "sampled", "estimation.initial_size": 2})
 
 

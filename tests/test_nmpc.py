@@ -17,18 +17,19 @@ NP = CFG.nmpc.horizon
 PLANNERS = ("proposed", "dmpc", "rmpc")
 
 
-def _available_solvers():
-    out = []
-    for solver in ("ipopt", "fatrop"):
+SOLVERS = ("ipopt", "fatrop")
+
+
+@pytest.fixture(autouse=True)
+def _solver_available(request):
+    """A solver this CasADi build lacks is a visible skip, never a shorter parameter list."""
+    params = request.node.callspec.params if hasattr(request.node, "callspec") else {}
+    solver = params.get("solver") or params.get("closed_loops")
+    if solver:
         try:
             NMPC(CFG.replace(**{"nmpc.solver": solver}), 1)
-        except NotImplementedError:
-            continue
-        out.append(solver)
-    return out
-
-
-SOLVERS = _available_solvers()
+        except (NotImplementedError, RuntimeError) as e:
+            pytest.skip(f"nmpc.solver = {solver!r} unavailable in this CasADi build: {e}")
 
 
 def _cfg(solver, **kw):

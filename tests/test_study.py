@@ -12,6 +12,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+import mcjax
 from mcjax.executors import ProcessExecutor
 from mcjax.io import load
 from mcjax.study import run_study
@@ -56,11 +57,31 @@ def test_same_rows_on_dask(tmp_path):
 
 
 def test_common_random_numbers_across_planners_and_points(tmp_path):
+    """Every planner at every sweep point sees the same SV traffic in episode e: the one
+    traffic_batch gives for that episode index alone (the swept d_min does not shape it)."""
+    from mcjax.config import Config
+    from mcjax.montecarlo import traffic_batch
+
     sw = from_data(SMALL)
-    df = run_study(sw, tmp_path / "o", executor="serial", quiet=True)
-    # DMPC's occupancy does not depend on d_min: same traffic, and its decision does, so the
-    # episode rows of one planner must differ between points only through d_min
-    assert df.groupby(["planner", "episode"]).size().eq(2).all()
+    run_study(sw, tmp_path / "o", executor="serial", quiet=True, traces=True)
+    tr = mcjax.load_traces(tmp_path / "o")
+    cols = ["sv0_x", "sv0_v", "sv1_x", "sv1_v", "sv0_a", "sv1_a"]
+    cfg = Config().replace(**{"scenario.steps": 10, "run.seed": 3})
+    seen = 0
+    for e in range(3):
+        ref = traffic_batch(cfg, [e], ["zero"])
+        want = np.column_stack([ref.sv_x[0, :, 0], ref.sv_v[0, :, 0], ref.sv_x[0, :, 1],
+                                ref.sv_v[0, :, 1]])
+        for (pt, planner), g in tr[tr["episode"] == e].groupby(["point", "planner"]):
+            got = g.sort_values("k")[cols].to_numpy()
+            np.testing.assert_array_equal(got[:, :4], want, err_msg=f"{pt} {planner} {e}")
+            np.testing.assert_array_equal(got[:-1, 4:], ref.sv_a[0])
+            seen += 1
+    assert seen == 3 * 2 * 2  # episodes x points x planners
+    # and the episodes differ from each other (the test would pass on constant traffic)
+    a = tr[(tr["episode"] == 0) & (tr["point"] == 0) & (tr["planner"] == "dmpc")]
+    b = tr[(tr["episode"] == 1) & (tr["point"] == 0) & (tr["planner"] == "dmpc")]
+    assert not np.array_equal(a["sv1_a"].to_numpy()[:-1], b["sv1_a"].to_numpy()[:-1])
 
 
 def _write_sweep(tmp_path: Path, episodes: int) -> Path:
@@ -186,9 +207,16 @@ def test_csv_format_and_manifest(tmp_path):
 
     part = next((tmp_path / "o" / "episodes").rglob("*.parquet"))
     assert b"mcjax.provenance" in pq.read_schema(part).metadata
-    traces = list((tmp_path / "o" / "steps").rglob("*.parquet"))
-    assert len(traces) == 4
-    assert np.isfinite(pd.read_parquet(traces[0])["ev_x"]).all()
+    # traces: one dataset, one file per planner, the key in every row
+    files = sorted((tmp_path / "o" / "steps").rglob("*.parquet"))
+    assert [f.parent.name for f in files] == ["planner=dmpc", "planner=proposed"]
+    tr = mcjax.load_traces(tmp_path / "o")
+    assert len(tr) == 4 * (8 + 1) and not tr.duplicated(["point", "planner", "episode", "k"]).any()
+    assert np.isfinite(tr["ev_x"]).all()
+    one = mcjax.load_traces(tmp_path / "o", planner="dmpc", episodes=[1])
+    assert set(one["planner"]) == {"dmpc"} and set(one["episode"]) == {1} and len(one) == 9
+    raw = pd.read_parquet(tmp_path / "o" / "steps")  # readable by pandas in one call
+    assert {"point", "episode", "k", "planner"} <= set(raw.columns) and len(raw) == len(tr)
     rep = _mcjax("report", str(tmp_path / "o"), "--table", "4")
     assert rep.returncode == 0 and "dmpc" in rep.stdout
     rep = _mcjax("report", str(tmp_path / "o"), "--compare", "proposed", "dmpc")
@@ -199,6 +227,8 @@ def test_a_kill_inside_compaction_loses_and_duplicates_nothing(tmp_path):
     from mcjax.io import COMPACT_PART, OutputDir
 
     out = OutputDir(tmp_path / "o")
+    out.check()
+    out.open()
     rows = [{"point": 0, "planner": "dmpc", "episode": e, "failed": False, "x": float(e)}
             for e in range(4)]
     out.write_rows(rows[:2], {})

@@ -1,0 +1,175 @@
+"""The paths around the engine: an exception inside an episode, `mcjax traffic`, the
+benchmarks in smoke mode, the figures and the analysis/ scripts on a tiny run (each writes
+its file, and the file has the expected rows or panels)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import mcjax
+from mcjax.config import Config
+from mcjax.montecarlo import traffic_batch
+from mcjax.stats import table3
+from mcjax.study import run_study
+from mcjax.sweep import from_data
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _run(*args, timeout=300):
+    return subprocess.run([sys.executable, *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def _mcjax(*args, timeout=300):
+    return _run("-m", "mcjax.cli", *args, timeout=timeout)
+
+
+TINY = {"name": "tiny", "planners": ["proposed", "dmpc"], "episodes": 2, "seed": 4,
+        "base": {"scenario": {"steps": 5}}}
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("tiny") / "out"
+    run_study(from_data(TINY), d, executor="serial", quiet=True, traces=True)
+    return d
+
+
+def test_an_exception_inside_an_episode_is_that_episodes_failure(tmp_path, monkeypatch):
+    import mcjax.episode as episode
+
+    real = episode.run_episode
+
+    def flaky(cfg, planner, traffic, *a, **kw):
+        if planner == "dmpc" and traffic.sv_a[0, 1] == bad_first_acc:
+            raise FloatingPointError("solver blew up")
+        return real(cfg, planner, traffic, *a, **kw)
+
+    cfg = Config().replace(**{"scenario.steps": 5, "run.seed": 4})
+    bad_first_acc = traffic_batch(cfg, [1], ["zero"]).sv_a[0, 0, 1]  # episode 1's traffic
+    monkeypatch.setattr(episode, "run_episode", flaky)
+    df = run_study(from_data(TINY), tmp_path / "o", executor="serial", quiet=True)
+    bad = df[df["failed"]]
+    assert list(zip(bad["planner"], bad["episode"], strict=True)) == [("dmpc", 1)]
+    assert bad["error"].iloc[0].startswith("FloatingPointError: solver blew up")
+    assert len(df) == 4 and df.loc[~df["failed"], "success"].notna().all()
+    t = table3(df).set_index("planner")
+    assert t.loc["dmpc", "failed_runs"] == 1 and t.loc["proposed", "failed_runs"] == 0
+
+
+def test_mcjax_traffic_summarises_the_traffic_phase():
+    r = _mcjax("traffic", "--episodes", "64", "--set", "scenario.steps=6")
+    assert r.returncode == 0, r.stderr
+    out = r.stdout
+    assert out.startswith("traffic: 64 episodes x 6 steps, 2 SVs, seed 0")
+    b = traffic_batch(Config().replace(**{"scenario.steps": 6}), np.arange(64))
+    v_end = b.sv_v[:, -1, 1]
+    assert f"SV1: final speed {v_end.mean():6.2f} ± {v_end.std():.2f} m/s" in out
+    for pol in ("estimated", "zero", "worst_case"):
+        assert f"occupancy {pol:>10}" in out
+
+
+def test_bench_step_smoke():
+    r = _mcjax("bench", "step", "--episodes", "1", "--planner", "dmpc", "--json", "--set",
+               "scenario.steps=3")
+    assert r.returncode == 0, r.stderr
+    fig = json.loads(r.stdout.strip().splitlines()[-1])
+    assert fig["dmpc"]["steps"] == 3 and fig["dmpc"]["total_ms"]["median"] > 0
+
+
+def test_bench_sweep_smoke():
+    r = _mcjax("bench", "sweep", "--episodes", "1", "--steps", "3", "--no-dask", "--json")
+    assert r.returncode == 0, r.stderr
+    fig = json.loads(r.stdout.strip().splitlines()[-1])
+    assert fig["process_1"]["episodes"] == 3 and fig["speedup_2_workers"] > 0
+
+
+def _svg_text(path: Path) -> str:
+    text = path.read_text()
+    assert text.lstrip().startswith("<?xml") and "<svg" in text
+    return text
+
+
+def test_summary_figure_has_a_panel_per_gap_and_the_success_rates(tiny_run, tmp_path):
+    from mcjax.report import summary_figure
+
+    df = mcjax.load(tiny_run)
+    summary_figure(df, tmp_path / "s.svg")
+    text = _svg_text(tmp_path / "s.svg")
+    for label in ("min d(EV, SV0) [m]", "min d(EV, SV1) [m]", "max |a| [m/s²]"):
+        assert label in text
+    for p in ("proposed", "dmpc"):
+        rate = df.loc[df["planner"] == p, "success"].mean()
+        assert f"{p}: {100 * rate:.0f}%" in text
+    assert "(4 episodes)" in text
+
+
+def test_episode_plot_panels(tiny_run, tmp_path):
+    r = _run("analysis/episodes.py", tiny_run, "--episode", "1", "--planner", "dmpc", "--out",
+             tmp_path / "e.svg")
+    assert r.returncode == 0, r.stderr
+    text = _svg_text(tmp_path / "e.svg")
+    for label in ("v [m/s]", "a [m/s²]", "y [m]", "δ [rad]", "dmpc, episode 1"):
+        assert label in text
+    r = _run("analysis/episodes.py", tiny_run, "--episode", "7")
+    assert r.returncode != 0 and "no trace of episode 7" in r.stderr
+
+
+def test_analysis_tables_print_a_row_per_planner(tiny_run):
+    df = mcjax.load(tiny_run)
+    for script in ("analysis/table3.py", "analysis/table4.py"):
+        r = _run(script, tiny_run)
+        assert r.returncode == 0, r.stderr
+        rows = [ln for ln in r.stdout.splitlines() if ln.startswith("| 0 |")]
+        assert [ln.split("|")[2].strip() for ln in rows] == ["dmpc", "proposed"]
+    r = _run("analysis/table3.py", tiny_run, "--format", "csv")
+    t = pd.read_csv(pd.io.common.StringIO(r.stdout))
+    assert list(t["episodes"]) == [2, 2]
+    assert list(t["success_rate"]) == [df[df["planner"] == p]["success"].mean()
+                                       for p in ("dmpc", "proposed")]
+
+
+def test_convergence_figure(tmp_path):
+    sw = from_data({"name": "conv", "planners": ["proposed"], "episodes": 2, "seed": 0,
+                    "base": {"scenario": {"steps": 4}, "estimation": {"initial": "sampled"}},
+                    "grid": {"estimation.initial_size": [4, 64]}})
+    run_study(sw, tmp_path / "o", executor="serial", quiet=True)
+    r = _run("analysis/convergence.py", tmp_path / "o", "--out", tmp_path / "c.svg")
+    assert r.returncode == 0, r.stderr
+    text = _svg_text(tmp_path / "c.svg")
+    for label in ("min d(EV, SV0) [m]", "min d(EV, SV1) [m]", "max |a| [m/s²]",
+                  "|I_0| (initial information-set size)"):
+        assert label in text
+    r = _run("analysis/convergence.py", tmp_path / "o")
+    assert r.returncode == 0 and (tmp_path / "o" / "convergence.png").is_file()
+    assert (tmp_path / "o" / "convergence.pdf").is_file()
+
+
+def test_reproduction_page_from_three_tiny_runs(tmp_path):
+    dirs = {}
+    for v in ("code", "reference", "paper"):
+        sw = from_data({"name": "t3", "planners": ["proposed", "dmpc", "rmpc"], "episodes": 2,
+                        "seed": 0, "base": {"variant": v, "scenario": {"steps": 5}}})
+        run_study(sw, tmp_path / v, executor="serial", quiet=True)
+        dirs[v] = tmp_path / v
+    page = tmp_path / "r.md"
+    r = _run("analysis/reproduction.py", "--code", dirs["code"], "--reference",
+             dirs["reference"], "--paper", dirs["paper"], "--out", page)
+    assert r.returncode == 0, r.stderr
+    text = page.read_text()
+    assert text.startswith("# Reproduction of Table III")
+    rows = [ln for ln in text.splitlines() if ln.startswith("| ") and " mcjax `" in ln]
+    assert len(rows) == 9  # 3 planners x 3 variants
+    assert sum(ln.startswith(f"| {p} | paper |") for p in ("proposed", "dmpc", "rmpc")
+               for ln in text.splitlines()) == 3
+    assert "## RMPC's gaps under every definition" in text and "## DMPC's failures" in text
+    r = _run("analysis/reproduction.py", "--code", dirs["paper"], "--reference",
+             dirs["reference"], "--paper", dirs["paper"], "--out", tmp_path / "x.md")
+    assert r.returncode != 0 and "ran variant 'paper'" in r.stderr
+    assert not (tmp_path / "x.md").exists()
