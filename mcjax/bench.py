@@ -68,7 +68,7 @@ def bench_traffic(cfg: Config, episodes: int = 10_000, loop_episodes: int = 20,
     """Batched JAX traffic phase vs. the per-episode numpy loop, measured in the same run."""
     import jax
 
-    from mcjax.montecarlo import POLICIES, traffic_batch
+    from mcjax.traffic.phase import POLICIES, traffic_batch
 
     dist = load_distribution(cfg.distribution)
     idx = np.arange(episodes)
@@ -113,11 +113,11 @@ def bench_step(cfg: Config, planners=("proposed", "dmpc", "rmpc", "ia-bmpc"),
     """Per-step wall time of the decision layer, the NMPC and their sum, with IPOPT
     iterations, per planner; plus the proposed planner with a cold-started NMPC."""
     from mcjax.episode import run_episode
-    from mcjax.montecarlo import episode_slice, traffic_batch
-    from mcjax.planners import PLANNERS
+    from mcjax.planners import planner_names
+    from mcjax.traffic.phase import episode_slice, traffic_batch
 
     batch = traffic_batch(cfg, np.arange(episodes))
-    runs = [(p, cfg, p) for p in planners if p in PLANNERS]
+    runs = [(p, cfg, p) for p in planners if p in planner_names()]
     cold = cfg.replace(**{"nmpc.warm_start": "none"})
     runs.append(("proposed (cold NMPC)", cold, "proposed"))
     out = {}
@@ -156,7 +156,7 @@ def bench_sweep(episodes: int = 24, dask: bool = True, steps: int | None = None)
     sw = from_data({"name": "bench", "planners": ["proposed", "dmpc", "rmpc"],
                     "episodes": episodes, "seed": 11, "base": base})
     n = len(sw.planners) * episodes
-    from mcjax.montecarlo import POLICIES, traffic_for_episodes
+    from mcjax.traffic.phase import POLICIES, traffic_for_episodes
 
     for _ in traffic_for_episodes(sw.points()[0].config, range(episodes), POLICIES):
         pass  # compile the traffic phase once, outside the timings

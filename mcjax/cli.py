@@ -99,7 +99,7 @@ def traffic_cmd(path, episodes, sets):
     """Run the traffic phase alone (sampling, bounds, occupancies) and summarise it."""
     import numpy as np
 
-    from mcjax.montecarlo import traffic_batch
+    from mcjax.traffic.phase import traffic_batch
 
     cfg = load_config(path, _overrides(sets))
     b = traffic_batch(cfg, np.arange(episodes))
@@ -161,8 +161,8 @@ def episode_cmd(config_path, planner, seed, index, replay, sets, trace_out, plot
 
     from mcjax.episode import read_replay, run_episode
     from mcjax.io import check_writable
-    from mcjax.montecarlo import episode_slice, traffic_batch, traffic_from_record
     from mcjax.planners import get_spec
+    from mcjax.traffic.phase import episode_slice, traffic_batch, traffic_from_record
 
     ov = _overrides(sets)
     if seed is not None:
@@ -195,7 +195,7 @@ def episode_cmd(config_path, planner, seed, index, replay, sets, trace_out, plot
     if plot_path:
         from mcjax.plots import plot_episode, save_figure
 
-        occ = traffic.occupancy[spec.policy] if spec.policy else None
+        occ = traffic.occupancy[spec.occupancy] if spec.occupancy else None
         title = f"{planner}: {m['approach']}, success={m['success']}"
         save_figure(plot_episode(res.trace, cfg, title, occ), plot_path)
     if as_json:

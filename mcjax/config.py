@@ -28,6 +28,9 @@ __all__ = [
     "ConfigError",
     "Config",
     "ScenarioConfig",
+    "RandomInitConfig",
+    "Draw",
+    "IDMConfig",
     "VehicleConfig",
     "TrafficConfig",
     "DistributionConfig",
@@ -77,6 +80,60 @@ def _nonneg(key: str, value: float) -> None:
 
 
 @dataclass(frozen=True)
+class Draw:
+    """A random offset drawn per episode (spec: randomised scenarios): ``fixed`` (0),
+    ``uniform`` on [lo, hi], ``normal`` (mean, std) truncated to [lo, hi], or ``empirical``
+    (one of the values of the first column of the CSV file ``path``, uniformly)."""
+
+    dist: Literal["fixed", "uniform", "normal", "empirical"] = "fixed"
+    lo: float = 0.0
+    hi: float = 0.0
+    mean: float = 0.0
+    std: float = 0.0
+    path: str = ""
+
+    def check(self, key: str) -> None:
+        if self.dist == "uniform":
+            _check(self.lo <= self.hi, f"{key}.hi", self.hi, f"must be >= {key}.lo = {self.lo}")
+        if self.dist == "normal":
+            _check(self.std > 0, f"{key}.std", self.std, "must be > 0")
+            _check(self.lo < self.hi, f"{key}.hi", self.hi,
+                   f"must be > {key}.lo = {self.lo} (the truncation interval)")
+            _check(self.lo <= self.mean <= self.hi, f"{key}.mean", self.mean,
+                   f"must lie in the truncation interval [{self.lo}, {self.hi}]")
+        if self.dist == "empirical":
+            _check(bool(self.path), f"{key}.path", self.path, "an empirical draw needs a CSV file")
+
+
+@dataclass(frozen=True)
+class RandomInitConfig:
+    """Per-episode random initial states, drawn on the JAX side with the episode's key:
+    offsets added to scenario.ev_init's x and v and to each SV's sv_x0_m / sv_v0_mps (one
+    independent draw per SV). A draw with overlapping vehicles (consecutive SVs closer than
+    a length + ``min_gap_m``), a speed outside the admissible range, or the EV past the lane
+    end is rejected and redrawn (deterministically, up to ``max_draws``), and counted."""
+
+    ev_x_m: Draw = field(default_factory=Draw)
+    ev_v_mps: Draw = field(default_factory=Draw)
+    sv_x_m: Draw = field(default_factory=Draw)
+    sv_v_mps: Draw = field(default_factory=Draw)
+    min_gap_m: float = 0.0
+    max_draws: int = 64
+
+    def __post_init__(self) -> None:
+        for name in ("ev_x_m", "ev_v_mps", "sv_x_m", "sv_v_mps"):
+            getattr(self, name).check(f"scenario.random.{name}")
+        _nonneg("scenario.random.min_gap_m", self.min_gap_m)
+        _check(1 <= self.max_draws <= 4096, "scenario.random.max_draws", self.max_draws,
+               "must be in 1..4096")
+
+    @property
+    def active(self) -> bool:
+        return any(getattr(self, n).dist != "fixed"
+                   for n in ("ev_x_m", "ev_v_mps", "sv_x_m", "sv_v_mps"))
+
+
+@dataclass(frozen=True)
 class ScenarioConfig:
     """Road, horizon and initial states (paper Table I/II, spec §1)."""
 
@@ -91,6 +148,7 @@ class ScenarioConfig:
     # the number of SVs.
     sv_x0_m: tuple[float, ...] = (812.5, 772.5)
     sv_v0_mps: tuple[float, ...] = (30.0, 30.0)
+    random: RandomInitConfig = field(default_factory=RandomInitConfig)
 
     def __post_init__(self) -> None:
         _positive("scenario.dt_s", self.dt_s)
@@ -134,6 +192,26 @@ class VehicleConfig:
 
 
 @dataclass(frozen=True)
+class IDMConfig:
+    """The Intelligent Driver Model of ``traffic.models = ["idm", ...]`` (Treiber et al. 2000),
+    with a stochastic term sigma (xi - E xi), xi drawn from the acceleration distribution."""
+
+    v0_mps: float = 33.0  # desired speed
+    time_headway_s: float = 1.5  # T
+    s0_m: float = 2.0  # jam distance
+    a_max_mps2: float = 1.0
+    b_mps2: float = 1.5  # comfortable deceleration
+    delta: float = 4.0
+    noise_scale: float = 1.0  # sigma
+
+    def __post_init__(self) -> None:
+        for n in ("v0_mps", "time_headway_s", "a_max_mps2", "b_mps2", "delta"):
+            _positive(f"traffic.idm.{n}", getattr(self, n))
+        _nonneg("traffic.idm.s0_m", self.s0_m)
+        _nonneg("traffic.idm.noise_scale", self.noise_scale)
+
+
+@dataclass(frozen=True)
 class TrafficConfig:
     """SV behaviour models (spec §2): a leader that suddenly accelerates, followers that keep
     a time gap."""
@@ -145,8 +223,20 @@ class TrafficConfig:
     # the grid points nearest to these accelerations (spec §2).
     lead_acc_window_mps2: tuple[float, float] = (0.9, 1.05)
     follower_time_gap_s: float = 1.2  # at or below it a follower brakes or holds
+    # the behaviour model of each SV (mcjax.traffic.models): highd_leader, highd_follower,
+    # idm or a registered one; empty = the paper's (SV 0 highd_leader, the rest followers)
+    models: tuple[str, ...] = ()
+    idm: IDMConfig = field(default_factory=lambda: IDMConfig())
+    # parameters of third-party SV models, name -> value (e.g. {"mymodel.k" = 0.5})
+    model_params: tuple[tuple[str, float], ...] = ()
 
     def __post_init__(self) -> None:
+        from mcjax.plugins import sv_model_names
+
+        known = sv_model_names()
+        for m in self.models:
+            _check(m in known, "traffic.models", list(self.models),
+                   f"{m!r} unknown (known: {', '.join(known)})")
         _positive("traffic.v_adm_mps", self.v_adm_mps)
         _positive("traffic.speed_cap_mps", self.speed_cap_mps)
         _finite("traffic.lead_trigger_x_m", self.lead_trigger_x_m)
@@ -314,7 +404,7 @@ class BranchConfig:
     risk_tol_m: float = 1e-6
     prob_eps: float = 1e-3  # the 0.001 in l_m = (D_m + Risk_m^2 + 0.001)^(-1/2)
     # Exact-penalty weight of the collision/keep-out slacks; 0 = the spec's hard constraints
-    # (infeasible on a quarter of the default scenario's steps, see mcjax.branch).
+    # (infeasible on a quarter of the default scenario's steps, see mcjax.planners.branch).
     soft_penalty: float = 1e3
 
     def __post_init__(self) -> None:
@@ -425,6 +515,9 @@ def _cross_check(cfg: Config) -> None:
                f"SV {s} must be at least a vehicle length ({veh.length_m} m) behind SV {s - 1} "
                "(SV 0 leads, each SV follows the one before it)")
     _check(sc.ev_init[3] >= 0, "scenario.ev_init", list(sc.ev_init), "speed must be >= 0")
+    models = cfg.traffic.models
+    _check(not models or len(models) == sc.n_svs, "traffic.models", list(models),
+           f"needs one model per SV ({sc.n_svs}, like scenario.sv_x0_m)")
     if cfg.reachability.method == "coarse_spline":
         _check(cfg.reachability.coarse_steps <= sc.horizon, "reachability.coarse_steps",
                cfg.reachability.coarse_steps, f"must be <= scenario.horizon = {sc.horizon}")
@@ -480,6 +573,8 @@ def _coerce(key: str, tp: Any, value: Any) -> Any:
                 continue
         _fail(key, value, f"has the wrong type (expected {tp})")
     if origin is tuple:
+        if isinstance(value, dict) and get_args(tp)[:1] == (tuple[str, float],):
+            value = sorted(value.items())  # a table of name -> value
         _check(isinstance(value, (list, tuple)), key, value, "must be a list")
         args = get_args(tp)
         if len(args) == 2 and args[1] is Ellipsis:

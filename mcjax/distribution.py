@@ -236,7 +236,7 @@ def inverse_cdf(xi, cdf, u, method: str = "nearest"):
     """Map uniforms ``u`` (any shape) to accelerations [m/s^2] (JAX or numpy arrays).
 
     ``nearest`` returns grid values (spec §2); ``interp`` the continuous inverse. Both are
-    non-decreasing in ``u``, which :func:`mcjax.bounds.initial_bounds` relies on.
+    non-decreasing in ``u``, which :func:`mcjax.traffic.bounds.initial_bounds` relies on.
     """
     if method == "nearest":
         return xi[nearest_index(cdf, u)]

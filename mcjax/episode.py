@@ -26,7 +26,7 @@ from mcjax.config import Config, ConfigError
 from mcjax.dynamics import ev_step
 from mcjax.executors import check_stop
 from mcjax.metrics import EpisodeLog, compute_metrics
-from mcjax.planners import build_planner, get_spec
+from mcjax.planners import Observation, build_planner, get_spec
 
 __all__ = ["EpisodeResult", "run_episode", "read_replay", "ReplayError", "EpisodeTimeout",
            "episode_log", "STEP_COLUMNS"]
@@ -58,10 +58,11 @@ class EpisodeResult:
 def run_episode(cfg: Config, planner: str, traffic, planner_obj=None,
                 trace: bool = False, metrics: tuple[str, ...] | None = None) -> EpisodeResult:
     """Run one closed-loop episode against one episode's traffic (numpy
-    :class:`mcjax.montecarlo.EpisodeTraffic` without the batch axis).
+    :class:`mcjax.traffic.EpisodeTraffic` without the batch axis).
 
     ``planner_obj`` is a planner built once per worker (:func:`mcjax.planners.build_planner`);
-    built here when not given. ``metrics``: registry names to compute (default: all).
+    built here when not given. ``metrics``: registry names to compute (default: all). The EV
+    starts at ``traffic.ev_init`` (a random initial state) or ``scenario.ev_init``.
     """
     spec = get_spec(planner)
     sv_x, sv_v = np.asarray(traffic.sv_x), np.asarray(traffic.sv_v)
@@ -69,10 +70,12 @@ def run_episode(cfg: Config, planner: str, traffic, planner_obj=None,
     n_svs = sv_x.shape[1]
     obj = planner_obj or build_planner(cfg, planner, n_svs)
     obj.reset()
-    occ = traffic.occupancy[spec.policy] if spec.policy else None
+    occ = traffic.occupancy[spec.occupancy] if spec.occupancy else None
+    bounds = getattr(traffic, "acc_bounds", None)
     veh, dt = cfg.vehicle, cfg.scenario.dt_s
+    sv_y = np.full_like(sv_x, cfg.scenario.lane_center_m(1))
     ev = np.zeros((k_steps + 1, 5))
-    ev[0] = cfg.scenario.ev_init
+    ev[0] = getattr(traffic, "ev_init", cfg.scenario.ev_init)
     cols: dict[str, list] = {c: [] for c in STEP_COLUMNS}
     infos: list[dict] = []
     limit = cfg.run.episode_timeout_s
@@ -83,7 +86,9 @@ def run_episode(cfg: Config, planner: str, traffic, planner_obj=None,
         if limit > 0 and t0 - start > limit:
             raise EpisodeTimeout(f"{t0 - start:.1f} s > run.episode_timeout_s = {limit:g} s "
                                  f"before step {k} of {k_steps}")
-        plan = obj.plan(ev[k], sv_x[k], sv_v[k], occ[k] if occ is not None else None)
+        plan = obj.plan(Observation(k, ev[k], sv_x[k], sv_v[k], sv_y[k],
+                                    occ[k] if occ is not None else None,
+                                    bounds[k] if bounds is not None else None))
         res = plan.nmpc
         if cfg.nmpc.advance == "prediction":
             ev[k + 1] = plan.x_pred[:, 1]
@@ -98,7 +103,6 @@ def run_episode(cfg: Config, planner: str, traffic, planner_obj=None,
     step = {c: np.asarray(v) for c, v in cols.items()}
     if infos and "qp_infeasible" in infos[0]:
         step["qp_infeasible"] = np.array([i["qp_infeasible"] for i in infos])
-    sv_y = np.full_like(sv_x, cfg.scenario.lane_center_m(1))
     log = EpisodeLog(dt, ev, sv_x, sv_v, sv_y, step)
     m = compute_metrics(log, cfg, metrics)
     df = _trace(log, cfg, traffic, infos) if trace else None

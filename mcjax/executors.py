@@ -24,11 +24,11 @@ import tempfile
 import threading
 import time
 import traceback
+from collections import OrderedDict
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from types import SimpleNamespace
-from typing import Any
 
 __all__ = ["run_task", "failure_row", "SerialExecutor", "ProcessExecutor", "DaskExecutor",
            "ExecutorError", "make_executor"]
@@ -65,25 +65,39 @@ def check_stop() -> None:
 
 POLL_S = 0.25  # how often a waiting main process looks for a stop request
 
-_CACHE: dict[tuple[str, str, int], Any] = {}
-_CONFIGS: dict[str, Any] = {}
+class _LRU(OrderedDict):
+    """A bounded cache: the least recently used entry goes first."""
+
+    def __init__(self, size: int):
+        super().__init__()
+        self.size = size
+
+    def get_or(self, key, make):
+        if key in self:
+            self.move_to_end(key)
+            return self[key]
+        value = self[key] = make()
+        while len(self) > self.size:
+            self.popitem(last=False)
+        return value
+
+
+# per worker process: configs by hash, planners (their CasADi solvers) by (config, planner,
+# SVs); bounded, so that a sweep over many points does not grow a worker without limit
+_CONFIGS = _LRU(256)
+_CACHE = _LRU(24)
 
 
 def _config(key: str, data: dict):
     from mcjax.config import from_dict
 
-    if key not in _CONFIGS:
-        _CONFIGS[key] = from_dict(data)
-    return _CONFIGS[key]
+    return _CONFIGS.get_or(key, lambda: from_dict(data))
 
 
 def _planner(cfg_key: str, cfg, planner: str, n_svs: int):
     from mcjax.planners import build_planner
 
-    k = (cfg_key, planner, n_svs)
-    if k not in _CACHE:
-        _CACHE[k] = build_planner(cfg, planner, n_svs)
-    return _CACHE[k]
+    return _CACHE.get_or((cfg_key, planner, n_svs), lambda: build_planner(cfg, planner, n_svs))
 
 
 TIMEOUT_GRACE_S = 30.0  # a stuck solver call may overrun the episode limit by this much
@@ -152,6 +166,10 @@ def run_task(task: dict) -> dict:
         for spec in task.get("metrics", ()):
             resolve_metric(spec)  # a user metric, imported in this worker
         tr = task["traffic"]
+        if not tr.get("init_ok", True):
+            return {"row": failure_row(task, "initial_state: no physically possible initial "
+                                             f"state in {tr['init_draws']} draws "
+                                             "(scenario.random)"), "trace": None}
         n_svs = tr["sv_x"].shape[1]
         obj = _planner(task["cfg_key"], cfg, task["planner"], n_svs)
         timer = _watchdog(task, cfg.run.episode_timeout_s)
@@ -160,7 +178,7 @@ def run_task(task: dict) -> dict:
         res = run_episode(cfg, task["planner"], SimpleNamespace(**tr), obj,
                           trace=task.get("trace", False))
         row = {"point": task["point"], "planner": task["planner"], "episode": task["episode"],
-               "failed": False, "error": ""}
+               "failed": False, "error": "", "init_draws": int(tr.get("init_draws", 1))}
         row.update(res.metrics)
         return {"row": row, "trace": res.trace}
     except EpisodeTimeout as e:

@@ -285,6 +285,22 @@ def min_center(log: EpisodeLog, cfg: Config) -> np.ndarray:
     return log.geometry(cfg)["center"].min(axis=0)
 
 
+@register_metric("init_ev")
+def init_ev(log: EpisodeLog, cfg: Config) -> dict[str, float]:
+    """The EV's initial position and speed (a random initial state is recorded this way)."""
+    return {"init_ev_x_m": float(log.ev[0, 0]), "init_ev_v_mps": float(log.ev[0, 3])}
+
+
+@register_metric("init_x_m")
+def init_x_m(log: EpisodeLog, cfg: Config) -> np.ndarray:
+    return log.sv_x[0].astype(float)
+
+
+@register_metric("init_v_mps")
+def init_v_mps(log: EpisodeLog, cfg: Config) -> np.ndarray:
+    return log.sv_v[0].astype(float)
+
+
 @register_metric("motion")
 def motion(log: EpisodeLog, cfg: Config) -> dict[str, float]:
     v, a = log.ev[:, 3], log.ev[:, 4]

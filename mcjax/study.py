@@ -65,7 +65,7 @@ def _tasks(sweep: Sweep, points, done: set, traces: bool, chunk: int | None) -> 
     """One task per (point, planner, episode) not yet done; the traffic of each chunk of
     episodes comes from one vmapped call, shared by every planner (common random numbers)."""
     from mcjax.executors import check_stop
-    from mcjax.montecarlo import POLICIES, traffic_for_episodes
+    from mcjax.traffic.phase import POLICIES, traffic_for_episodes
 
     for pt in points:
         cfg = pt.config
@@ -75,17 +75,19 @@ def _tasks(sweep: Sweep, points, done: set, traces: bool, chunk: int | None) -> 
                 if any((pt.index, p, e) not in done for p in sweep.planners)]
         if not todo:
             continue
-        policies = sorted({get_spec(p).policy for p in sweep.planners if get_spec(p).policy},
+        policies = sorted({get_spec(p).occupancy for p in sweep.planners if get_spec(p).occupancy},
                           key=POLICIES.index) or ["estimated"]
         for idx, batch in traffic_for_episodes(cfg, todo, policies, chunk):
             check_stop()
             for j, e in enumerate(idx):
                 shared = {"sv_x": batch.sv_x[j], "sv_v": batch.sv_v[j], "sv_a": batch.sv_a[j],
-                          "acc_bounds": batch.acc_bounds[j]}
+                          "acc_bounds": batch.acc_bounds[j], "ev_init": batch.ev_init[j],
+                          "init_draws": int(batch.init_draws[j]),
+                          "init_ok": bool(batch.init_ok[j])}
                 for planner in sweep.planners:
                     if (pt.index, planner, int(e)) in done:
                         continue
-                    pol = get_spec(planner).policy
+                    pol = get_spec(planner).occupancy
                     occ = {pol: batch.occupancy[pol][j]} if pol else {}
                     yield {"point": pt.index, "planner": planner, "episode": int(e),
                            "cfg_key": key, "cfg": data, "trace": traces,

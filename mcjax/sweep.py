@@ -37,7 +37,7 @@ from mcjax.config import (
     read_toml,
     to_dict,
 )
-from mcjax.planners import PLANNERS
+from mcjax.planners import planner_names
 
 __all__ = ["Sweep", "SweepPoint", "load_sweep"]
 
@@ -96,9 +96,10 @@ def from_data(raw: dict[str, Any], source: str = "sweep") -> Sweep:
     planners = raw.get("planners", ["proposed", "dmpc", "rmpc"])
     if not isinstance(planners, list) or not planners:
         raise ConfigError(f"planners = {planners!r}: must be a non-empty list")
+    known = planner_names()
     for p in planners:
-        if not isinstance(p, str) or p not in PLANNERS:
-            raise ConfigError(f"planners = {p!r}: unknown planner (known: {', '.join(PLANNERS)})")
+        if not isinstance(p, str) or p not in known:
+            raise ConfigError(f"planners = {p!r}: unknown planner (known: {', '.join(known)})")
     dup = sorted({p for p in planners if planners.count(p) > 1})
     if dup:
         raise ConfigError(f"planners = {planners!r}: {dup[0]!r} is listed twice")

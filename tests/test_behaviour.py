@@ -10,8 +10,8 @@ import pytest
 
 from mcjax.config import load_config
 from mcjax.episode import run_episode
-from mcjax.montecarlo import episode_slice, traffic_batch
 from mcjax.planners import build_planner
+from mcjax.traffic.phase import episode_slice, traffic_batch
 
 pytestmark = pytest.mark.slow
 

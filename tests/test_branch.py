@@ -5,7 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from mcjax.branch import (
+from mcjax.config import Config, ConfigError
+from mcjax.dynamics import ev_step
+from mcjax.episode import run_episode
+from mcjax.planners import Observation, build_planner, get_spec
+from mcjax.planners.branch import (
     MODES,
     BranchNMPC,
     BranchPlanner,
@@ -16,13 +20,17 @@ from mcjax.branch import (
     sv_tracking_affine,
     sv_weights,
 )
-from mcjax.config import Config, ConfigError
-from mcjax.dynamics import ev_step
-from mcjax.episode import run_episode
-from mcjax.montecarlo import episode_slice, traffic_batch
-from mcjax.planners import PLANNERS, build_planner
+from mcjax.traffic.phase import episode_slice, traffic_batch
 
-SPEC = PLANNERS["ia-bmpc"]
+
+def _obs(x, sv_x, sv_v, occ=None, k=0):
+    """What the episode loop hands a planner at step k (SVs at the lane-2 centre)."""
+    sv_x = np.asarray(sv_x, float)
+    return Observation(k, np.asarray(x, float), sv_x, np.asarray(sv_v, float),
+                       np.full(sv_x.shape, 6.0), occ)
+
+
+SPEC = get_spec("ia-bmpc")
 VB_X0 = [815.0, 772.5]  # Section V-B / Table II row 2: SV0 starts at 815 m
 
 
@@ -38,7 +46,7 @@ def vb_traffic(vb_cfg):
 
 @pytest.fixture(scope="module")
 def vb_planner(vb_cfg):
-    return BranchPlanner(vb_cfg, SPEC, vb_cfg.scenario.n_svs)
+    return BranchPlanner(vb_cfg, vb_cfg.scenario.n_svs)
 
 
 @pytest.fixture(scope="module")
@@ -202,7 +210,7 @@ def test_solution_satisfies_every_branch_constraints(vb_cfg, vb_traffic, vb_plan
     pl.reset()
     x = np.array(cfg.scenario.ev_init, float)
     for k in range(12):
-        plan = pl.plan(x, tr.sv_x[k], tr.sv_v[k], None)
+        plan = pl.plan(_obs(x, tr.sv_x[k], tr.sv_v[k]))
         assert plan.nmpc.success and plan.nmpc.fallback == "", (k, plan.nmpc.status)
         assert plan.info["slack_max"] <= 1e-6  # the hard problem is feasible here
         _check_branch_constraints(cfg, x, tr.sv_x[k], tr.sv_v[k], pl.last)
@@ -237,18 +245,18 @@ def test_failed_solve_never_raises_and_falls_back(vb_cfg, vb_traffic):
     pl = build_planner(cfg, "ia-bmpc", 2)
     pl.reset()
     x = np.array(cfg.scenario.ev_init, float)
-    p0 = pl.plan(x, vb_traffic.sv_x[0], vb_traffic.sv_v[0], None)
+    p0 = pl.plan(_obs(x, vb_traffic.sv_x[0], vb_traffic.sv_v[0]))
     assert not p0.nmpc.success and p0.nmpc.fallback == "emergency_brake"
     np.testing.assert_allclose(p0.u0, [0.0, (cfg.nmpc.a_bounds_mps2[0] - x[4]) / 0.25])
     # with a previous plan, the fallback walks along it
     ok = build_planner(vb_cfg, "ia-bmpc", 2)
     ok.reset()
-    first = ok.plan(x, vb_traffic.sv_x[0], vb_traffic.sv_v[0], None)
+    first = ok.plan(_obs(x, vb_traffic.sv_x[0], vb_traffic.sv_v[0]))
     assert first.nmpc.success
     # the same NLP, stopped after one iteration (also its retry from the braking plan)
     ok.nmpc.solver, ok.nmpc._cold_solver = pl.nmpc.solver, pl.nmpc._cold_solver
     x1 = ev_step(x, first.u0, 0.25, 1.65, 1.65)
-    p1 = ok.plan(x1, vb_traffic.sv_x[1], vb_traffic.sv_v[1], None)
+    p1 = ok.plan(_obs(x1, vb_traffic.sv_x[1], vb_traffic.sv_v[1]))
     assert not p1.nmpc.success and p1.nmpc.fallback == "shift_previous"
     r = ok.nmpc.np_
     np.testing.assert_allclose(p1.u0, first.nmpc.u_pred[:, 1])
@@ -265,7 +273,7 @@ def test_solver_exception_is_a_failure(vb_cfg, vb_traffic):
 
     pl.nmpc.solver = pl.nmpc._cold_solver = boom
     x = np.array(vb_cfg.scenario.ev_init, float)
-    plan = pl.plan(x, vb_traffic.sv_x[0], vb_traffic.sv_v[0], None)
+    plan = pl.plan(_obs(x, vb_traffic.sv_x[0], vb_traffic.sv_v[0]))
     assert not plan.nmpc.success and plan.nmpc.status.startswith("exception")
     assert plan.nmpc.fallback == "emergency_brake"
     assert np.all(plan.x_pred[3] >= 0) and np.all(np.isfinite(plan.x_pred))
@@ -284,7 +292,7 @@ def test_number_of_svs_generalises(n_svs):
     assert pl.nmpc.n_branches == 3 * n_svs
     pl.reset()
     x = np.array(cfg.scenario.ev_init, float)
-    plan = pl.plan(x, np.array(x0), np.full(n_svs, 30.0), None)
+    plan = pl.plan(_obs(x, np.array(x0), np.full(n_svs, 30.0)))
     assert plan.nmpc.success
     assert {f"sv{n_svs - 1}_P_{m}" for m in MODES} <= set(plan.info)
     assert sum(plan.info[f"sv{s}_w"] for s in range(n_svs)) == pytest.approx(1.0)

@@ -8,8 +8,16 @@ import pytest
 from scipy.optimize import minimize_scalar
 
 from mcjax.config import Config
-from mcjax.decision import AHEAD, BEHIND, BETWEEN, VT1, VT2, DecisionLayer, solve_interval_qp
 from mcjax.planners import build_planner
+from mcjax.planners.decision import (
+    AHEAD,
+    BEHIND,
+    BETWEEN,
+    VT1,
+    VT2,
+    DecisionLayer,
+    solve_interval_qp,
+)
 
 N = 20
 INF = np.full(N, np.inf)

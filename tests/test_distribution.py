@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from mcjax._jax import jax, jnp
 from mcjax.config import ConfigError, DistributionConfig
 from mcjax.distribution import (
     DistributionError,
@@ -14,6 +13,7 @@ from mcjax.distribution import (
     load_distribution,
     nearest_index,
 )
+from mcjax.traffic._jax import jax, jnp
 
 DIST = builtin_distribution()
 

@@ -10,7 +10,7 @@ from mcjax.config import Config, ConfigError
 from mcjax.dynamics import ev_step
 from mcjax.episode import ReplayError, read_replay, run_episode
 from mcjax.metrics import EpisodeLog, box_distance, compute_metrics
-from mcjax.montecarlo import episode_slice, traffic_batch, traffic_from_record
+from mcjax.traffic.phase import episode_slice, traffic_batch, traffic_from_record
 
 CFG = Config()
 PLANNERS = ("proposed", "dmpc", "rmpc")

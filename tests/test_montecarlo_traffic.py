@@ -5,10 +5,11 @@ import functools
 import numpy as np
 import pytest
 
-from mcjax._jax import jax, jnp
 from mcjax.config import Config
 from mcjax.distribution import builtin_distribution
-from mcjax.montecarlo import (
+from mcjax.traffic._jax import jax, jnp
+from mcjax.traffic.models import make_params
+from mcjax.traffic.phase import (
     POLICIES,
     EpisodeTraffic,
     TrafficSpec,
@@ -18,15 +19,16 @@ from mcjax.montecarlo import (
     traffic_for_episodes,
     traffic_from_record,
 )
-from mcjax.reachability import occupancy
-from mcjax.traffic import make_params
+from mcjax.traffic.reachability import occupancy
+from mcjax.traffic.sampling import init_params
 
 DIST = builtin_distribution()
 K = 20  # scenario.steps, shortened for speed
 # the follower starts at a time gap of exactly 1.2 s, so both follower rules occur
 # the paper variant: exact fine-grid reachability (Eq. 8) and the worst case mu g
 CFG = Config(variant="paper").replace(**{"scenario.steps": K, "scenario.sv_x0_m": (812.5, 776.5)})
-ARRAYS = ("sv_x", "sv_v", "sv_a", "acc_bounds", "needs_full")
+ARRAYS = ("ev_init", "init_draws", "init_ok", "sv_x", "sv_v", "sv_a", "acc_bounds",
+          "needs_full")
 ONE = ("estimated",)  # fewer policies compile faster where one suffices
 
 EPISODE = jax.jit(episode_traffic, static_argnames=("spec", "full"))
@@ -39,7 +41,7 @@ def key_of(cfg, i):
 def single(cfg, i, policies=POLICIES, full=False):
     """Episode i alone: the unbatched single-episode function, jitted, as numpy."""
     spec = TrafficSpec.from_config(cfg, policies)
-    out = EPISODE(key_of(cfg, i), make_params(cfg, DIST), spec, full)
+    out = EPISODE(key_of(cfg, i), make_params(cfg, DIST), init_params(cfg)[1], spec, full)
     return jax.tree_util.tree_map(np.asarray, out)
 
 
@@ -130,7 +132,8 @@ def test_jit_equals_eager_for_one_episode():
     params = make_params(cfg, DIST)
     jitted = single(cfg, 3, pol)
     with jax.disable_jit():
-        eager = jax.tree_util.tree_map(np.asarray, episode_traffic(key_of(cfg, 3), params, spec))
+        eager = jax.tree_util.tree_map(np.asarray, episode_traffic(
+            key_of(cfg, 3), params, init_params(cfg)[1], spec))
     # XLA:CPU contracts a * b + c into FMAs in jitted code (e.g. v0 + m c in the O(N)
     # reachability path), so positions agree to the last bit or two, not bit for bit
     assert_same(jitted, eager, exact=False)
@@ -254,7 +257,8 @@ def test_needs_full_episodes_are_recomputed():
     out = traffic_batch(MIXED, idx, policies=pol, dist=DIST)
     # the first, O(N) pass of the batch (the same compiled call traffic_batch made)
     spec = TrafficSpec.from_config(MIXED, pol)
-    first = _batch(MIXED.run.seed, jnp.asarray(idx), make_params(MIXED, DIST), spec)
+    first = _batch(MIXED.run.seed, jnp.asarray(idx), make_params(MIXED, DIST),
+                   init_params(MIXED)[1], spec)
     fast = [row(jax.tree_util.tree_map(np.asarray, first), i) for i in idx]
     flagged = np.array([bool(f.needs_full) for f in fast])
     assert 0 < flagged.sum() < len(idx)  # a mixed batch

@@ -7,9 +7,17 @@ import pytest
 from mcjax.config import Config
 from mcjax.dynamics import ev_step
 from mcjax.episode import run_episode
-from mcjax.montecarlo import episode_slice, traffic_batch
-from mcjax.nmpc import NMPC, dual_collision, emergency_input
-from mcjax.planners import build_planner, get_spec
+from mcjax.planners import Observation, build_planner, get_spec
+from mcjax.planners.nmpc import NMPC, dual_collision, emergency_input
+from mcjax.traffic.phase import episode_slice, traffic_batch
+
+
+def _obs(x, sv_x, sv_v, occ=None, k=0):
+    """What the episode loop hands a planner at step k (SVs at the lane-2 centre)."""
+    sv_x = np.asarray(sv_x, float)
+    return Observation(k, np.asarray(x, float), sv_x, np.asarray(sv_v, float),
+                       np.full(sv_x.shape, 6.0), occ)
+
 
 CFG = Config()
 DT, LF, LR = CFG.scenario.dt_s, CFG.vehicle.lf_m, CFG.vehicle.lr_m
@@ -50,11 +58,11 @@ def closed_loops(request, traffic):
     for name in PLANNERS:
         planner = build_planner(cfg, name, 2)
         planner.reset()
-        occ_all = traffic.occupancy[get_spec(name).policy]
+        occ_all = traffic.occupancy[get_spec(name).occupancy]
         x = np.array(CFG.scenario.ev_init, float)
         steps = []
         for k in range(CFG.scenario.steps):
-            plan = planner.plan(x, traffic.sv_x[k], traffic.sv_v[k], occ_all[k])
+            plan = planner.plan(_obs(x, traffic.sv_x[k], traffic.sv_v[k], occ_all[k]))
             steps.append((x, occ_all[k], plan))
             x = ev_step(x, plan.u0, DT, LF, LR)
         out[name] = steps

@@ -13,8 +13,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.interpolate import interp1d
 
-from mcjax._jax import jax, jnp
-from mcjax.reachability import occupancy, occupancy_box, reach_interval, spline_matrix
+from mcjax.traffic._jax import jax, jnp
+from mcjax.traffic.reachability import occupancy, occupancy_box, reach_interval, spline_matrix
 
 V_ADM = 50.0
 TOL = 1e-9

@@ -17,7 +17,7 @@ import pytest
 from mcjax.config import load_config
 from mcjax.episode import read_replay, run_episode
 from mcjax.metrics import EpisodeLog, compute_metrics
-from mcjax.montecarlo import traffic_from_record
+from mcjax.traffic.phase import traffic_from_record
 
 REFERENCE = Path(__file__).parent / "data" / "reference_runs"
 PLANNERS = ("proposed", "dmpc", "rmpc")

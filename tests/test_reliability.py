@@ -17,7 +17,7 @@ import pytest
 
 import mcjax
 from mcjax.config import Config
-from mcjax.montecarlo import traffic_batch
+from mcjax.traffic.phase import traffic_batch
 
 SV_COLUMNS = ["sv0_x", "sv1_x", "sv0_v", "sv1_v"]
 
@@ -393,7 +393,7 @@ def test_8_an_episode_past_its_time_limit_is_recorded_as_failed(tmp_path):
 def test_8_a_solver_call_that_never_returns_ends_its_worker_not_the_sweep():
     from mcjax.config import config_hash, to_dict
     from mcjax.executors import ProcessExecutor
-    from mcjax.montecarlo import episode_slice
+    from mcjax.traffic.phase import episode_slice
 
     cfg = Config().replace(**{"scenario.steps": 4, "run.episode_timeout_s": 1.0})
     tr = episode_slice(traffic_batch(cfg, [0], ["zero"]), 0)

@@ -5,7 +5,7 @@ import pytest
 
 from mcjax.config import Config
 from mcjax.episode import run_episode
-from mcjax.montecarlo import episode_slice, traffic_batch
+from mcjax.traffic.phase import episode_slice, traffic_batch
 
 
 @pytest.mark.parametrize("planner", ["proposed", "rmpc"])

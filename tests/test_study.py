@@ -60,7 +60,7 @@ def test_common_random_numbers_across_planners_and_points(tmp_path):
     """Every planner at every sweep point sees the same SV traffic in episode e: the one
     traffic_batch gives for that episode index alone (the swept d_min does not shape it)."""
     from mcjax.config import Config
-    from mcjax.montecarlo import traffic_batch
+    from mcjax.traffic.phase import traffic_batch
 
     sw = from_data(SMALL)
     run_study(sw, tmp_path / "o", executor="serial", quiet=True, traces=True)
@@ -127,7 +127,7 @@ def test_resume_after_sigkill_equals_uninterrupted_run(tmp_path):
 
 def test_dead_worker_is_retried_once_then_recorded(tmp_path):
     from mcjax.config import Config, config_hash, to_dict
-    from mcjax.montecarlo import episode_slice, traffic_batch
+    from mcjax.traffic.phase import episode_slice, traffic_batch
 
     cfg = Config().replace(**{"scenario.steps": 5})
     tr = episode_slice(traffic_batch(cfg, [0], ["zero"]), 0)

@@ -13,10 +13,10 @@ import pytest
 
 import mcjax
 from mcjax.config import Config
-from mcjax.montecarlo import traffic_batch
 from mcjax.stats import table3
 from mcjax.study import run_study
 from mcjax.sweep import from_data
+from mcjax.traffic.phase import traffic_batch
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -6,14 +6,31 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from mcjax._jax import jax, jnp
-from mcjax.bounds import initial_bounds, running_bounds, uniform_extremes
 from mcjax.config import Config
 from mcjax.distribution import builtin_distribution
-from mcjax.traffic import SVState, make_params, rollout, sampler_window, sv_accelerations, sv_step
+from mcjax.traffic._jax import jax, jnp
+from mcjax.traffic.bounds import initial_bounds, running_bounds, uniform_extremes
+from mcjax.traffic.models import (
+    SVState,
+    make_params,
+    model_names,
+    rollout,
+    sampler_window,
+    sv_accelerations,
+    sv_step,
+)
 
 DIST = builtin_distribution()
-PARAMS = make_params(Config(), DIST)
+
+
+def _cfg(n):
+    return Config().replace(**{"scenario.sv_x0_m": [812.5 - 40.0 * s for s in range(n)],
+                               "scenario.sv_v0_mps": [30.0] * n})
+
+
+PARAMS3 = make_params(_cfg(3), DIST)
+PARAMS = {n: make_params(_cfg(n), DIST) for n in (2, 3)}  # the paper's models, 2 or 3 SVs
+NAMES = {n: model_names(_cfg(n)) for n in (2, 3)}
 LEAD_RANGE = (0.9006, 1.0490)  # the leader's window in m/s^2 (spec §2)
 KEYS = jax.vmap(jax.random.PRNGKey)(jnp.arange(64))
 
@@ -22,14 +39,15 @@ def state(x, v):
     return SVState(jnp.asarray(x, jnp.float64), jnp.asarray(v, jnp.float64))
 
 
-@functools.partial(jax.jit, static_argnames="method")
-def _accs(s, keys, params, method):
-    return jax.vmap(lambda k: sv_accelerations(s, k, params, method))(keys)
+@functools.partial(jax.jit, static_argnames=("names", "method"))
+def _accs(s, keys, params, names, method):
+    return jax.vmap(lambda k: sv_accelerations(s, k, params, names, method))(keys)
 
 
 def accs(x, v, method="nearest"):
     """Accelerations f[keys, S] of the same state under every key of KEYS."""
-    return np.asarray(_accs(state(x, v), KEYS, PARAMS, method))
+    n = len(x)
+    return np.asarray(_accs(state(x, v), KEYS, PARAMS[n], NAMES[n], method))
 
 
 # A reference follower state far behind its leader, below the cap: the rule is false, so its
@@ -39,14 +57,16 @@ FREE = accs([1000.0, 0.0], [30.0, 30.0])[:, 1]
 
 
 def test_params_from_config():
-    assert PARAMS.lead_window.shape == (2,)
-    np.testing.assert_allclose(np.asarray(PARAMS.lead_window), [0.985100, 0.993712], atol=1e-6)
-    assert float(PARAMS.dt) == 0.25 and float(PARAMS.speed_cap) == 40.0
-    assert float(PARAMS.lead_trigger_x) == 851.0 and float(PARAMS.time_gap) == 1.2
-    assert PARAMS.xi.dtype == jnp.float64 and PARAMS.xi.shape == (1000,)
-    win = np.asarray(sampler_window(PARAMS, 3))
+    p = PARAMS3
+    assert NAMES[3] == ("highd_leader", "highd_follower", "highd_follower")
+    assert p.windows.shape == (3, 2)
+    np.testing.assert_allclose(np.asarray(p.windows[0]), [0.985100, 0.993712], atol=1e-6)
+    highd = p.models[0]  # shared by leader and followers
+    assert float(p.dt) == 0.25 and float(highd.speed_cap) == 40.0
+    assert float(highd.lead_trigger_x) == 851.0 and float(highd.time_gap) == 1.2
+    assert p.xi.dtype == jnp.float64 and p.xi.shape == (1000,)
+    win = np.asarray(sampler_window(p, 3))
     np.testing.assert_array_equal(win[1:], [[0.0, 1.0], [0.0, 1.0]])
-    np.testing.assert_array_equal(win[0], np.asarray(PARAMS.lead_window))
 
 
 def test_free_follower_samples_the_full_distribution():
@@ -145,9 +165,10 @@ def test_three_svs_each_follower_watches_the_sv_ahead_of_it():
 
 # Jitted entry points. T = 0.25 makes every product in Eq. 2 exact, so the update matches
 # numpy bit for bit even where XLA fuses a multiply-add into an FMA.
-STEP = jax.jit(jax.vmap(sv_step, in_axes=(0, 0, None)))
-ACC = jax.jit(jax.vmap(sv_accelerations, in_axes=(0, 0, None)))
-ROLLOUT = jax.jit(rollout, static_argnames=("steps", "method"))
+STEP = jax.jit(jax.vmap(lambda s, k, p: sv_step(s, k, p, NAMES[3]), in_axes=(0, 0, None)))
+ACC = jax.jit(jax.vmap(lambda s, k, p: sv_accelerations(s, k, p, NAMES[3]),
+                       in_axes=(0, 0, None)))
+ROLLOUT = jax.jit(rollout, static_argnames=("steps", "names", "method"))
 
 
 def test_step_is_eq2_exactly_and_speeds_are_not_clipped():
@@ -156,9 +177,9 @@ def test_step_is_eq2_exactly_and_speeds_are_not_clipped():
     v = rng.uniform(0.0, 45.0, (64, 3))
     x[:32] = [2000.0, 1000.0, 0.0]  # followers far behind: free samples
     v[:32, 1:] = 0.0  # standing followers with a negative sample reverse
-    nxt, a = STEP(state(x, v), KEYS, PARAMS)
+    nxt, a = STEP(state(x, v), KEYS, PARAMS3)
     a = np.asarray(a)
-    np.testing.assert_array_equal(a, np.asarray(ACC(state(x, v), KEYS, PARAMS)))
+    np.testing.assert_array_equal(a, np.asarray(ACC(state(x, v), KEYS, PARAMS3)))
     assert (a != 0).any(axis=0).all()
     dt = 0.25
     np.testing.assert_array_equal(np.asarray(nxt.x), x + dt * v + 0.5 * dt * dt * a)
@@ -170,7 +191,7 @@ def test_rollout_shapes_and_consistency():
     n_svs, steps = 3, 30
     x0 = 812.5 - 40.0 * np.arange(n_svs)
     init = state(x0, np.full(n_svs, 30.0))
-    states, acc = ROLLOUT(init, jax.random.PRNGKey(7), PARAMS, steps)
+    states, acc = ROLLOUT(init, jax.random.PRNGKey(7), PARAMS3, steps, NAMES[3])
     xs, vs, acc = np.asarray(states.x), np.asarray(states.v), np.asarray(acc)
     assert xs.shape == vs.shape == (steps + 1, n_svs) and acc.shape == (steps, n_svs)
     assert xs.dtype == np.float64
@@ -182,12 +203,13 @@ def test_rollout_shapes_and_consistency():
     np.testing.assert_allclose(vs[1:], vs[:-1] + dt * acc, rtol=1e-14, atol=1e-12)
     # every applied acceleration is what the model gives for the state of that row
     keys = jax.random.split(jax.random.PRNGKey(7), steps)
-    want = ACC(state(xs[:-1], vs[:-1]), keys, PARAMS)
+    want = ACC(state(xs[:-1], vs[:-1]), keys, PARAMS3)
     np.testing.assert_array_equal(acc, np.asarray(want))
 
 
 def test_rollout_nominal_schedule_leader_first_samples_at_step_6():
-    states, acc = ROLLOUT(state([812.5, 772.5], [30.0, 30.0]), jax.random.PRNGKey(0), PARAMS, 20)
+    states, acc = ROLLOUT(state([812.5, 772.5], [30.0, 30.0]), jax.random.PRNGKey(0), PARAMS[2],
+                          20, NAMES[2])
     acc = np.asarray(acc)
     np.testing.assert_array_equal(acc[:6, 0], 0.0)  # x_k = 812.5 + 7.5 k < 851 for k < 6
     assert np.all(acc[6:, 0] >= LEAD_RANGE[0])
@@ -244,11 +266,11 @@ def test_uniform_extremes_brute_force_comparison():
 
 
 def test_initial_bounds_default():
-    win = sampler_window(PARAMS, 3)
-    b = np.asarray(initial_bounds(jax.random.PRNGKey(0), win, PARAMS.xi, PARAMS.cdf,
+    win = sampler_window(PARAMS3, 3)
+    b = np.asarray(initial_bounds(jax.random.PRNGKey(0), win, PARAMS3.xi, PARAMS3.cdf,
                                   "default", (-0.01, 0.01), 16))
     np.testing.assert_array_equal(b, [[-0.01, 0.01]] * 3)
-    b = np.asarray(initial_bounds(jax.random.PRNGKey(0), win, PARAMS.xi, PARAMS.cdf,
+    b = np.asarray(initial_bounds(jax.random.PRNGKey(0), win, PARAMS3.xi, PARAMS3.cdf,
                                   "default", (0.3, -0.2, 0.1), 16))
     np.testing.assert_array_equal(b, [[-0.2, 0.3]] * 3)
 
@@ -256,9 +278,9 @@ def test_initial_bounds_default():
 @pytest.mark.parametrize("size", [1, 16, 16384])
 @pytest.mark.parametrize("method", ["nearest", "interp"])
 def test_initial_bounds_sampled_lie_in_each_svs_sampler_range(size, method):
-    win = sampler_window(PARAMS, 3)
+    win = sampler_window(PARAMS3, 3)
     out = np.stack([
-        np.asarray(initial_bounds(k, win, PARAMS.xi, PARAMS.cdf, "sampled", (-0.01, 0.01),
+        np.asarray(initial_bounds(k, win, PARAMS3.xi, PARAMS3.cdf, "sampled", (-0.01, 0.01),
                                   size, method))
         for k in KEYS[:16]
     ])  # f[keys, S, 2]

@@ -52,7 +52,7 @@ import functools
 
 import numpy as np
 
-from mcjax._jax import jnp
+from mcjax.traffic._jax import jnp
 
 __all__ = [
     "reach_interval",

@@ -2,12 +2,15 @@
 
 Episode i's key is ``fold_in(PRNGKey(seed), i)``, so its traffic is the same whatever the
 batch size, chunking, worker or machine; every planner and sweep point sees the same SVs
-(common random numbers). Within an episode, ``fold_in(key, 0)`` drives the SV rollout and
-``fold_in(key, 1)`` the sampled initial information set.
+(common random numbers). Within an episode, ``fold_in(key, 0)`` drives the SV rollout,
+``fold_in(key, 1)`` the sampled initial information set and ``fold_in(key, 2)`` the random
+initial states (``scenario.random``).
 
 Output of one episode (:class:`EpisodeTraffic`, shapes without the leading episode axis E
 that batches add; K = scenario.steps, S = SVs, N = scenario.horizon):
 
+- ``ev_init``: f[5] the EV's initial state; ``init_draws``: i[] candidates drawn for the
+  initial states (1 = the first was possible), ``init_ok``: b[] a possible one was found;
 - ``sv_x``, ``sv_v``: f[K+1, S] SV states at steps 0..K;
 - ``sv_a``: f[K, S] applied accelerations (row k from k to k+1);
 - ``acc_bounds``: f[K, S, 2] estimated bounds Û_k = [min I_k, max I_k];
@@ -30,12 +33,20 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mcjax._jax import jax, jnp
-from mcjax.bounds import initial_bounds, running_bounds
 from mcjax.config import MAX_EPISODES, Config, ConfigError
 from mcjax.distribution import Distribution, load_distribution
-from mcjax.reachability import occupancy
-from mcjax.traffic import SVState, TrafficParams, make_params, rollout, sampler_window
+from mcjax.traffic._jax import jax, jnp, setup
+from mcjax.traffic.bounds import initial_bounds, running_bounds
+from mcjax.traffic.models import (
+    SVState,
+    TrafficParams,
+    make_params,
+    model_names,
+    rollout,
+    sampler_window,
+)
+from mcjax.traffic.reachability import occupancy
+from mcjax.traffic.sampling import InitParams, InitSpec, init_params, initial_states
 
 __all__ = [
     "POLICIES",
@@ -69,6 +80,8 @@ class TrafficSpec:
     initial: str
     initial_values: tuple[float, ...]
     initial_size: int
+    models: tuple[str, ...]
+    init: InitSpec
     policies: tuple[str, ...] = POLICIES
 
     @classmethod
@@ -84,11 +97,15 @@ class TrafficSpec:
             coarse_steps=cfg.reachability.coarse_steps,
             worst_case=cfg.reachability.worst_case_acc_mps2,
             initial=cfg.estimation.initial, initial_values=cfg.estimation.initial_values,
-            initial_size=cfg.estimation.initial_size, policies=tuple(policies),
+            initial_size=cfg.estimation.initial_size, models=model_names(cfg),
+            init=init_params(cfg)[0], policies=tuple(policies),
         )
 
 
 class EpisodeTraffic(NamedTuple):
+    ev_init: jax.Array
+    init_draws: jax.Array
+    init_ok: jax.Array
     sv_x: jax.Array
     sv_v: jax.Array
     sv_a: jax.Array
@@ -109,7 +126,8 @@ def _policy_bounds(policy: str, acc_bounds, spec: TrafficSpec):
 
 
 def derive_traffic(sv_x, sv_v, sv_a, init_bounds, spec: TrafficSpec,
-                   full: bool = False) -> EpisodeTraffic:
+                   full: bool = False, ev_init=None, init_draws=1, init_ok=True
+                   ) -> EpisodeTraffic:
     """Bounds and occupancies of one episode from its SV trajectories.
 
     sv_x, sv_v: f[K+1, S]; sv_a: f[K, S]; init_bounds: f[S, 2] (bounds of I_0).
@@ -126,26 +144,30 @@ def derive_traffic(sv_x, sv_v, sv_a, init_bounds, spec: TrafficSpec,
         box, e, nf = jax.vmap(jax.vmap(fn))(px, vx, lo, hi)  # over steps, then SVs
         occ[policy], empty[policy] = box, e
         needs = needs | jnp.any(nf)
-    return EpisodeTraffic(sv_x, sv_v, sv_a, acc_bounds, occ, empty, needs)
+    ev0 = jnp.asarray(ev_init, jnp.float64) if ev_init is not None else jnp.zeros(5)
+    return EpisodeTraffic(ev0, jnp.asarray(init_draws), jnp.asarray(init_ok), sv_x, sv_v, sv_a,
+                          acc_bounds, occ, empty, needs)
 
 
-def episode_traffic(key, params: TrafficParams, spec: TrafficSpec,
+def episode_traffic(key, params: TrafficParams, ip: InitParams, spec: TrafficSpec,
                     full: bool = False) -> EpisodeTraffic:
-    """Sample one episode's SV traffic and derive its bounds and occupancies."""
-    init = SVState(jnp.asarray(spec.x0, jnp.float64), jnp.asarray(spec.v0, jnp.float64))
-    states, acc = rollout(init, jax.random.fold_in(key, 0), params, spec.steps, spec.sampling)
+    """Sample one episode's initial states and SV traffic, and derive its bounds and
+    occupancies."""
+    ev0, x0, v0, draws, ok = initial_states(jax.random.fold_in(key, 2), spec.init, ip)
+    states, acc = rollout(SVState(x0, v0), jax.random.fold_in(key, 0), params, spec.steps,
+                          spec.models, spec.sampling)
     windows = sampler_window(params, len(spec.x0))
     b0 = initial_bounds(jax.random.fold_in(key, 1), windows, params.xi, params.cdf,
                         spec.initial, spec.initial_values, spec.initial_size, spec.sampling)
-    return derive_traffic(states.x, states.v, acc, b0, spec, full)
+    return derive_traffic(states.x, states.v, acc, b0, spec, full, ev0, draws, ok)
 
 
 @functools.partial(jax.jit, static_argnames=("spec", "full"))
-def _batch(seed, indices, params: TrafficParams, spec: TrafficSpec,
+def _batch(seed, indices, params: TrafficParams, ip: InitParams, spec: TrafficSpec,
            full: bool = False) -> EpisodeTraffic:
     master = jax.random.PRNGKey(seed)
     keys = jax.vmap(lambda i: jax.random.fold_in(master, i))(indices)
-    return jax.vmap(lambda k: episode_traffic(k, params, spec, full))(keys)
+    return jax.vmap(lambda k: episode_traffic(k, params, ip, spec, full))(keys)
 
 
 def _to_numpy(a) -> np.ndarray:
@@ -197,19 +219,22 @@ def traffic_batch(cfg: Config, indices: Sequence[int] | np.ndarray,
     as numpy arrays.
 
     Episodes that need the O(N^2) reachability sweep (``needs_full``, see
-    :mod:`mcjax.reachability`) are recomputed with it, in a second call on those alone.
+    :mod:`mcjax.traffic.reachability`) are recomputed with it, in a second call on those alone.
     """
+    setup()
     dist = dist or load_distribution(cfg.distribution)
     spec = TrafficSpec.from_config(cfg, policies)
     params = make_params(cfg, dist)
+    ip = init_params(cfg)[1]
     idx = check_indices(indices)
-    out = jax.tree_util.tree_map(_to_numpy, _batch(cfg.run.seed, _sharded(idx), params, spec))
+    out = jax.tree_util.tree_map(_to_numpy, _batch(cfg.run.seed, _sharded(idx), params, ip,
+                                                   spec))
     if out.sv_x.shape[0] != idx.size:  # padded for the devices
         out = jax.tree_util.tree_map(lambda a: a[: idx.size], out)
     redo = np.flatnonzero(out.needs_full)
     if redo.size:
         out = jax.tree_util.tree_map(np.array, out)  # writable copies
-        fix = _batch(cfg.run.seed, jnp.asarray(idx[redo]), params, spec, True)
+        fix = _batch(cfg.run.seed, jnp.asarray(idx[redo]), params, ip, spec, True)
         fix = jax.tree_util.tree_map(_to_numpy, fix)
 
         def put(a, b):
@@ -228,6 +253,7 @@ def traffic_for_episodes(cfg: Config, indices: Sequence[int], policies: Sequence
     Every chunk but possibly the last has the same size, so one compilation serves them; the
     last chunk is padded to that size and trimmed.
     """
+    setup()
     dist = dist or load_distribution(cfg.distribution)
     size = chunk_size or cfg.run.chunk_size
     idx = check_indices(list(indices))
@@ -250,6 +276,7 @@ def traffic_from_record(cfg: Config, sv_x, sv_v, sv_a, policies: Sequence[str] =
     """Traffic of one recorded episode (replay): bounds and occupancies from given SV
     trajectories f[K+1, S] and accelerations f[K, S]. A sampled I_0 uses episode
     ``run.seed``'s key, like episode 0 of a study with that seed."""
+    setup()
     dist = dist or load_distribution(cfg.distribution)
     spec = TrafficSpec.from_config(cfg, policies)
     params = make_params(cfg, dist)
@@ -258,7 +285,8 @@ def traffic_from_record(cfg: Config, sv_x, sv_v, sv_a, policies: Sequence[str] =
     b0 = initial_bounds(jax.random.fold_in(key, 1), windows, params.xi, params.cdf,
                         spec.initial, spec.initial_values, spec.initial_size, spec.sampling)
     args = [jnp.asarray(np.asarray(a, np.float64)) for a in (sv_x, sv_v, sv_a)]
-    out = derive_traffic(*args, b0, spec, False)
+    ev0 = cfg.scenario.ev_init
+    out = derive_traffic(*args, b0, spec, False, ev0)
     if bool(out.needs_full):
-        out = derive_traffic(*args, b0, spec, True)
+        out = derive_traffic(*args, b0, spec, True, ev0)
     return jax.tree_util.tree_map(np.asarray, out)

@@ -16,8 +16,8 @@ Initial set I_0 (choice of mcjax for the convergence study, paper §V-C):
 
 from __future__ import annotations
 
-from mcjax._jax import jax, jnp
 from mcjax.distribution import inverse_cdf
+from mcjax.traffic._jax import jax, jnp
 
 __all__ = ["uniform_extremes", "initial_bounds", "running_bounds"]
 

@@ -128,7 +128,7 @@ class DecisionLayer:
         self._osqp = None
         self._opti = None
         if self.solver == "opti":
-            from mcjax.reference import OptiQP
+            from mcjax.planners.reference import OptiQP
 
             self._opti = OptiQP(cfg, self.margin)
 

@@ -150,7 +150,7 @@ def make_nmpc(cfg: Config, n_svs: int):
     """The NMPC of ``nmpc.layout``: mcjax's stage-wise NLP (:class:`NMPC`) or the authors'
     exact one (:class:`mcjax.reference.OptiNMPC`)."""
     if cfg.nmpc.layout == "opti":
-        from mcjax.reference import OptiNMPC
+        from mcjax.planners.reference import OptiNMPC
 
         return OptiNMPC(cfg, n_svs)
     return NMPC(cfg, n_svs)

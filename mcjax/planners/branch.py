@@ -15,7 +15,7 @@ Per step, for every SV s (state (p, v) at y = lane-2 centre):
 Then one NLP (spec §7.5) with B = 3 S branches, each its own X, U, lambda, all started at
 the current EV state, with the first input shared (non-anticipativity: one variable u_0).
 Branch (s, m) avoids only SV s in mode m, through the exact dual of
-dist(p, box) >= d_min (:func:`mcjax.nmpc.dual_collision`); all branches keep to the road
+dist(p, box) >= d_min (:func:`mcjax.planners.nmpc.dual_collision`); all branches keep to the road
 box and outside the super-ellipse that closes lane 1. Total cost
 sum_s w_s sum_m P_{s,m} [q_d sum delta^2 + q_e sum eta^2 + q_v (v_Np - v_nom)^2
 + q_y (y_Np - y_lane2)^2], v_nom = SV 0's current speed.
@@ -51,7 +51,7 @@ plan and makes later steps infeasible too (EV driven off the road box). So, by d
 - the super-ellipse residual is scaled by r_x/p, to about metres near the boundary.
 
 Warm start (``nmpc.warm_start = "shift"``), the iterate/fallback policy
-(``nmpc.on_failure``) and the emergency brake are those of :class:`mcjax.nmpc.NMPC`; the
+(``nmpc.on_failure``) and the emergency brake are those of :class:`mcjax.planners.nmpc.NMPC`; the
 solver is always IPOPT (``nmpc.linear_solver``). The tree of branches is not the chain that
 fatrop needs.
 """
@@ -66,7 +66,8 @@ import numpy as np
 
 from mcjax.config import Config
 from mcjax.dynamics import ev_step_casadi
-from mcjax.nmpc import (
+from mcjax.planners.base import Observation, StepPlan
+from mcjax.planners.nmpc import (
     RETRY_MAX_ITER,
     NMPCResult,
     brake_plan,
@@ -75,7 +76,6 @@ from mcjax.nmpc import (
     ipopt_options,
     rollout_inputs,
 )
-from mcjax.planners import PlannerSpec, StepPlan
 
 __all__ = [
     "MODES",
@@ -227,10 +227,10 @@ RELAX_TOL = 1e-6  # slack above which a step counts as relaxed (hard problem inf
 
 def signed_distance_dual(px: np.ndarray, py: np.ndarray, x_lo: np.ndarray, x_hi: np.ndarray,
                          y_lo: float, y_hi: float) -> tuple[np.ndarray, np.ndarray]:
-    """Vectorised :func:`mcjax.nmpc.dual_guess` plus the signed distance: the optimal
+    """Vectorised :func:`mcjax.planners.nmpc.dual_guess` plus the signed distance: the optimal
     multipliers of dist(p, box) (the outward unit normal at the nearest box point, split
     over the rows [x_hi, x_lo, y_hi, y_lo]; inside, the face of least penetration), an
-    initial guess for the lambda of :func:`mcjax.nmpc.dual_collision`, and the distance
+    initial guess for the lambda of :func:`mcjax.planners.nmpc.dual_collision`, and the distance
     (negative penetration depth inside) that sets the slacks' guess.
     Returns (lambda f[..., 4], signed distance f[...])."""
     px, py = np.broadcast_arrays(np.asarray(px, float), np.asarray(py, float))
@@ -436,7 +436,7 @@ class BranchNMPC:
         return e
 
     def _initial_guess(self, x0: np.ndarray, boxes: np.ndarray):
-        """(w, lam_x, lam_g) as :class:`mcjax.nmpc.NMPC`: zeros (``"none"``), else the
+        """(w, lam_x, lam_g) as :class:`mcjax.planners.nmpc.NMPC`: zeros (``"none"``), else the
         shifted previous solution, else a zero-input rollout in every branch (with the
         multipliers of its distances to the boxes, where NMPC uses zeros)."""
         c = self.cfg.nmpc
@@ -519,7 +519,7 @@ class BranchNMPC:
 
     def _fallback(self, res: NMPCResult, bsol: BranchSolution, x0: np.ndarray
                   ) -> tuple[NMPCResult, BranchSolution]:
-        """A failed solve (as :meth:`mcjax.nmpc.NMPC._fallback`): every branch's previous
+        """A failed solve (as :meth:`mcjax.planners.nmpc.NMPC._fallback`): every branch's previous
         plan shifted by one step and re-integrated from x_0, else the emergency brake (the
         EV stops, it does not reverse)."""
         nb = self.n_branches
@@ -545,8 +545,8 @@ class BranchNMPC:
 class BranchPlanner:
     """IA-BMPC (spec §7): mode prediction + the branch NMPC; the target lane is always 2."""
 
-    def __init__(self, cfg: Config, spec: PlannerSpec, n_svs: int):
-        self.cfg, self.spec, self.n_svs = cfg, spec, n_svs
+    def __init__(self, cfg: Config, n_svs: int):
+        self.cfg, self.n_svs = cfg, n_svs
         self.nmpc = BranchNMPC(cfg, n_svs)
         self.names = branch_names(n_svs)
         self.last: BranchSolution | None = None  # every branch of the last step (tests, plots)
@@ -556,12 +556,11 @@ class BranchPlanner:
         self.nmpc.reset()
         self.last, self.last_modes = None, None
 
-    def plan(self, x_ev: np.ndarray, sv_x: np.ndarray, sv_v: np.ndarray,
-             occ: np.ndarray | None = None) -> StepPlan:
-        """occ is unused (the branch planner predicts the SVs itself)."""
+    def plan(self, obs: Observation) -> StepPlan:
+        """The branch planner predicts the SVs itself (no occupancy)."""
         t0 = time.perf_counter()
-        x_ev = np.asarray(x_ev, float)
-        sv_x, sv_v = np.asarray(sv_x, float), np.asarray(sv_v, float)
+        x_ev = np.asarray(obs.ev, float)
+        sv_x, sv_v = np.asarray(obs.sv_x, float), np.asarray(obs.sv_v, float)
         md = predict_modes(self.cfg, x_ev, sv_x, sv_v)
         n, half = self.nmpc.np_, self.cfg.vehicle.length_m
         centre = md.pos[:, :, :n].reshape(-1, n)  # f[B, Np]

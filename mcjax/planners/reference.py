@@ -23,7 +23,7 @@ import numpy as np
 
 from mcjax.config import Config
 from mcjax.dynamics import ev_rhs, rk4
-from mcjax.nmpc import NMPCResult, brake_plan, lane_low
+from mcjax.planners.nmpc import NMPCResult, brake_plan, lane_low
 
 __all__ = ["OptiQP", "OptiNMPC", "PLACEHOLDER", "box_hrep"]
 

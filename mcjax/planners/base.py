@@ -1,0 +1,71 @@
+"""The planner interface: what a planner is given each step and what it returns.
+
+A planner is built once per worker from the config (``spec.build(cfg, n_svs)``; CasADi
+solvers are built there), reset at the start of each episode and asked for one
+:class:`StepPlan` per step. The episode loop never branches on which planner it runs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from mcjax.config import Config
+
+__all__ = ["Observation", "StepPlan", "Planner", "PlannerSpec", "OCCUPANCY_POLICIES"]
+
+# the occupancies the traffic side can compute for a planner (mcjax.traffic.phase.POLICIES)
+OCCUPANCY_POLICIES = ("estimated", "zero", "worst_case")
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What a planner sees at step k (S SVs, N = scenario.horizon)."""
+
+    k: int
+    ev: np.ndarray  # f[5] EV state [x, y, phi, v, a]
+    sv_x: np.ndarray  # f[S] SV positions [m]
+    sv_v: np.ndarray  # f[S] SV speeds [m/s]
+    sv_y: np.ndarray  # f[S] SV lateral positions [m]
+    # f[S, N+1, 2] longitudinal occupancy boxes [lo, hi] of the planner's policy (row 0:
+    # now), None if the planner asked for none
+    occupancy: np.ndarray | None = None
+    acc_bounds: np.ndarray | None = None  # f[S, 2] estimated bounds [min I_k, max I_k]
+
+
+@dataclass
+class StepPlan:
+    """A planner's answer for one step."""
+
+    u0: np.ndarray  # f[2] the input applied now (steering, jerk)
+    x_pred: np.ndarray  # f[5, Np+1] predicted states, column 0 = now
+    nmpc: Any  # mcjax.planners.nmpc.NMPCResult: solver outcome, timing, fallback
+    decision_s: float = 0.0  # wall time of the decision layer [s]
+    info: dict = field(default_factory=dict)  # flat per-step trace columns
+
+
+class Planner(Protocol):
+    def reset(self) -> None:
+        """Forget the previous episode (warm starts, memories)."""
+
+    def plan(self, obs: Observation) -> StepPlan:
+        """One step's plan."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlannerSpec:
+    """A registered planner: its name, how to build it (once per worker), which occupancy
+    the traffic side must compute for it (one of :data:`OCCUPANCY_POLICIES`, or None)."""
+
+    name: str
+    build: Callable[[Config, int], Planner]
+    occupancy: str | None = None
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        if self.occupancy is not None and self.occupancy not in OCCUPANCY_POLICIES:
+            raise ValueError(f"planner {self.name!r}: occupancy = {self.occupancy!r} unknown "
+                             f"(known: {', '.join(OCCUPANCY_POLICIES)})")
