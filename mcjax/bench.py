@@ -7,60 +7,111 @@ import time
 import numpy as np
 
 from mcjax.config import Config
-from mcjax.distribution import Distribution, cdf_window, inverse_cdf, load_distribution
+from mcjax.distribution import Distribution, inverse_cdf, load_distribution
 
 __all__ = ["bench_traffic", "numpy_traffic_episode"]
 
 
-def _np_interval(p0, v0, a_lo, a_hi, dt, n, v_max):
-    """Reachable position interval by the O(N) speed-profile recursion (straddling Û)."""
-    hi = [p0]
-    lo = [p0]
-    fh = fl = v0
-    for _ in range(n):
-        nh = min(fh + dt * a_hi, v_max)
-        nl = max(fl + dt * a_lo, 0.0)
+def _np_reach(p0, v0, a_lo, a_hi, dt, n, v_max, clip_from):
+    """Reachable position interval (Eq. 8) by the speed-profile recursion, for Û straddling
+    0: the greatest profile f_j = min(f_{j-1} + T a_hi, v_max), the least
+    max(f_{j-1} + T a_lo, 0) (clipped from step ``clip_from`` on), positions by the
+    trapezoid of the speeds."""
+    lo, hi, fl, fh = [p0], [p0], v0, v0
+    for j in range(1, n + 1):
+        nh, nl = fh + dt * a_hi, fl + dt * a_lo
+        if j >= clip_from:
+            nh, nl = min(nh, v_max), max(nl, 0.0)
         hi.append(hi[-1] + 0.5 * dt * (fh + nh))
         lo.append(lo[-1] + 0.5 * dt * (fl + nl))
         fh, fl = nh, nl
     return np.array(lo), np.array(hi)
 
 
-def numpy_traffic_episode(cfg: Config, dist: Distribution, rng: np.random.Generator) -> dict:
-    """One episode's traffic phase as a plain per-episode Python/numpy loop (the baseline of
-    ``mcjax bench traffic``): sampling, bounds and the three policies' occupancies."""
-    s, t = cfg.scenario, cfg.traffic
+def _np_occupancy(cfg: Config, p0, v0, a_lo, a_hi, policy: str) -> np.ndarray:
+    """Occupancy box f[N+1, 2] of one SV: fine grid (exact) or the authors' coarse grid with
+    a quadratic spline (spec §3.1-3.3); ``zero`` (DMPC) is always the fine grid."""
+    from mcjax.traffic.reachability import spline_matrix
+
+    sc, r = cfg.scenario, cfg.reachability
+    n, dt, v_max, ell = sc.horizon, sc.dt_s, cfg.traffic.v_adm_mps, cfg.vehicle.length_m
+    if policy == "zero" or r.method == "exact":
+        lo, hi = _np_reach(p0, v0, a_lo, a_hi, dt, n, v_max, 1)
+    else:
+        nc = r.coarse_steps
+        lo_c, hi_c = _np_reach(p0, v0, a_lo, a_hi, dt * n / nc, nc, v_max, 2)
+        sm = spline_matrix(n, nc)
+        lo, hi = sm @ lo_c, sm @ hi_c
+        m = 0.5 * (lo + hi)
+        lo, hi = np.where(lo > hi, m, lo), np.where(lo > hi, m, hi)
+    return np.stack([lo - ell, hi + ell], axis=-1)
+
+
+def _np_accel(name: str, cfg: Config, dist: Distribution, x, v, s: int, sample: float) -> float:
+    """SV s's acceleration under the built-in model ``name`` (mcjax.traffic.models)."""
+    t = cfg.traffic
+    ahead = s > 0
+    if name == "highd_leader":
+        return sample if x[s] >= t.lead_trigger_x_m and v[s] < t.speed_cap_mps else 0.0
+    if name == "highd_follower":
+        short = False
+        if ahead:
+            gap = x[s - 1] - x[s]
+            tg = gap / v[s] if v[s] != 0 else (-np.inf if gap < 0 else np.inf if gap > 0
+                                               else np.nan)
+            short = bool(tg <= t.follower_time_gap_s)
+        return -abs(sample) if v[s] >= t.speed_cap_mps or short else sample
+    if name == "idm":
+        i = cfg.traffic.idm
+        mean = float(np.sum(dist.pmf() * dist.xi))
+        free = 1.0 - (max(v[s], 0.0) / i.v0_mps) ** i.delta
+        inter = 0.0
+        if ahead:
+            s_star = i.s0_m + max(0.0, v[s] * i.time_headway_s + v[s] * (v[s] - v[s - 1])
+                                  / (2.0 * np.sqrt(i.a_max_mps2 * i.b_mps2)))
+            gap = x[s - 1] - x[s] - cfg.vehicle.length_m
+            inter = (s_star / max(gap, 1e-3)) ** 2
+        a = i.a_max_mps2 * (free - inter) + i.noise_scale * (sample - mean)
+        return max(a, -max(v[s], 0.0) / cfg.scenario.dt_s)
+    raise NotImplementedError(f"the numpy baseline has no model {name!r}")
+
+
+def numpy_traffic_episode(cfg: Config, dist: Distribution, u: np.ndarray) -> dict:
+    """One episode's traffic phase as a plain per-episode Python/numpy loop, the baseline of
+    ``mcjax bench traffic`` and an independent implementation of the same models: sampling
+    (from the uniforms ``u`` f[K, S]), Eq. 2, bounds (Eq. 7) and the three policies'
+    occupancies. Returns sv_x, sv_v f[K+1, S], sv_a f[K, S], acc_bounds f[K, S, 2] and
+    occupancy {policy: f[K, S, N+1, 2]}."""
+    from mcjax.traffic.models import model_names, sv_model
+
+    s = cfg.scenario
     n_sv, k_steps, n, dt = s.n_svs, s.steps, s.horizon, s.dt_s
-    lo_w, hi_w = cdf_window(dist, *t.lead_acc_window_mps2)
-    x = np.array(s.sv_x0_m, float)
-    v = np.array(s.sv_v0_mps, float)
+    names = model_names(cfg)
+    windows = [sv_model(m).window(cfg, dist) for m in names]
+    x, v = np.array(s.sv_x0_m, float), np.array(s.sv_v0_mps, float)
     b_lo = np.full(n_sv, min(cfg.estimation.initial_values))
     b_hi = np.full(n_sv, max(cfg.estimation.initial_values))
     w = cfg.reachability.worst_case_acc_mps2
-    ell = cfg.vehicle.length_m
-    occ = np.zeros((3, k_steps, n_sv, n + 1, 2))
+    xs, vs, acc, bounds = [x], [v], [], []
+    occ = {p: np.zeros((k_steps, n_sv, n + 1, 2)) for p in ("estimated", "zero", "worst_case")}
     for k in range(k_steps):
+        bounds.append(np.stack([b_lo, b_hi], axis=-1))
         for sv in range(n_sv):
-            for pi, (a0, a1) in enumerate(((b_lo[sv], b_hi[sv]), (0.0, 0.0), (-w, w))):
-                lo, hi = _np_interval(x[sv], v[sv], a0, a1, dt, n, t.v_adm_mps)
-                occ[pi, k, sv, :, 0] = lo - ell
-                occ[pi, k, sv, :, 1] = hi + ell
+            for pol, (a0, a1) in (("estimated", (b_lo[sv], b_hi[sv])), ("zero", (0.0, 0.0)),
+                                  ("worst_case", (-w, w))):
+                occ[pol][k, sv] = _np_occupancy(cfg, x[sv], v[sv], a0, a1, pol)
         a = np.empty(n_sv)
         for sv in range(n_sv):
-            if sv == 0:
-                u = lo_w + (hi_w - lo_w) * rng.random()
-                a[0] = inverse_cdf(dist.xi, dist.cdf, u) if x[0] >= t.lead_trigger_x_m else 0.0
-                if v[0] >= t.speed_cap_mps:
-                    a[0] = 0.0
-            else:
-                ai = float(inverse_cdf(dist.xi, dist.cdf, rng.random()))
-                dx = x[sv - 1] - x[sv]
-                gap = dx / v[sv] if v[sv] != 0 else (-np.inf if dx < 0 else np.inf)
-                brake = v[sv] >= t.speed_cap_mps or gap <= t.follower_time_gap_s
-                a[sv] = -abs(ai) if brake else ai
+            lo_w, hi_w = windows[sv]
+            sample = float(inverse_cdf(dist.xi, dist.cdf, lo_w + (hi_w - lo_w) * u[k, sv]))
+            a[sv] = _np_accel(names[sv], cfg, dist, x, v, sv, sample)
         b_lo, b_hi = np.minimum(b_lo, a), np.maximum(b_hi, a)
         x, v = x + dt * v + 0.5 * dt * dt * a, v + dt * a
-    return {"occupancy": occ}
+        xs.append(x)
+        vs.append(v)
+        acc.append(a)
+    return {"sv_x": np.array(xs), "sv_v": np.array(vs), "sv_a": np.array(acc),
+            "acc_bounds": np.array(bounds), "occupancy": occ}
 
 
 def bench_traffic(cfg: Config, episodes: int = 10_000, loop_episodes: int = 20,
@@ -88,7 +139,7 @@ def bench_traffic(cfg: Config, episodes: int = 10_000, loop_episodes: int = 20,
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()
     for _ in range(loop_episodes):
-        numpy_traffic_episode(cfg, dist, rng)
+        numpy_traffic_episode(cfg, dist, rng.random((steps, cfg.scenario.n_svs)))
     t_loop = (time.perf_counter() - t0) / loop_episodes
     batched = episodes * steps / t_batch
     looped = steps / t_loop
