@@ -30,6 +30,7 @@ __all__ = [
     "builtin_distribution",
     "nearest_index",
     "cdf_window",
+    "read_values",
 ]
 
 BUILTIN_FILE = "highd_acceleration_cdf.csv"
@@ -244,3 +245,31 @@ def inverse_cdf(xi, cdf, u, method: str = "nearest"):
         xp = _namespace(xi, cdf, u)
         return xp.interp(u, cdf, xi)
     raise ConfigError(f"distribution.sampling = {method!r}: must be 'nearest' or 'interp'")
+
+
+def read_values(path: str, key: str) -> np.ndarray:
+    """The first column of a CSV file of values (a header line is skipped): the sample of an
+    empirical draw (``scenario.random.*.path``). Errors name ``key`` and the file."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{key}.path = {path!r}: file not found")
+    vals = []
+    try:
+        with p.open(newline="") as fh:
+            rows = list(csv.reader(fh))
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{key}.path = {path!r}: unreadable ({e})") from None
+    for n, row in enumerate(rows):
+        if not row or not row[0].strip():
+            continue
+        try:
+            vals.append(float(row[0]))
+        except ValueError:
+            if n == 0:
+                continue  # a header
+            raise ConfigError(f"{key}.path = {path!r}: row {n + 1} = {row[0]!r}: not a "
+                              "number") from None
+    a = np.asarray(vals, float)
+    if not a.size or not np.all(np.isfinite(a)):
+        raise ConfigError(f"{key}.path = {path!r}: needs finite values in its first column")
+    return a

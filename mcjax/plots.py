@@ -42,7 +42,9 @@ def plot_episode(trace: pd.DataFrame, cfg: Config, title: str = "", occupancy=No
 
     sc, veh = cfg.scenario, cfg.vehicle
     w = sc.lane_width_m
-    n_sv = sum(1 for c in trace.columns if c.startswith("sv") and c.endswith("_x"))
+    n_sv = 0
+    while f"sv{n_sv}_x" in trace.columns:
+        n_sv += 1
     branch = "sv0_P_opt" in trace.columns
     nrows = 7 if branch else 5
     fig = plt.figure(figsize=(11, 2.0 * nrows + 1))
@@ -58,7 +60,10 @@ def plot_episode(trace: pd.DataFrame, cfg: Config, title: str = "", occupancy=No
     ax.fill_between([sc.x_ter_m, max(hi, sc.x_ter_m + 5)], 0, w, color="0.85")
     snaps = np.linspace(0, len(trace) - 1, n_snapshots).round().astype(int)
     cmap = plt.get_cmap("viridis")
-    colors = {"ev": "tab:red", 0: "tab:blue", 1: "tab:green"}
+    # the EV red, SV 0 and 1 as in the paper's figures, further SVs from a qualitative map
+    palette = ["tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown", "tab:pink",
+               "tab:olive", "tab:cyan"]
+    colors = {"ev": "tab:red", **{s: palette[s % len(palette)] for s in range(n_sv)}}
     ax.plot(trace["ev_x"], trace["ev_y"], color=colors["ev"], lw=1, label="EV path")
     for s in range(n_sv):
         ax.plot(trace[f"sv{s}_x"], np.full(len(trace), 1.5 * w), color=colors.get(s, "0.4"),

@@ -25,7 +25,7 @@ from pathlib import Path
 from mcjax.config import config_hash, to_dict
 from mcjax.io import OutputDir, OutputError, code_fingerprint, file_sha256, provenance
 from mcjax.planners import get_spec
-from mcjax.sweep import Sweep
+from mcjax.sweep import Sweep, input_files
 
 __all__ = ["run_study", "input_hashes"]
 
@@ -46,12 +46,11 @@ def input_hashes(sweep: Sweep, points) -> dict[str, str]:
 
     out: dict[str, str] = {"mcjax code": code_fingerprint()}
     for pt in points:
-        d = pt.config.distribution
-        if d.path:
-            out[f"distribution {d.path}"] = file_sha256(d.path)
-        else:
+        if not pt.config.distribution.path:
             ref = resources.files("mcjax").joinpath("data", BUILTIN_FILE)
             out["distribution (built in)"] = hashlib.sha256(ref.read_bytes()).hexdigest()
+        for key, path in input_files(pt.config).items():
+            out[f"{key} {path}"] = file_sha256(path)
     for spec in sweep.metrics:
         from mcjax import metrics
 

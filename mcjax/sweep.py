@@ -39,7 +39,7 @@ from mcjax.config import (
 )
 from mcjax.planners import planner_names
 
-__all__ = ["Sweep", "SweepPoint", "load_sweep"]
+__all__ = ["Sweep", "SweepPoint", "load_sweep", "input_files"]
 
 _KEYS = {"name", "description", "planners", "episodes", "seed", "base", "grid", "zip",
          "metrics"}
@@ -143,17 +143,32 @@ def from_data(raw: dict[str, Any], source: str = "sweep") -> Sweep:
     for key in (*sw.grid, *sw.zip):  # a bare sweep key must be a config field
         if key not in known:
             raise ConfigError(f"{key}: unknown config key in grid/zip")
-    from mcjax.distribution import load_distribution
+    from mcjax.distribution import load_distribution, read_values
     from mcjax.metrics import resolve_metric
 
     for m in sw.metrics:  # importable now, not in the middle of the run
         resolve_metric(m)
-    seen = set()
+    seen: set = set()
     for pt in sw.points():  # validates every point now, before any work starts
         if pt.config.distribution not in seen:  # and every distribution file it names
             load_distribution(pt.config.distribution)
             seen.add(pt.config.distribution)
+        for key, path in input_files(pt.config).items():  # and every sample of a draw
+            if (key, path) not in seen and key.startswith("scenario.random"):
+                read_values(path, key)
+                seen.add((key, path))
     return sw
+
+
+def input_files(cfg: Config) -> dict[str, str]:
+    """Every file a point's config reads, by dotted key (distribution, empirical draws)."""
+    out = {"distribution": cfg.distribution.path} if cfg.distribution.path else {}
+    r = cfg.scenario.random
+    for name in ("ev_x_m", "ev_v_mps", "sv_x_m", "sv_v_mps"):
+        d = getattr(r, name)
+        if d.dist == "empirical":
+            out[f"scenario.random.{name}"] = d.path
+    return out
 
 
 def _config_keys() -> set[str]:

@@ -15,12 +15,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mcjax.config import Config, ConfigError, Draw
-from mcjax.distribution import inverse_cdf
+from mcjax.config import Config, Draw
+from mcjax.distribution import inverse_cdf, read_values
 from mcjax.traffic._jax import jax, jnp
 
-__all__ = ["inverse_cdf", "InitParams", "InitSpec", "init_params", "initial_states",
-           "read_empirical"]
+__all__ = ["inverse_cdf", "InitParams", "InitSpec", "init_params", "initial_states"]
 
 _KINDS = ("fixed", "uniform", "normal", "empirical")
 
@@ -51,32 +50,6 @@ class InitParams(NamedTuple):
     sv_y: jax.Array
 
 
-def read_empirical(path: str, key: str) -> np.ndarray:
-    """The first column of a CSV file of values (a header line is skipped)."""
-    import csv
-    from pathlib import Path
-
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"{key}.path = {path!r}: file not found")
-    vals = []
-    with p.open(newline="") as fh:
-        for n, row in enumerate(csv.reader(fh)):
-            if not row or not row[0].strip():
-                continue
-            try:
-                vals.append(float(row[0]))
-            except ValueError:
-                if n == 0:
-                    continue  # header
-                raise ConfigError(f"{key}.path = {path!r}: row {n + 1} = {row[0]!r}: not a "
-                                  "number") from None
-    a = np.asarray(vals, float)
-    if not a.size or not np.all(np.isfinite(a)):
-        raise ConfigError(f"{key}.path = {path!r}: needs finite values in its first column")
-    return a
-
-
 def _draws(cfg: Config) -> tuple[Draw, Draw, Draw, Draw]:
     r = cfg.scenario.random
     return r.ev_x_m, r.ev_v_mps, r.sv_x_m, r.sv_v_mps
@@ -86,7 +59,7 @@ def init_params(cfg: Config) -> tuple[InitSpec, InitParams]:
     sc, veh, r = cfg.scenario, cfg.vehicle, cfg.scenario.random
     names = ("ev_x_m", "ev_v_mps", "sv_x_m", "sv_v_mps")
     draws = _draws(cfg)
-    emp = [read_empirical(d.path, f"scenario.random.{n}") if d.dist == "empirical"
+    emp = [read_values(d.path, f"scenario.random.{n}") if d.dist == "empirical"
            else np.zeros(1) for n, d in zip(names, draws, strict=True)]
     width = max(len(v) for v in emp)
     values = np.stack([np.resize(v, width) for v in emp])
