@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test test-all run bench lint clean reproduction
+.PHONY: venv test test-all run bench lint clean reproduction mutate
 
 venv: $(STAMP)
 
@@ -37,8 +37,14 @@ bench: $(STAMP)
 	$(BIN)/mcjax bench traffic
 	$(BIN)/mcjax bench step
 
+# mutation testing of the core modules (mutmut; a seeded sample per module, SAMPLE=0: all)
+SAMPLE ?= 60
+mutate: $(STAMP)
+	$(BIN)/python -m pip install -q "mutmut>=3.3,<4"
+	$(BIN)/python .ci/mutate.py --sample $(SAMPLE)
+
 lint: $(STAMP)
 	$(BIN)/ruff check mcjax tests analysis
 
 clean:
-	rm -rf $(VENV) results .pytest_cache
+	rm -rf $(VENV) results .pytest_cache mutants

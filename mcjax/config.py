@@ -403,15 +403,47 @@ class BranchConfig:
                                                                   4.0, 1.1)
     risk_tol_m: float = 1e-6
     prob_eps: float = 1e-3  # the 0.001 in l_m = (D_m + Risk_m^2 + 0.001)^(-1/2)
-    # Exact-penalty weight of the collision/keep-out slacks; 0 = the spec's hard constraints
-    # (infeasible on a quarter of the default scenario's steps, see mcjax.planners.branch).
-    soft_penalty: float = 1e3
+    # The end of lane 1: "lane_end", the boundary every metric applies (x <= x_ter for
+    # y < w_lane; a smooth inner corner, see mcjax.planners.branch), or the spec's
+    # "super_ellipse" (which allows x up to ~1033 m at y = 4)
+    road: Literal["lane_end", "super_ellipse"] = "lane_end"
+    lane_end_lead_m: float = 12.0  # the corner reaches half height this far before x_ter
+    lane_end_scale_m: float = 1.5  # and its full height within a few of these
+    lane_end_clear_m: float = 0.2  # beyond x_ter: y >= w_lane + this
+    # non-anticipativity: the first shared_steps inputs are one plan for every branch
+    shared_steps: int = 2
+    # a braking branch that stays in lane 1 and stops before the lane end, kept reachable
+    # while the EV is in lane 1 (y <= fallback_commit_y_m) and can still stop there
+    fallback: bool = True
+    fallback_commit_y_m: float = 3.9
+    fallback_brake_mps2: float = 4.5  # the deceleration its stopping distance assumes
+    # Relaxation, in this order when nothing is feasible: the comfort bound a >= a_min down
+    # to accel_emergency_mps2 (penalty comfort_penalty per m/s^2), then the keep-outs of
+    # modes other than each SV's most likely one (soft_penalty x w_s P_sm per m); never the
+    # most likely mode's keep-out, the road or the lane end. soft_penalty = 0: every
+    # keep-out hard
+    # the SV-mode boxes grow by accel_margin_mps2 t^2 / 2 over the prediction: the modes
+    # predict speed targets, not the SV's own acceleration (a highD driver's 99th
+    # percentile is 0.97 m/s^2); 0 = the spec's boxes
+    accel_margin_mps2: float = 1.5
+    # the keep mode (the SV does not react) is never relaxed either
+    keep_hard: bool = False
+    accel_emergency_mps2: float = -8.0
+    comfort_penalty: float = 1e2
+    soft_penalty: float = 1e4
+    max_iter: int = 200  # IPOPT iterations per relaxation level (a bounded effort)
 
     def __post_init__(self) -> None:
         _positive("branch.k_sv", self.k_sv)
         _positive("branch.prob_eps", self.prob_eps)
         _nonneg("branch.soft_penalty", self.soft_penalty)
+        _nonneg("branch.comfort_penalty", self.comfort_penalty)
         _positive("branch.v_r_max_mps", self.v_r_max_mps)
+        _positive("branch.lane_end_scale_m", self.lane_end_scale_m)
+        _positive("branch.fallback_brake_mps2", self.fallback_brake_mps2)
+        _nonneg("branch.accel_margin_mps2", self.accel_margin_mps2)
+        _check(self.shared_steps >= 1, "branch.shared_steps", self.shared_steps, "must be >= 1")
+        _check(self.max_iter >= 1, "branch.max_iter", self.max_iter, "must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -501,6 +533,11 @@ def _cross_check(cfg: Config) -> None:
     sc, nm, veh = cfg.scenario, cfg.nmpc, cfg.vehicle
     _check(nm.horizon <= sc.horizon, "nmpc.horizon", nm.horizon,
            f"must be <= scenario.horizon = {sc.horizon} (the occupancies it avoids)")
+    _check(cfg.branch.shared_steps <= nm.horizon, "branch.shared_steps",
+           cfg.branch.shared_steps, f"must be <= nmpc.horizon = {nm.horizon}")
+    _check(cfg.branch.accel_emergency_mps2 <= nm.a_bounds_mps2[0],
+           "branch.accel_emergency_mps2", cfg.branch.accel_emergency_mps2,
+           f"must be <= nmpc.a_bounds_mps2[0] = {nm.a_bounds_mps2[0]}")
     _check(nm.linear_solver in LINEAR_SOLVERS, "nmpc.linear_solver", nm.linear_solver,
            f"unknown; IPOPT's are {list(LINEAR_SOLVERS)}")
     w = sc.lane_width_m

@@ -453,12 +453,16 @@ def _merge_trace_parts(d: Path, metadata: dict[str, str]) -> None:
         return
     target = d / COMPACT_PART
     seen: set[tuple[int, int]] = set()
-    schema = None
+    # one schema for all parts: a column that was all-null in one part has another type in
+    # the next (permissive promotion: null -> bool, int -> float, ...)
+    schemas = [pq.read_schema(p).remove_metadata() for p in parts]
+    schema = pa.unify_schemas(schemas, promote_options="permissive")
+    names = schema.names
+    meta = {k.encode(): v.encode() for k, v in metadata.items()}
+    schema = schema.with_metadata(meta)
 
     def write(tmp):
-        nonlocal schema
-        writer = None
-        try:
+        with pq.ParquetWriter(tmp, schema) as writer:
             for p in parts:
                 t = pq.read_table(p)
                 keys = list(zip(t["point"].to_pylist(), t["episode"].to_pylist(), strict=True))
@@ -466,15 +470,12 @@ def _merge_trace_parts(d: Path, metadata: dict[str, str]) -> None:
                 keep = pa.array([k in new for k in keys])
                 seen.update(new)
                 t = t.filter(keep)
-                if schema is None:
-                    meta = dict(t.schema.metadata or {})
-                    meta.update({k.encode(): v.encode() for k, v in metadata.items()})
-                    schema = t.schema.with_metadata(meta)
-                    writer = pq.ParquetWriter(tmp, schema)
-                writer.write_table(pc.cast(t, schema) if t.schema != schema else t)
-        finally:
-            if writer is not None:
-                writer.close()
+                for name in names:  # a column missing from this part: all null
+                    if name not in t.column_names:
+                        t = t.append_column(name, pa.nulls(len(t), schema.field(name).type))
+                t = t.select(names)
+                writer.write_table(pc.cast(t, schema.remove_metadata()).replace_schema_metadata(
+                    meta))
 
     atomic_write(target, write)
     for p in parts:
@@ -533,8 +534,21 @@ def load_traces(root: str | Path, planner: str | list[str] | None = None,
     d = Path(root) / "steps"
     if not d.is_dir():
         raise OutputError(f"{str(root)!r}: no steps/ dataset (run the study with --traces)")
+    import pyarrow as pa
+
     dataset = ds.dataset(d, format="parquet", partitioning="hive",
                          exclude_invalid_files=True)
+    # the planners' files may differ in a column's type (all-null in one, bool in another):
+    # read them with one permissively unified schema
+    parts = [f.physical_schema.remove_metadata() for f in dataset.get_fragments()]
+    if parts:
+        unified = pa.unify_schemas([*parts, pa.schema([("planner", pa.string())])],
+                                   promote_options="permissive")
+        dataset = ds.dataset(d, format="parquet", schema=unified,
+                             partitioning=ds.partitioning(pa.schema([("planner",
+                                                                      pa.string())]),
+                                                          flavor="hive"),
+                             exclude_invalid_files=True)
     flt = None
 
     def both(a, b):

@@ -171,22 +171,39 @@ def _point_box_distance(px, py, x_lo, x_hi, y_lo, y_hi):
     return math.hypot(dx, dy)
 
 
-def _check_branch_constraints(cfg, x0, sv_x, sv_v, sol):
-    """Every branch's plan against its own SV-mode boxes, the road and the bounds,
-    recomputed independently of the NLP."""
+def _lane_end_floor(x, cfg):
+    """The lane-end corner written out: from the road's lower edge to w_lane + clear,
+    a logistic in x centred lead metres before x_ter with the configured scale."""
+    br, sc = cfg.branch, cfg.scenario
+    z = (x - (sc.x_ter_m - br.lane_end_lead_m)) / br.lane_end_scale_m
+    return br.road_y_m[0] + (sc.lane_width_m + br.lane_end_clear_m - br.road_y_m[0]) / (
+        1 + math.exp(-z))
+
+
+def _check_branch_constraints(cfg, x0, sv_x, sv_v, sol, info):
+    """Every branch's plan against its own SV-mode boxes, the road, the lane end and the
+    bounds, recomputed independently of the NLP; what may be violated, and by how much, is
+    exactly what the trace says was relaxed."""
     c, br = cfg.nmpc, cfg.branch
     n, dt, length = c.horizon, cfg.scenario.dt_s, cfg.vehicle.length_m
     y_lo, y_hi = cfg.reachability.occupancy_y_m
-    xc, yc, rx, ry, pe, level = br.ellipse
     md = predict_modes(cfg, x0, sv_x, sv_v)
-    nb = 3 * len(sv_x)
+    nb, ks = 3 * len(sv_x), br.shared_steps
     assert sol.x.shape == (nb, 5, n + 1) and sol.u.shape == (nb, 2, n)
-    np.testing.assert_array_equal(sol.u[:, :, 0], np.broadcast_to(sol.u[0, :, 0], (nb, 2)))
+    np.testing.assert_array_equal(sol.u[:, :, :ks], np.broadcast_to(sol.u[:1, :, :ks],
+                                                                     (nb, 2, ks)))
+    # the hard set: each SV's most likely mode
+    hard = np.zeros((len(sv_x), 3), bool)
+    hard[np.arange(len(sv_x)), np.argmax(md.prob, axis=1)] = True
+    np.testing.assert_array_equal(sol.hard, hard.reshape(-1))
+    t = dt * np.arange(1, n + 1)
+    worst_pen, worst_acc = 0.0, 0.0
     for b in range(nb):
         s, m = divmod(b, 3)
         centre = _sv_rollout(sv_x[s], sv_v[s], md.v_modes[s, m], br.k_sv, dt, n)
-        np.testing.assert_allclose(sol.boxes[b, :, 0], centre - length, atol=1e-9)
-        np.testing.assert_allclose(sol.boxes[b, :, 1], centre + length, atol=1e-9)
+        grow = length + 0.5 * br.accel_margin_mps2 * t * t
+        np.testing.assert_allclose(sol.boxes[b, :, 0], centre - grow, atol=1e-9)
+        np.testing.assert_allclose(sol.boxes[b, :, 1], centre + grow, atol=1e-9)
         xs, us = sol.x[b], sol.u[b]
         np.testing.assert_allclose(xs[:, 0], x0)
         for k in range(n):
@@ -194,50 +211,80 @@ def _check_branch_constraints(cfg, x0, sv_x, sv_v, sol):
                                                              cfg.vehicle.lf_m,
                                                              cfg.vehicle.lr_m), atol=1e-6)
             px, py = xs[0, k + 1], xs[1, k + 1]
-            d = _point_box_distance(px, py, centre[k] - length, centre[k] + length, y_lo, y_hi)
-            assert d >= c.d_min_m - 1e-6, (b, k, d)
-            assert br.road_x_m[0] - 1e-6 <= px <= br.road_x_m[1] + 1e-6
+            d = _point_box_distance(px, py, *sol.boxes[b, k], y_lo, y_hi)
+            pen = max(c.d_min_m - d, 0.0)
+            if sol.hard[b]:
+                assert pen <= 1e-6, (b, k, d)  # never relaxed
+            worst_pen = max(worst_pen, pen)
+            assert pen <= sol.slack[b, k] + 1e-6, (b, k, pen, sol.slack[b, k])
             assert br.road_y_m[0] - 1e-6 <= py <= br.road_y_m[1] + 1e-6
-            ell = abs((px - xc) / rx) ** pe + abs((py - yc) / ry) ** pe
-            assert ell >= level - 1e-6, (b, k, ell)
+            assert py >= _lane_end_floor(px, cfg) - 1e-6, (b, k, px, py)
+            if px >= cfg.scenario.x_ter_m:
+                assert py >= cfg.scenario.lane_width_m  # the metric's lane-end rule
             assert c.v_bounds_mps[0] - 1e-6 <= xs[3, k + 1] <= c.v_bounds_mps[1] + 1e-6
-            assert c.a_bounds_mps2[0] - 1e-6 <= xs[4, k + 1] <= c.a_bounds_mps2[1] + 1e-6
+            a = xs[4, k + 1]
+            assert br.accel_emergency_mps2 - 1e-6 <= a <= c.a_bounds_mps2[1] + 1e-6
+            worst_acc = max(worst_acc, c.a_bounds_mps2[0] - a)
+            assert c.a_bounds_mps2[0] - a <= sol.accel_slack[b, k] + 1e-6
             assert abs(us[0, k]) <= c.delta_max_rad + 1e-9
+    # the trace reports the relaxations (as large as the violations they permit)
+    assert info["relax_keepout_m"] >= worst_pen - 1e-6
+    assert info["relax_comfort_mps2"] >= worst_acc - 1e-6
+    relaxed = info["relax_keepout_m"] > 1e-6
+    assert (info["relax_branch"] != "") == relaxed
+    if relaxed:
+        b = [f"sv{s}_{m}" for s in range(len(sv_x)) for m in MODES].index(info["relax_branch"])
+        assert not sol.hard[b]
+    if sol.fallback_x is not None:  # the lane-1 braking branch, while kept
+        fx = sol.fallback_x
+        assert np.all(fx[1, 1:] <= y_lo - c.d_min_m + 1e-6)
+        v_end, x_end = fx[3, -1], fx[0, -1]
+        assert x_end + v_end ** 2 / (2 * br.fallback_brake_mps2) <= cfg.scenario.x_ter_m + 1e-4
 
 
-def test_solution_satisfies_every_branch_constraints(vb_cfg, vb_traffic, vb_planner):
-    cfg, tr, pl = vb_cfg, vb_traffic, vb_planner
+@pytest.mark.parametrize("scenario", ["V-B", "default"])
+def test_every_step_satisfies_every_branch_constraints(scenario, vb_cfg):
+    """A whole episode, relaxed steps included: the applied plan is the reported branch's,
+    and every branch meets its constraints up to exactly the trace's relaxations."""
+    cfg = vb_cfg if scenario == "V-B" else Config()
+    tr = episode_slice(traffic_batch(cfg, [0]), 0)
+    pl = build_planner(cfg, "ia-bmpc", 2)
     pl.reset()
     x = np.array(cfg.scenario.ev_init, float)
-    for k in range(12):
+    checked = 0
+    for k in range(30):
         plan = pl.plan(_obs(x, tr.sv_x[k], tr.sv_v[k]))
-        assert plan.nmpc.success and plan.nmpc.fallback == "", (k, plan.nmpc.status)
-        assert plan.info["slack_max"] <= 1e-6  # the hard problem is feasible here
-        _check_branch_constraints(cfg, x, tr.sv_x[k], tr.sv_v[k], pl.last)
-        r = pl.last.report
-        assert plan.info["branch"] == pl.names[r]
-        assert r == int(np.argmax(pl.last.cost_weight))
-        np.testing.assert_allclose(plan.x_pred, pl.last.x[r])
+        if plan.nmpc.success:
+            _check_branch_constraints(cfg, x, tr.sv_x[k], tr.sv_v[k], pl.last, plan.info)
+            r = pl.last.report
+            assert plan.info["branch"] == pl.names[r]
+            assert r == int(np.argmax(pl.last.cost_weight))
+            np.testing.assert_allclose(plan.x_pred, pl.last.x[r])
+            checked += 1
+        else:
+            assert plan.nmpc.fallback in ("shift_previous", "emergency_brake")
         x = ev_step(x, plan.u0, cfg.scenario.dt_s, cfg.vehicle.lf_m, cfg.vehicle.lr_m)
+    assert checked >= 20
 
 
-def test_soft_formulation_equals_hard_when_feasible(vb_cfg, vb_traffic):
-    # tight tolerance: the least likely branches are flat, and IPOPT's objective scaling
-    # (set by the penalty's gradient) differs between the two formulations
-    cfg, tr = vb_cfg.replace(**{"nmpc.tol": 1e-10}), vb_traffic
-    hard, soft = BranchNMPC(cfg, 2, soft_penalty=0.0), BranchNMPC(cfg, 2)
-    assert soft.soft_penalty > 0
-    x = np.array(cfg.scenario.ev_init, float)
-    for k in range(6):
-        md = predict_modes(cfg, x, tr.sv_x[k], tr.sv_v[k])
-        cen = md.pos[:, :, :cfg.nmpc.horizon].reshape(6, -1)
-        boxes = np.stack([cen - 4.3, cen + 4.3], -1)
-        rh, sh = hard.solve(x, float(tr.sv_v[k, 0]), boxes, md.prob.reshape(-1), md.weight)
-        rs, ss = soft.solve(x, float(tr.sv_v[k, 0]), boxes, md.prob.reshape(-1), md.weight)
-        assert rh.success and rs.success
-        np.testing.assert_allclose(rs.u0, rh.u0, atol=1e-7)
-        np.testing.assert_allclose(ss.x, sh.x, atol=1e-5)
-        x = ev_step(x, rh.u0, cfg.scenario.dt_s, cfg.vehicle.lf_m, cfg.vehicle.lr_m)
+def test_relaxation_follows_its_order(vb_cfg):
+    """With every keep-out hard (soft_penalty = 0) a step has one level; by default a
+    second level relaxes only the less likely modes, never the most likely ones."""
+    hard = BranchNMPC(vb_cfg.replace(**{"branch.soft_penalty": 0.0}), 2)
+    soft = BranchNMPC(vb_cfg, 2)
+    assert hard._levels(None) == 1 and soft._levels(None) == 2
+    x = np.array(vb_cfg.scenario.ev_init, float)
+    md = predict_modes(vb_cfg, x, np.array(VB_X0), np.array([30.0, 30.0]))
+    cen = md.pos[:, :, :vb_cfg.nmpc.horizon].reshape(6, -1)
+    boxes = np.stack([cen - 4.3, cen + 4.3], -1)
+    most_likely = np.array([1, 0, 0, 1, 0, 0], bool)
+    prob = (30.0, boxes, np.ones(6) / 6, np.ones(6), most_likely, False, np.zeros(6),
+            np.zeros(6))
+    lvl0, lvl1 = soft._args(x, prob, 0), soft._args(x, prob, 1)
+    for b in range(6):
+        sig = soft.layout[("sig", b)]
+        assert np.all(lvl0["ubx"][sig] == 0.0)  # level 0: every keep-out hard
+        assert np.all(lvl1["ubx"][sig] == (0.0 if prob[4][b] else np.inf))
 
 
 def test_failed_solve_never_raises_and_falls_back(vb_cfg, vb_traffic):
@@ -305,7 +352,7 @@ def test_vb_episode_runs_with_well_formed_trace(vb_cfg, vb_episode):
     m, tr = vb_episode.metrics, vb_episode.trace
     steps = vb_cfg.scenario.steps
     assert m["steps"] == steps and len(tr) == steps + 1
-    assert m["nmpc_failures"] == 0  # the exact-penalty formulation always solves
+    assert not m["collision_sv"] and not m["lane_end"]
     df = tr.iloc[:-1]
     assert (df["maneuver"] == 1).all()
     np.testing.assert_allclose(df["v_ref"], df["sv0_v"])
@@ -322,6 +369,9 @@ def test_vb_episode_runs_with_well_formed_trace(vb_cfg, vb_episode):
     w = df[["sv0_w", "sv1_w"]].to_numpy()
     assert np.all(w > 0) and np.allclose(w.sum(axis=1), 1.0)
     assert m["approach"] in ("ahead", "between")  # it merges in front of SV1
+    for c in ("relax_comfort_mps2", "relax_keepout_m", "relax_branch", "relax_weight",
+              "fallback_branch"):
+        assert c in df.columns
 
 
 # The paper's Fig. (Section V-B) shows IA-BMPC merging ahead of SV0 with a smaller gap than

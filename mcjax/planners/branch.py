@@ -68,12 +68,11 @@ from mcjax.config import Config
 from mcjax.dynamics import ev_step_casadi
 from mcjax.planners.base import Observation, StepPlan
 from mcjax.planners.nmpc import (
-    RETRY_MAX_ITER,
     NMPCResult,
+    SolveCycle,
+    VariableLayout,
     brake_plan,
-    call_solver,
     dual_collision,
-    ipopt_options,
     rollout_inputs,
 )
 
@@ -90,7 +89,6 @@ __all__ = [
     "sv_weights",
     "predict_modes",
     "branch_names",
-    "ipopt_options",
     "brake_plan",
     "signed_distance_dual",
     "rollout_inputs",
@@ -209,20 +207,21 @@ def branch_names(n_svs: int) -> list[str]:
 
 @dataclass
 class BranchSolution:
-    """Every branch's plan of one solve (or of its fallback). B = 3 S branches."""
+    """Every branch's plan of one solve (or of its fallback). B = 3 S mode branches; the
+    lane-1 braking branch (if any) is not among them."""
 
     x: np.ndarray  # f[B, 5, Np+1] predicted states, column 0 = x_0
-    u: np.ndarray  # f[B, 2, Np]; u[:, :, 0] equal across branches
+    u: np.ndarray  # f[B, 2, Np]; u[:, :, :shared] equal across branches
     boxes: np.ndarray  # f[B, Np, 2] SV-mode boxes [x_lo, x_hi] at steps 1..Np
     cost_weight: np.ndarray  # f[B] w_s P_{s,m}
     report: int  # the branch with the largest w_s P_{s,m}
-    slack: np.ndarray  # f[B, Np, 2] (collision [m], keep-out) slacks; 0 when hard
+    hard: np.ndarray  # bool[B]: keep-out never relaxed (each SV's most likely mode)
+    slack: np.ndarray  # f[B, Np] keep-out relaxation [m] (0: satisfied)
+    accel_slack: np.ndarray  # f[B, Np] comfort relaxation of a >= a_min [m/s^2]
+    fallback_x: np.ndarray | None = None  # f[5, Np+1] the lane-1 braking branch, if active
 
 
-_NG = 9  # per branch and step: dynamics (5), dual collision (3), super-ellipse (1)
-# The default exact-penalty weight [cost units per m] of the collision/keep-out slacks is
-# ``branch.soft_penalty`` (0 = hard constraints, the spec's formulation).
-RELAX_TOL = 1e-6  # slack above which a step counts as relaxed (hard problem infeasible)
+RELAX_TOL = 1e-6  # a slack above this is a relaxed constraint
 
 
 def signed_distance_dual(px: np.ndarray, py: np.ndarray, x_lo: np.ndarray, x_hi: np.ndarray,
@@ -230,8 +229,8 @@ def signed_distance_dual(px: np.ndarray, py: np.ndarray, x_lo: np.ndarray, x_hi:
     """Vectorised :func:`mcjax.planners.nmpc.dual_guess` plus the signed distance: the optimal
     multipliers of dist(p, box) (the outward unit normal at the nearest box point, split
     over the rows [x_hi, x_lo, y_hi, y_lo]; inside, the face of least penetration), an
-    initial guess for the lambda of :func:`mcjax.planners.nmpc.dual_collision`, and the distance
-    (negative penetration depth inside) that sets the slacks' guess.
+    initial guess for the lambda of :func:`mcjax.planners.nmpc.dual_collision`, and the
+    distance (negative penetration depth inside) that sets the slacks' guess.
     Returns (lambda f[..., 4], signed distance f[...])."""
     px, py = np.broadcast_arrays(np.asarray(px, float), np.asarray(py, float))
     dx = np.maximum(px - x_hi, 0.0) - np.maximum(x_lo - px, 0.0)
@@ -251,292 +250,334 @@ def signed_distance_dual(px: np.ndarray, py: np.ndarray, x_lo: np.ndarray, x_hi:
     return lam, dist
 
 
-class BranchNMPC:
-    """The branch NMPC of spec §7.5 as one CasADi NLP (SX, IPOPT); build once, call per step.
+def lane_end_floor(x, cfg: Config, sigmoid=None):
+    """The lowest y allowed at x by the end of lane 1 (``branch.road = "lane_end"``): a
+    smooth inner corner of {y >= w_lane for x >= x_ter}, from the road's lower edge up to
+    w_lane + ``lane_end_clear_m`` (half way ``lane_end_lead_m`` before x_ter). It lies above
+    w_lane from x_ter on, and the chord between steps of up to 12 m that cross x_ter stays
+    above w_lane there too (the metric's interpolated crossing). numpy or CasADi."""
+    br, sc = cfg.branch, cfg.scenario
+    lo, top = br.road_y_m[0], sc.lane_width_m + br.lane_end_clear_m
+    z = (x - (sc.x_ter_m - br.lane_end_lead_m)) / br.lane_end_scale_m
+    sig = sigmoid(z) if sigmoid is not None else 1.0 / (1.0 + np.exp(-z))
+    return lo + (top - lo) * sig
 
-    Parameters: x_0 f[5], v_nom, P f[B], w f[S] and the SV-mode boxes f[B, Np, 2].
-    Decision vector: the shared u_0 f[2], then per branch b and step k the block
-    (u_k for k >= 1, X_{k+1} with x relative to x_0, lambda_k[, sigma_k]); ``_w_idx``
-    f[B, Np, nv] maps every (branch, step, slot) to its entry (all branches' u_0 slots to
-    the shared one).
 
-    ``soft_penalty`` rho > 0 adds slacks sigma >= 0 to the dual-collision distance and to
-    the super-ellipse (scaled to about metres by r_x/p) with cost rho sum sigma: an exact
-    penalty, so the solution is the hard problem's whenever that is feasible (rho above its
-    multipliers) and the least-violating plan when it is not (the module docstring says why
-    the hard problem becomes infeasible). rho = 0 is the spec's hard formulation.
+class BranchNMPC(SolveCycle):
+    """The branch NMPC (spec §7.5, with the changes of the module docstring) as one CasADi
+    NLP (SX, IPOPT), built once per worker and called per step through the shared
+    :class:`mcjax.planners.nmpc.SolveCycle`.
+
+    Per mode branch b and step k: the input u_k (one variable for every branch for
+    k < ``shared_steps``), X_{k+1} (x relative to the current x_0), the dual multipliers
+    lambda_k of its SV-mode box, the keep-out slack sigma_k and the comfort slack of
+    a >= a_min. The lane-1 braking branch: inputs after the shared ones, states, comfort
+    slacks. :class:`mcjax.planners.nmpc.VariableLayout` names every block.
+
+    Parameters: x_0 f[5], v_nom, the cost weights w_s P_sm f[B], the keep-out penalties f[B],
+    the SV-mode boxes f[B, Np, 2] (absolute x) and the fallback switch.
     """
 
-    def __init__(self, cfg: Config, n_svs: int, soft_penalty: float | None = None):
+    name = "ia_bmpc"
+
+    def _make_solver(self, warm: bool, max_iter: int | None = None):
+        cap = min(self.cfg.nmpc.max_iter, self.cfg.branch.max_iter)
+        return super()._make_solver(warm, min(max_iter or cap, cap))
+
+    def __init__(self, cfg: Config, n_svs: int):
         import casadi as ca
 
         self.cfg = cfg
-        c, br = cfg.nmpc, cfg.branch
+        c, br, sc = cfg.nmpc, cfg.branch, cfg.scenario
         n = self.np_ = c.horizon
         self.n_svs = n_svs
         nb = self.n_branches = 3 * n_svs
-        if soft_penalty is None:
-            soft_penalty = br.soft_penalty
-        self.soft_penalty = soft_penalty
-        soft = soft_penalty > 0
-        nv = self._nv = 13 if soft else 11
-        dt, veh = cfg.scenario.dt_s, cfg.vehicle
-        f = ev_step_casadi(dt, veh.lf_m, veh.lr_m)
+        ks = self.shared = br.shared_steps
+        f = ev_step_casadi(sc.dt_s, cfg.vehicle.lf_m, cfg.vehicle.lr_m)
         y_lo, y_hi = cfg.reachability.occupancy_y_m
         self._y_box = (y_lo, y_hi)
-        xc, yc, rx, ry, pe, level = br.ellipse
-        self._ell_scale = rx / pe  # keep-out residual in about metres near the boundary
         q_d, q_e, q_v, q_y = br.weights
-        self.y_target = cfg.scenario.lane_center_m(1)
+        self.y_target = sc.lane_center_m(1)
+        a_min = c.a_bounds_mps2[0]
 
+        lay = VariableLayout()
+        shared_u = [lay.add("u_shared", 2) for _ in range(ks)]
+        for b in range(nb):
+            for k in range(n):
+                if k < ks:
+                    lay.share(("u", b), shared_u[k])
+                else:
+                    lay.add(("u", b), 2)
+                lay.add(("x", b), 5)
+                lay.add(("lam", b), 4)
+                lay.add(("sig", b), 1)
+                lay.add(("sa", b), 1)
+            lay.add(("sigT", b), 1)  # terminal speed-order slack
+        for k in range(n):  # the lane-1 braking branch
+            if k < ks:
+                lay.share(("u", "fb"), shared_u[k])
+            else:
+                lay.add(("u", "fb"), 2)
+            lay.add(("x", "fb"), 5)
+            lay.add(("sa", "fb"), 1)
+        lay.freeze()
+        w = ca.SX.sym("w", lay.size)
         x0 = ca.SX.sym("x0", 5)
         v_nom = ca.SX.sym("v_nom")
-        prob = ca.SX.sym("P", nb)
-        wsv = ca.SX.sym("w", n_svs)
+        cw = ca.SX.sym("cw", nb)
+        pen = ca.SX.sym("pen", nb)
         box = ca.SX.sym("box", 2, nb * n)  # column b*n + k: [x_lo; x_hi] at step k+1
-        u0 = ca.SX.sym("u0", 2)
-        # relative frame: X[0] = x - x0[0]; the dynamics are invariant to an x shift
-        x0_rel = ca.vertcat(0, x0[1:])
-        even = float(pe).is_integer() and int(pe) % 2 == 0
+        order = ca.SX.sym("order", nb)  # 1: the EV is in lane 2 ahead of the mode's SV
+        v_sv_end = ca.SX.sym("v_sv_end", nb)  # the mode SV's speed at step Np
+        fb_on = ca.SX.sym("fb_on")
+        x0_rel = ca.vertcat(0, x0[1:])  # the dynamics are invariant to a shift in x
 
-        def epow(z):  # |z|^p, a polynomial for even integer p
-            return z ** int(pe) if even else ca.fabs(z) ** pe
+        rows = VariableLayout()
+        g, lbg, ubg = [], [], []
 
-        w_parts, g, cost = [u0], [], 0
-        lbx, ubx = [-c.delta_max_rad, -np.inf], [c.delta_max_rad, np.inf]
-        lbg, ubg = [], []
-        w_idx = np.zeros((nb, n, nv), dtype=np.int64)
-        w_idx[:, 0, 0:2] = [0, 1]
-        nw = 2
-        x_lo_b = [-np.inf, br.road_y_m[0], -np.inf, c.v_bounds_mps[0], c.a_bounds_mps2[0]]
-        x_hi_b = [np.inf, br.road_y_m[1], np.inf, c.v_bounds_mps[1], c.a_bounds_mps2[1]]
-        x_rows = []  # indices of X[0] (relative x), for the per-call road x-bounds
+        def row(name, expr, lo, hi):
+            g.append(expr)
+            lbg.append(lo)
+            ubg.append(hi)
+            rows.add(name, 1)
+
+        def state_rows(name, xk, sa):
+            """Dynamics are added by the caller; here: comfort and the lane end."""
+            row(name, xk[4] + sa - a_min, 0.0, ca.inf)  # a >= a_min - slack
+            if br.road == "lane_end":
+                floor = lane_end_floor(xk[0] + x0[0], cfg, lambda z: 1 / (1 + ca.exp(-z)))
+                row(name, xk[1] - floor, 0.0, ca.inf)
+            else:  # the spec's super-ellipse, its residual scaled to about metres
+                xc, yc, rx, ry, pe, level = br.ellipse
+                ell = ((xk[0] + x0[0] - xc) / rx) ** int(pe) + ((xk[1] - yc) / ry) ** int(pe)
+                row(name, (rx / pe) * (ell - level), 0.0, ca.inf)
+
+        cost = 0
         for b in range(nb):
-            s = b // 3
-            prev = x0_rel
-            j_b = 0
+            us, xs = lay[("u", b)], lay[("x", b)]
+            lam, sig, sa = lay[("lam", b)], lay[("sig", b)], lay[("sa", b)]
+            prev, jb = x0_rel, 0
             for k in range(n):
-                if k == 0:
-                    uk = u0
-                else:
-                    uk = ca.SX.sym(f"u{b}_{k}", 2)
-                    w_parts.append(uk)
-                    w_idx[b, k, 0:2] = [nw, nw + 1]
-                    nw += 2
-                    lbx += [-c.delta_max_rad, -np.inf]
-                    ubx += [c.delta_max_rad, np.inf]
-                xk = ca.SX.sym(f"x{b}_{k}", 5)
-                lk = ca.SX.sym(f"l{b}_{k}", 4)
-                w_parts += [xk, lk]
-                lbx += x_lo_b + [0.0] * 4
-                ubx += x_hi_b + [np.inf] * 4
-                if soft:
-                    sk = ca.SX.sym(f"s{b}_{k}", 2)  # (collision, keep-out) slacks
-                    w_parts.append(sk)
-                    lbx += [0.0, 0.0]
-                    ubx += [np.inf, np.inf]
-                    cost += soft_penalty * (sk[0] + sk[1])
-                    sig_c, sig_e = sk[0], sk[1]
-                else:
-                    sig_c = sig_e = 0
-                w_idx[b, k, 2:nv] = np.arange(nw, nw + nv - 2)
-                x_rows.append(nw)
-                nw += nv - 2
-                g.append(xk - f(prev, uk))  # Eq. 2 (RK4), per branch
-                lbg += [0.0] * 5
-                ubg += [0.0] * 5
+                uk, xk = w[us[k]], w[xs[k]]
+                for e in ca.vertsplit(xk - f(prev, uk)):
+                    row(("rows", b), e, 0.0, 0.0)
                 col = b * n + k
+                lk = w[lam[k]]
                 gd = dual_collision(ca, xk[0], xk[1], lk, box[0, col] - x0[0],
                                     box[1, col] - x0[0], y_lo, y_hi, c.d_min_m)
-                # sum(lambda) >= 1 excludes the degenerate lambda = 0 and makes the maximum
-                # of the dual distance the signed distance (module docstring)
-                g += [gd[0] + sig_c, gd[1], ca.sum1(lk) - 1]
-                lbg += [0.0, 0.0, 0.0]
-                ubg += [ca.inf, ca.inf, ca.inf]
-                # super-ellipse keep-out closing lane 1 (spec §7.5)
-                ell = epow((xk[0] + x0[0] - xc) / rx) + epow((xk[1] - yc) / ry) - level
-                g.append(self._ell_scale * ell + sig_e)
-                lbg.append(0.0)
-                ubg.append(ca.inf)
-                j_b += q_d * uk[0] ** 2 + q_e * uk[1] ** 2
+                row(("rows", b), gd[0] + w[sig[k][0]], 0.0, ca.inf)
+                row(("rows", b), gd[1], 0.0, ca.inf)
+                # sum(lambda) >= 1: no degenerate lambda = 0, and the maximum of the dual
+                # distance is the signed distance (a slack measures penetration)
+                row(("rows", b), ca.sum1(lk) - 1, 0.0, ca.inf)
+                state_rows(("rows", b), xk, w[sa[k][0]])
+                jb += q_d * uk[0] ** 2 + q_e * uk[1] ** 2
+                cost += pen[b] * w[sig[k][0]] + br.comfort_penalty * w[sa[k][0]]
                 prev = xk
-            j_b += q_v * (prev[3] - v_nom) ** 2 + q_y * (prev[1] - self.y_target) ** 2
-            cost += wsv[s] * prob[b] * j_b
-        w = ca.vertcat(*w_parts)
-        p = ca.vertcat(x0, v_nom, prob, wsv, ca.vec(box))
-        nlp = {"x": w, "p": p, "f": cost, "g": ca.vertcat(*g)}
-        # always IPOPT: the branches share u_0, so the NLP is a tree, not fatrop's chain
-        self._nlp = nlp
-        self.solver = ca.nlpsol("ia_bmpc", "ipopt", nlp,
-                                ipopt_options(cfg, c.warm_start == "shift"))
-        self._cold_solver = None  # built on the first retry (cold options, bounded effort)
-        self.nw = nw
-        self._w_idx = w_idx
-        self._x_rows = np.array(x_rows)
-        self.lbx, self.ubx = np.array(lbx), np.array(ubx)
+            jb += q_v * (prev[3] - v_nom) ** 2 + q_y * (prev[1] - self.y_target) ** 2
+            cost += cw[b] * jb
+            # a terminal set invariant beyond the horizon: in lane 2 ahead of the mode's SV
+            # (``order[b]`` = 1), the EV ends at least as fast as it, so that constant speeds
+            # keep the order (braking in front of an SV is what the horizon cannot see)
+            sig_t = w[lay[("sigT", b)][0][0]]
+            row(("term", b), order[b] * (v_sv_end[b] - prev[3]) - sig_t, -ca.inf, 0.0)
+            cost += pen[b] * sig_t
+        us, xs, sa = lay[("u", "fb")], lay[("x", "fb")], lay[("sa", "fb")]
+        prev = x0_rel
+        y_fb = y_lo - c.d_min_m  # in lane 1, clear of every lane-2 box
+        for k in range(n):
+            uk, xk = w[us[k]], w[xs[k]]
+            for e in ca.vertsplit(xk - f(prev, uk)):
+                row(("rows", "fb"), e, 0.0, 0.0)
+            state_rows(("rows", "fb"), xk, w[sa[k][0]])
+            row(("rows", "fb"), fb_on * (xk[1] - y_fb), -ca.inf, 0.0)  # stays in lane 1
+            cost += 1e-3 * (uk[0] ** 2 + uk[1] ** 2) + br.comfort_penalty * w[sa[k][0]]
+            prev = xk
+        stop = prev[0] + x0[0] + prev[3] ** 2 / (2 * br.fallback_brake_mps2)
+        row("fb_stop", fb_on * (stop - sc.x_ter_m), -ca.inf, 0.0)  # can stop before the end
+        rows.freeze()
+        self._nlp = {"x": w, "p": ca.vertcat(x0, v_nom, cw, pen, ca.vec(box), order, v_sv_end,
+                                             fb_on),
+                     "f": cost, "g": ca.vertcat(*g)}
+        self.layout, self._rows, self._nw = lay, rows, lay.size
         self.lbg, self.ubg = np.array(lbg), np.array(ubg)
-        self._prev: dict | None = None  # shifted previous solution (warm start, fallback)
-
-    def reset(self) -> None:
-        """Forget the previous solution (a new episode)."""
-        self._prev = None
-
-    # -- layout helpers ----------------------------------------------------------------
-
-    def _expand(self, w: np.ndarray) -> np.ndarray:
-        """Decision vector -> f[B, Np, nv] blocks (u_k, X_{k+1}, lambda_k[, sigma_k])."""
-        return w[self._w_idx]
-
-    def _contract(self, e: np.ndarray, report: int) -> np.ndarray:
-        """Blocks f[B, Np, nv] -> decision vector; the shared u_0 is taken from ``report``."""
-        w = np.empty(self.nw)
-        w[self._w_idx.reshape(-1)] = e.reshape(-1)
-        w[self._w_idx[report, 0, 0:2]] = e[report, 0, 0:2]
-        return w
-
-    def _shift(self, prev: dict) -> dict:
-        """Shift a stored solution by one step (last step repeated); x stays relative to
-        the x_0 it was computed from, ``x_ref`` records it."""
-
-        def sh(a):
-            return np.concatenate([a[:, 1:], a[:, -1:]], axis=1)
-
-        r = prev["report"]
-        return {"w": self._contract(sh(self._expand(prev["w"])), r),
-                "lam_x": self._contract(sh(self._expand(prev["lam_x"])), r),
-                "lam_g": sh(prev["lam_g"].reshape(self.n_branches, self.np_, _NG)).ravel(),
-                "x_ref": prev["x_ref"], "report": r}
-
-    def _unpack(self, w: np.ndarray, x0: np.ndarray, x_ref: float
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per-branch absolute states f[B, 5, Np+1], inputs f[B, 2, Np] and slacks
-        f[B, Np, 2] (zeros for the hard formulation)."""
-        e = self._expand(w)
-        u = np.transpose(e[:, :, 0:2], (0, 2, 1))
-        xs = np.transpose(e[:, :, 2:7], (0, 2, 1)).copy()
-        xs[:, 0, :] += x_ref
-        x0a = np.broadcast_to(np.asarray(x0, float)[None, :, None], (self.n_branches, 5, 1))
-        sig = e[:, :, 11:13] if self._nv == 13 else np.zeros(e.shape[:2] + (2,))
-        return np.concatenate([x0a, xs], axis=2), u, sig
-
-    def _guess_blocks(self, x0: np.ndarray, u: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-        """Blocks of the initial guess ``u`` f[B, 2, Np] rolled out from x_0, with the dual
-        multipliers and slacks that fit those states and this step's boxes."""
-        nb, n = self.n_branches, self.np_
-        e = np.zeros((nb, n, self._nv))
-        y_lo, y_hi = self._y_box
+        self.solver = self._make_solver(warm=c.warm_start == "shift")
+        lbx, ubx = np.full(lay.size, -np.inf), np.full(lay.size, np.inf)
+        u_all = lay["u_shared"]
+        for key in [("u", b) for b in range(nb)] + [("u", "fb")]:
+            u_all = np.concatenate([u_all, lay[key]])
+        lbx[u_all[:, 0]], ubx[u_all[:, 0]] = -c.delta_max_rad, c.delta_max_rad
+        x_all = np.concatenate([lay[("x", b)] for b in [*range(nb), "fb"]])
+        lbx[x_all[:, 1]], ubx[x_all[:, 1]] = br.road_y_m
+        lbx[x_all[:, 3]], ubx[x_all[:, 3]] = c.v_bounds_mps
+        ubx[x_all[:, 4]] = c.a_bounds_mps2[1]
+        lbx[x_all[:, 4]] = br.accel_emergency_mps2
         for b in range(nb):
-            xs = rollout_inputs(self.cfg, x0, u[b])[:, 1:]
-            lam, dist = signed_distance_dual(xs[0], xs[1], boxes[b, :, 0], boxes[b, :, 1],
-                                             y_lo, y_hi)
-            xs[0] -= float(x0[0])
-            e[b, :, 0:2], e[b, :, 2:7], e[b, :, 7:11] = u[b].T, xs.T, lam
-            if self._nv == 13:
-                e[b, :, 11] = np.maximum(self.cfg.nmpc.d_min_m - dist, 0.0)
-        return e
+            lbx[lay[("lam", b)]] = 0.0
+            lbx[lay[("sig", b)]] = 0.0
+            lbx[lay[("sigT", b)]] = 0.0
+        sa_all = np.concatenate([lay[("sa", b)] for b in [*range(nb), "fb"]])
+        lbx[sa_all], ubx[sa_all] = 0.0, a_min - br.accel_emergency_mps2
+        self.lbx, self.ubx = lbx, ubx
+        self._x_rows = x_all[:, 0]
 
-    def _initial_guess(self, x0: np.ndarray, boxes: np.ndarray):
-        """(w, lam_x, lam_g) as :class:`mcjax.planners.nmpc.NMPC`: zeros (``"none"``), else the
-        shifted previous solution, else a zero-input rollout in every branch (with the
-        multipliers of its distances to the boxes, where NMPC uses zeros)."""
-        c = self.cfg.nmpc
-        if c.warm_start == "none":
-            return np.zeros(self.nw), None, None
-        if self._prev is None:
-            u = np.zeros((self.n_branches, 2, self.np_))
-            return self._contract(self._guess_blocks(x0, u, boxes), 0), None, None
-        prev = self._prev
-        w = prev["w"].copy()
-        # re-express the shifted x in this step's relative frame
-        w[self._x_rows] += prev["x_ref"] - float(x0[0])
-        return w, prev["lam_x"], prev["lam_g"]
+    # -- the cycle's hooks -----------------------------------------------------------
 
-    # -- solve -------------------------------------------------------------------------
-
-    def solve(self, x0: np.ndarray, v_nom: float, boxes: np.ndarray, prob: np.ndarray,
-              weight: np.ndarray) -> tuple[NMPCResult, BranchSolution]:
-        """boxes: f[B, Np, 2] SV-mode boxes at steps 1..Np; prob: f[B] P_{s,m} (branch
-        b = 3 s + m); weight: f[S] w_s."""
-        n, nb = self.np_, self.n_branches
-        x0 = np.asarray(x0, float)
-        boxes = np.asarray(boxes, float).reshape(nb, n, 2)
-        prob = np.asarray(prob, float).reshape(nb)
-        weight = np.asarray(weight, float).reshape(self.n_svs)
-        cw = prob * np.repeat(weight, 3)
-        report = int(np.argmax(cw))
-        p = np.concatenate([x0, [v_nom], prob, weight, boxes.reshape(-1)])
+    def _args(self, x0, prob, level: int = 0) -> dict:
+        """Level 0: every keep-out and terminal order hard; level 1: those of each SV's
+        less likely modes relaxed (the most likely mode's stay hard)."""
+        v_nom, boxes, cw, pen, hard, fb_on, order, v_end = prob
+        p = np.concatenate([x0, [v_nom], cw, pen, boxes.reshape(-1), order, v_end,
+                            [float(fb_on)]])
         lbx, ubx = self.lbx.copy(), self.ubx.copy()
         rx = self.cfg.branch.road_x_m
         lbx[self._x_rows], ubx[self._x_rows] = rx[0] - x0[0], rx[1] - x0[0]
-        w0, lam_x0, lam_g0 = self._initial_guess(x0, boxes)
-        args = {"x0": w0, "p": p, "lbx": lbx, "ubx": ubx, "lbg": self.lbg, "ubg": self.ubg}
-        if lam_x0 is not None:
-            args["lam_x0"], args["lam_g0"] = lam_x0, lam_g0
-        sol, st, wall = self._call(args, self.solver)
-        retry = self.cfg.nmpc.on_failure == "shift_previous"
-        if not self._ok(sol, st) and retry:
-            # as NMPC: once more from the braking plan, cold options, bounded effort
-            u_brake = np.broadcast_to(brake_plan(self.cfg, x0, n)[0], (nb, 2, n))
-            args = {k: v for k, v in args.items() if not k.startswith("lam")}
-            args["x0"] = self._contract(self._guess_blocks(x0, u_brake, boxes), 0)
-            if self._cold_solver is None:
-                import casadi as ca
+        for b in range(self.n_branches):
+            if level == 0 or hard[b]:
+                ubx[self.layout[("sig", b)]] = 0.0
+                ubx[self.layout[("sigT", b)]] = 0.0
+        return {"p": p, "lbx": lbx, "ubx": ubx, "lbg": self.lbg, "ubg": self.ubg}
 
-                self._cold_solver = ca.nlpsol("ia_bmpc_cold", "ipopt", self._nlp, ipopt_options(
-                    self.cfg, False, min(self.cfg.nmpc.max_iter, RETRY_MAX_ITER)))
-            sol2, st2, wall2 = self._call(args, self._cold_solver)
-            st2 = {**st2, "iter_count": max(int(st.get("iter_count", 0)), 0)
-                   + int(st2.get("iter_count", 0))}
-            if self._ok(sol2, st2):
-                st2["return_status"] = f"{st2.get('return_status', '')} (retry from the " \
-                                       "braking plan)"
-            sol, st, wall = sol2, st2, wall + wall2
-        w = np.asarray(sol["x"]).ravel() if sol is not None else np.full(self.nw, np.nan)
-        xb, ub, sig = self._unpack(w, x0, float(x0[0]))
+    def _fill(self, x0, u_all: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+        """A guess: every branch (and the braking branch) rolled out from x_0 under its
+        inputs u_all f[B+1, 2, Np], with the multipliers and slacks that fit its states."""
+        w = np.zeros(self._nw)
+        y_lo, y_hi = self._y_box
+        a_min = self.cfg.nmpc.a_bounds_mps2[0]
+        for b, key in enumerate([*range(self.n_branches), "fb"]):
+            xs = rollout_inputs(self.cfg, x0, u_all[b])[:, 1:]
+            w[self.layout[("u", key)]] = u_all[b].T
+            w[self.layout[("sa", key)]] = np.maximum(a_min - xs[4], 0.0)[:, None]
+            if key != "fb":
+                lam, dist = signed_distance_dual(xs[0], xs[1], boxes[b, :, 0],
+                                                 boxes[b, :, 1], y_lo, y_hi)
+                w[self.layout[("lam", key)]] = lam
+                w[self.layout[("sig", key)]] = np.maximum(self.cfg.nmpc.d_min_m - dist,
+                                                          0.0)[:, None]
+            xs[0] -= float(x0[0])
+            w[self.layout[("x", key)]] = xs.T
+        # the shared inputs were written by every branch in turn: re-roll the others'
+        # prefixes from the last writer is unnecessary, they are the same variables
+        return w
+
+    def _guess(self, x0, prob) -> np.ndarray:
+        u = np.zeros((self.n_branches + 1, 2, self.np_))
+        return self._fill(x0, u, prob[1])
+
+    def _braking(self, x0, prob) -> np.ndarray:
+        u = np.broadcast_to(brake_plan(self.cfg, x0, self.np_)[0],
+                            (self.n_branches + 1, 2, self.np_))
+        return self._fill(x0, np.array(u), prob[1])
+
+    def _unpack(self, w: np.ndarray, x0: np.ndarray, x_ref: float):
+        """Per-branch absolute states f[B, 5, Np+1], inputs f[B, 2, Np], keep-out and
+        comfort slacks f[B, Np], and the braking branch's states f[5, Np+1]."""
+        nb, lay = self.n_branches, self.layout
+        u = np.stack([w[lay[("u", b)]].T for b in range(nb)])
+        xs = np.stack([w[lay[("x", b)]].T for b in range(nb)])
+        xs[:, 0, :] += x_ref
+        x0a = np.broadcast_to(np.asarray(x0, float)[None, :, None], (nb, 5, 1))
+        sig = np.stack([w[lay[("sig", b)]][:, 0] for b in range(nb)])
+        sa = np.stack([w[lay[("sa", b)]][:, 0] for b in range(nb)])
+        fb = w[lay[("x", "fb")]].T.copy()
+        fb[0] += x_ref
+        return (np.concatenate([x0a, xs], axis=2), u, sig, sa,
+                np.concatenate([np.asarray(x0, float)[:, None], fb], axis=1))
+
+    def _levels(self, prob) -> int:
+        return 2 if self.cfg.branch.soft_penalty > 0 else 1
+
+    def _decode(self, x0, prob, sol, st: dict, wall: float) -> NMPCResult:
+        v_nom, boxes, cw, pen, hard, fb_on, order, v_end = prob
+        w = np.asarray(sol["x"]).ravel() if sol is not None else np.full(self._nw, np.nan)
+        xb, ub, sig, sa, fb = self._unpack(w, x0, float(x0[0]))
         finite = bool(np.all(np.isfinite(w)))
-        ok = self._ok(sol, st)
+        ok = sol is not None and bool(st.get("success", False)) and finite
         status = str(st.get("return_status", "")) if finite or sol is None else "nan_iterate"
+        report = int(np.argmax(cw))
         res = NMPCResult(ub[report, :, 0].copy(), xb[report], ub[report], ok, status,
                          int(st.get("iter_count", -1)), wall)
-        bsol = BranchSolution(xb, ub, boxes, cw, report, sig)
-        if ok and float(np.max(sig)) > RELAX_TOL:
-            res.fallback = "relaxed"  # the hard problem had no solution
-        if ok or (finite and not retry):  # "use_iterate": the last iterate when finite
-            self._prev = self._shift({"w": w, "lam_x": np.asarray(sol["lam_x"]).ravel(),
-                                      "lam_g": np.asarray(sol["lam_g"]).ravel(),
-                                      "x_ref": float(x0[0]), "report": report})
-            return res, bsol
-        return self._fallback(res, bsol, x0)
+        res.finite = finite
+        res.branches = BranchSolution(xb, ub, boxes, cw, report, np.asarray(hard, bool),
+                                      sig, sa, fb if fb_on else None)
+        if ok and (sig.max() > RELAX_TOL or sa.max() > RELAX_TOL):
+            res.fallback = "relaxed"  # the problem with every constraint had no solution
+        return res
 
-    @staticmethod
-    def _call(args: dict, solver):
-        return call_solver(solver, args)
+    def _shifted(self, x0, prob, sol: dict, again: bool = False) -> dict:
+        """A solution shifted by one step (each branch's last step repeated), its x kept
+        relative to the x_0 it was computed from (``x_ref``)."""
+        keys = [("u", b) for b in range(self.n_branches)] + [("u", "fb")]
+        names = keys + [(n, b) for n in ("x", "lam", "sig", "sa")
+                        for b in range(self.n_branches)] + [("x", "fb"), ("sa", "fb")]
+        report = int(np.argmax(prob[2]))
+        out = {}
+        for k in ("x", "lam_x"):
+            v = self.layout.shift(sol[k], names)
+            # the shared inputs take the reported branch's (the last write wins)
+            idx = self.layout[("u", report)]
+            v[idx[:-1]] = sol[k][idx[1:]]
+            out[k] = v
+        row_names = [("rows", b) for b in range(self.n_branches)] + [("rows", "fb")]
+        out["lam_g"] = sol["lam_g"].copy()
+        for name in row_names:
+            blocks = self._rows[name].reshape(self.np_, -1)
+            out["lam_g"][blocks[:-1]] = sol["lam_g"][blocks[1:]]
+        out["x_ref"] = sol.get("x_ref", float(x0[0]))
+        return out
 
-    @staticmethod
-    def _ok(sol, st: dict) -> bool:
-        return (sol is not None and bool(st.get("success", False))
-                and bool(np.all(np.isfinite(np.asarray(sol["x"])))))
+    def _cycle(self, x0, prob):
+        """As :meth:`SolveCycle._cycle`, with the stored x re-expressed in this step's
+        relative frame before it is used as the warm start."""
+        if self._prev is not None:
+            prev = self._prev
+            w = prev["x"].copy()
+            w[self._x_rows] += prev["x_ref"] - float(x0[0])
+            self._prev = {**prev, "x": w, "x_ref": float(x0[0])}
+        return super()._cycle(x0, prob)
 
-    def _fallback(self, res: NMPCResult, bsol: BranchSolution, x0: np.ndarray
-                  ) -> tuple[NMPCResult, BranchSolution]:
-        """A failed solve (as :meth:`mcjax.planners.nmpc.NMPC._fallback`): every branch's previous
-        plan shifted by one step and re-integrated from x_0, else the emergency brake (the
-        EV stops, it does not reverse)."""
-        nb = self.n_branches
-        prev = self._prev
+    def _fall_back(self, x0, prob, res: NMPCResult, prev: dict | None) -> NMPCResult:
+        nb, bs = self.n_branches, res.branches
         if prev is not None:
-            _, u, _ = self._unpack(prev["w"], x0, prev["x_ref"])  # shifted when stored
+            _, u, _, _, _ = self._unpack(prev["x"], x0, prev["x_ref"])  # shifted when stored
             res.fallback = "shift_previous"
-            self._prev = self._shift(prev)  # consecutive failures walk along the old plan
             xb = np.array([rollout_inputs(self.cfg, x0, u[b]) for b in range(nb)])
         else:
             ub, xs = brake_plan(self.cfg, x0, self.np_)
             u, xb = np.repeat(ub[None], nb, axis=0), np.repeat(xs[None], nb, axis=0)
             res.fallback = "emergency_brake"
-        r = bsol.report
+        r = bs.report
         res.u0, res.u_pred, res.x_pred = u[r, :, 0].copy(), u[r], xb[r]
-        return res, BranchSolution(xb, u, bsol.boxes, bsol.cost_weight, r,
-                                   np.full_like(bsol.slack, np.nan))
+        nan = np.full_like(bs.slack, np.nan)
+        res.branches = BranchSolution(xb, u, bs.boxes, bs.cost_weight, r, bs.hard, nan, nan)
+        return res
+
+    def solve(self, x0: np.ndarray, v_nom: float, boxes: np.ndarray, prob: np.ndarray,
+              weight: np.ndarray, fallback: bool = False, order: np.ndarray | None = None,
+              v_end: np.ndarray | None = None) -> tuple[NMPCResult, BranchSolution]:
+        """boxes: f[B, Np, 2] SV-mode boxes at steps 1..Np; prob: f[B] P_{s,m} (branch
+        b = 3 s + m); weight: f[S] w_s; fallback: keep the lane-1 braking branch; order:
+        f[B] 1 where the EV, in lane 2 ahead of the mode's SV, must end at least as fast as
+        that SV's speed at step Np, v_end f[B] (default: nowhere)."""
+        n, nb = self.np_, self.n_branches
+        x0 = np.asarray(x0, float)
+        boxes = np.asarray(boxes, float).reshape(nb, n, 2)
+        prob = np.asarray(prob, float).reshape(self.n_svs, 3)
+        weight = np.asarray(weight, float).reshape(self.n_svs)
+        cw = (prob * weight[:, None]).reshape(-1)
+        hard = np.zeros((self.n_svs, 3), bool)
+        hard[np.arange(self.n_svs), np.argmax(prob, axis=1)] = True  # most likely mode
+        if self.cfg.branch.keep_hard:
+            hard[:, MODES.index("keep")] = True
+        br = self.cfg.branch
+        if br.soft_penalty == 0:
+            hard[:] = True
+        pen = br.soft_penalty * cw
+        order = np.zeros(nb) if order is None else np.asarray(order, float)
+        v_end = np.zeros(nb) if v_end is None else np.asarray(v_end, float)
+        res = self._cycle(x0, (float(v_nom), boxes, cw, pen, hard.reshape(-1), fallback,
+                               order, v_end))
+        return res, res.branches
 
 
 # ----------------------------------------------------------------------------- planner
@@ -556,6 +597,18 @@ class BranchPlanner:
         self.nmpc.reset()
         self.last, self.last_modes = None, None
 
+    def fallback_available(self, x_ev: np.ndarray) -> bool:
+        """The lane-1 braking branch is kept while the EV is in lane 1 (below
+        ``branch.fallback_commit_y_m``) and could still stop before the lane end after the
+        shared steps (at the branch's deceleration)."""
+        br, sc = self.cfg.branch, self.cfg.scenario
+        if not br.fallback or x_ev[1] > br.fallback_commit_y_m:
+            return False
+        t = br.shared_steps * sc.dt_s
+        v = max(float(x_ev[3]), 0.0)
+        stop = x_ev[0] + v * t + v * v / (2 * br.fallback_brake_mps2)
+        return bool(stop <= sc.x_ter_m - 1.0)
+
     def plan(self, obs: Observation) -> StepPlan:
         """The branch planner predicts the SVs itself (no occupancy)."""
         t0 = time.perf_counter()
@@ -564,14 +617,25 @@ class BranchPlanner:
         md = predict_modes(self.cfg, x_ev, sv_x, sv_v)
         n, half = self.nmpc.np_, self.cfg.vehicle.length_m
         centre = md.pos[:, :, :n].reshape(-1, n)  # f[B, Np]
-        boxes = np.stack([centre - half, centre + half], axis=-1)
+        t = self.cfg.scenario.dt_s * np.arange(1, n + 1)
+        grow = half + 0.5 * self.cfg.branch.accel_margin_mps2 * t * t  # f[Np]
+        boxes = np.stack([centre - grow, centre + grow], axis=-1)
         v_nom = float(sv_v[0])
+        fb = self.fallback_available(x_ev)
+        # each mode SV's speed at step Np (the tracking model's response), and where the EV,
+        # past the lane line and ahead of an SV, must not end slower than it
+        k_t = (1.0 - self.cfg.branch.k_sv * self.cfg.scenario.dt_s) ** n
+        v_end = md.v_modes + (sv_v[:, None] - md.v_modes) * k_t  # f[S, M]
+        in2 = x_ev[1] > self.cfg.branch.fallback_commit_y_m
+        ahead = x_ev[0] > sv_x + self.cfg.vehicle.length_m
+        order = np.repeat(ahead & in2, 3).astype(float)
         t_dec = time.perf_counter() - t0
-        res, bsol = self.nmpc.solve(x_ev, v_nom, boxes, md.prob.reshape(-1), md.weight)
+        res, bsol = self.nmpc.solve(x_ev, v_nom, boxes, md.prob.reshape(-1), md.weight, fb,
+                                    order, v_end.reshape(-1))
         self.last, self.last_modes = bsol, md
         info: dict = {"maneuver": 1, "v_ref": v_nom, "y_ref": self.nmpc.y_target,
-                      "branch": self.names[bsol.report],
-                      "slack_max": float(np.max(bsol.slack))}
+                      "branch": self.names[bsol.report], "fallback_branch": fb}
+        info.update(relaxation_info(bsol, self.names))
         for s in range(self.n_svs):
             for j, m in enumerate(MODES):
                 info[f"sv{s}_P_{m}"] = float(md.prob[s, j])
@@ -579,3 +643,19 @@ class BranchPlanner:
                 info[f"sv{s}_v_{m}"] = float(md.v_modes[s, j])
             info[f"sv{s}_w"] = float(md.weight[s])
         return StepPlan(res.u0, res.x_pred, res, t_dec, info)
+
+
+def relaxation_info(bsol: BranchSolution, names: list[str]) -> dict:
+    """The per-step trace columns of what was relaxed and by how much: the comfort bound
+    (``relax_comfort_mps2``, the largest slack of a >= a_min over all branches) and the
+    keep-outs (``relax_keepout_m``, the largest penetration allowed, ``relax_branch`` the
+    branch it belongs to, ``relax_weight`` its w_s P_sm); NaN after a fallback."""
+    sig, sa = bsol.slack, bsol.accel_slack
+    if not np.all(np.isfinite(sig)):
+        return {"relax_comfort_mps2": np.nan, "relax_keepout_m": np.nan, "relax_branch": "",
+                "relax_weight": np.nan}
+    b = int(np.argmax(sig.max(axis=1)))
+    keep = float(sig[b].max())
+    return {"relax_comfort_mps2": float(sa.max()), "relax_keepout_m": keep,
+            "relax_branch": names[b] if keep > RELAX_TOL else "",
+            "relax_weight": float(bsol.cost_weight[b]) if keep > RELAX_TOL else 0.0}

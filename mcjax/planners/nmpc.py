@@ -24,13 +24,15 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from mcjax.config import Config
 from mcjax.dynamics import ev_step, ev_step_casadi
 
-__all__ = ["NMPCResult", "NMPC", "make_nmpc", "lane_low", "dual_collision", "emergency_input"]
+__all__ = ["NMPCResult", "NMPC", "SolveCycle", "VariableLayout", "make_nmpc", "lane_low",
+           "dual_collision", "emergency_input"]
 
 
 @dataclass
@@ -43,6 +45,8 @@ class NMPCResult:
     iterations: int
     wall_s: float
     fallback: str = ""  # "" | "shift_previous" | "emergency_brake"
+    finite: bool = True  # the solver's iterate was finite
+    branches: Any = None  # a branch planner's every branch (mcjax.planners.branch)
 
 
 def dual_collision(ca, px, py, lam, x_lo, x_hi, y_lo, y_hi, d_min):
@@ -159,8 +163,138 @@ def make_nmpc(cfg: Config, n_svs: int):
 RETRY_MAX_ITER = 200  # iterations of the retry from the braking plan
 
 
-class NMPC:
+class VariableLayout:
+    """Where each named group of variables (or constraint rows) sits in a flat vector.
+
+    ``add(name, n)`` appends n entries to the group ``name``; ``share(name, idx)`` makes an
+    existing block a member of another group too (a variable shared by several branches).
+    After :meth:`freeze`, ``layout[name]`` is the index array f[count, n] of the group, in
+    the order added, so no module indexes a decision vector by hand.
+    """
+
+    def __init__(self) -> None:
+        self.size = 0
+        self._parts: dict = {}
+        self._index: dict = {}
+
+    def add(self, name, n: int) -> np.ndarray:
+        idx = np.arange(self.size, self.size + n)
+        self.size += n
+        self._parts.setdefault(name, []).append(idx)
+        return idx
+
+    def share(self, name, idx: np.ndarray) -> None:
+        self._parts.setdefault(name, []).append(np.asarray(idx))
+
+    def freeze(self) -> VariableLayout:
+        self._index = {k: np.stack(v) for k, v in self._parts.items()}
+        return self
+
+    def __getitem__(self, name) -> np.ndarray:
+        return self._index[name]
+
+    def __contains__(self, name) -> bool:
+        return name in self._index
+
+    def shift(self, v: np.ndarray, names) -> np.ndarray:
+        """``v`` with each group of ``names`` moved one block earlier, the last block kept
+        (a solution shifted by one step for the next warm start)."""
+        out = v.copy()
+        for name in names:
+            idx = self[name]
+            out[idx[:-1]] = v[idx[1:]]
+        return out
+
+
+class SolveCycle:
+    """The solve / retry / fallback cycle shared by every NMPC-based planner.
+
+    1. Solve from the warm start (the previous solution shifted), or the cold guess.
+    2. If that fails and ``nmpc.on_failure = "shift_previous"``: once more from a braking
+       plan, with cold options and a bounded effort (:data:`RETRY_MAX_ITER`).
+    3. A success (or, with ``"use_iterate"``, any finite iterate) is the plan; it is
+       remembered, shifted by one step, for the next warm start and the next fallback.
+    4. Otherwise the fallback: the remembered plan shifted once more (consecutive failures
+       walk along it), else the emergency brake (the EV stops, it does not reverse).
+
+    A subclass builds ``self._nlp`` and implements the problem-specific hooks: ``_args``
+    (parameters and bounds of this step), ``_guess`` (the cold first guess), ``_braking``
+    (the braking-plan guess), ``_decode`` (a solution -> a result with ``success`` and
+    ``finite``), ``_shifted`` (a solution shifted by one step) and ``_fall_back``.
+    """
+
+    cfg: Config
+    _nlp: dict
+    _prev: dict | None = None
+    _cold_solver = None
+
+    def _make_solver(self, warm: bool, max_iter: int | None = None):
+        import casadi as ca
+
+        return ca.nlpsol(self.name, "ipopt", self._nlp,
+                         ipopt_options(self.cfg, warm, max_iter or self.cfg.nmpc.max_iter))
+
+    def reset(self) -> None:
+        """Forget the warm start and the fallback plan (a new episode)."""
+        self._prev = None
+
+    def _cold(self):
+        if self._cold_solver is None:  # built on the first retry
+            self._cold_solver = self._make_solver(
+                warm=False, max_iter=min(self.cfg.nmpc.max_iter, RETRY_MAX_ITER))
+        return self._cold_solver
+
+    def _levels(self, prob) -> int:
+        """How many relaxation levels the problem has (``_args(x0, prob, level)``)."""
+        return 1
+
+    def _cycle(self, x0: np.ndarray, prob):
+        c = self.cfg.nmpc
+        if c.warm_start == "none":
+            guess = {"x0": np.zeros(self._nw)}
+        elif self._prev is not None:
+            guess = {"x0": self._prev["x"], "lam_x0": self._prev["lam_x"],
+                     "lam_g0": self._prev["lam_g"]}
+        else:
+            guess = {"x0": self._guess(x0, prob)}
+        res = None
+        for level in range(self._levels(prob)):  # relax, in order, only while infeasible
+            args = self._args(x0, prob, level) if level else self._args(x0, prob)
+            sol, st, wall = call_solver(self.solver, {**args, **guess})
+            new = self._decode(x0, prob, sol, st, wall)
+            if res is not None:
+                new.wall_s += res.wall_s
+                new.iterations += max(res.iterations, 0)
+            res = new
+            if res.success:
+                break
+            guess = {"x0": self._braking(x0, prob)}
+        retry = c.on_failure == "shift_previous"
+        if not res.success and retry:
+            sol2, st2, wall2 = call_solver(self._cold(),
+                                           {**args, "x0": self._braking(x0, prob)})
+            res2 = self._decode(x0, prob, sol2, st2, wall2)
+            res2.wall_s += res.wall_s
+            res2.iterations += max(res.iterations, 0)
+            if res2.success:
+                res2.status += " (retry from the braking plan)"
+            res, sol = res2, sol2
+        if res.success or (res.finite and sol is not None and not retry):
+            if c.warm_start == "shift":
+                self._prev = self._shifted(x0, prob, {
+                    "x": np.asarray(sol["x"]).ravel(), "lam_x": np.asarray(sol["lam_x"]).ravel(),
+                    "lam_g": np.asarray(sol["lam_g"]).ravel()})
+            return res
+        prev = self._prev
+        if prev is not None:  # walk along the old plan once more next time
+            self._prev = self._shifted(x0, prob, prev, again=True)
+        return self._fall_back(x0, prob, res, prev)
+
+
+class NMPC(SolveCycle):
     """Eq. 11 as a CasADi NLP, solved with IPOPT (or fatrop); build once, call per step."""
+
+    name = "nmpc"
 
     def __init__(self, cfg: Config, n_svs: int):
         import casadi as ca
@@ -179,19 +313,26 @@ class NMPC:
         # per stage: the dynamics gap x_{k+1} - F(x_k, u_k), then stage k's path constraints
         # (collision of x_{k+1}, written through the RK4 map for fatrop so that it depends on
         # stage-k variables only). x_0 is pinned to the parameter by its bounds.
-        nu = 2 + 4 * s
-        xs = [ca.SX.sym(f"x{k}", 5) for k in range(n + 1)]
-        us = [ca.SX.sym(f"u{k}", nu) for k in range(n)]
+        lay, rows = VariableLayout(), VariableLayout()
+        for _ in range(n):
+            lay.add("x", 5)
+            lay.add("u", 2)
+            lay.add("lam", 4 * s)
+        lay.add("x", 5)
+        lay.freeze()
+        w = ca.SX.sym("w", lay.size)
+        xs = [w[i] for i in lay["x"]]
+        us = [w[i] for i in lay["u"]]
+        lams = [w[i] for i in lay["lam"]]
         ref = ca.SX.sym("ref", 2)  # (y_ref, v_ref)
         box = ca.SX.sym("box", 2, n * s)  # [x_lo; x_hi] per (s, k), column s*n + k
         q1, q2, q3, q4 = c.q
         cost = sum(q1 * u[0] ** 2 + q2 * u[1] ** 2 for u in us)
         cost += q3 * (xs[n][1] - ref[0]) ** 2 + q4 * (xs[n][3] - ref[1]) ** 2
         via_map = c.solver == "fatrop"
-        g, lbg, ubg, eq, blocks = [], [], [], [], []
+        g, lbg, ubg, eq = [], [], [], []
         for k in range(n):
-            start = len(lbg)
-            nxt = f(xs[k], us[k][:2])
+            nxt = f(xs[k], us[k])
             g.append(xs[k + 1] - nxt)
             lbg += [0.0] * 5
             ubg += [0.0] * 5
@@ -199,190 +340,105 @@ class NMPC:
             pk = nxt if via_map else xs[k + 1]
             for j in range(s):
                 col = j * n + k
-                g += dual_collision(ca, pk[0], pk[1], us[k][2 + 4 * j: 6 + 4 * j], box[0, col],
+                g += dual_collision(ca, pk[0], pk[1], lams[k][4 * j: 4 * j + 4], box[0, col],
                                     box[1, col], y_lo, y_hi, c.d_min_m)
                 lbg += [0.0, 0.0]
                 ubg += [ca.inf, ca.inf]
                 eq += [False, False]
-            blocks.append(slice(start, len(lbg)))
-        parts = []
-        for k in range(n):
-            parts += [xs[k], us[k]]
-        w = ca.vertcat(*parts, xs[n])
-        p = ca.vertcat(ref, ca.vec(box))
-        nlp = {"x": w, "p": p, "f": cost, "g": ca.vertcat(*g)}
-        self._nlp = nlp
-        self._layout = {"N": n, "nx": [5] * (n + 1), "nu": [nu] * n + [0],
+            rows.add("stage", 5 + 2 * s)
+        rows.freeze()
+        self._nlp = {"x": w, "p": ca.vertcat(ref, ca.vec(box)), "f": cost, "g": ca.vertcat(*g)}
+        self._fatrop = {"N": n, "nx": [5] * (n + 1), "nu": [2 + 4 * s] * n + [0],
                         "ng": [2 * s] * n + [0], "equality": eq}
+        self.layout, self._rows, self._nw = lay, rows, lay.size
         self.solver = self._make_solver(warm=c.warm_start == "shift")
-        self._cold_solver = None  # built on the first retry (cold options)
         self.lbg, self.ubg = np.array(lbg), np.array(ubg)
-        self._blocks = blocks
-        self.nw = w.shape[0]
-        stage = 5 + nu
-        self._stage = stage
-        base = np.arange(n) * stage
-        # index arrays into w
-        self._ix0 = np.arange(5)
-        self._iu = (base[:, None] + 5 + np.arange(2)).ravel()  # delta, eta per step
-        self._ix = ((base + stage)[:, None] + np.arange(5)).ravel()  # x_1..x_Np
-        self._il = (base[:, None] + 7 + np.arange(4 * s)).ravel()
-        lbx = np.full(self.nw, -np.inf)
-        ubx = np.full(self.nw, np.inf)
-        lbx[self._iu[0::2]], ubx[self._iu[0::2]] = -c.delta_max_rad, c.delta_max_rad
-        lx = np.tile([-np.inf, -np.inf, -np.inf, c.v_bounds_mps[0], c.a_bounds_mps2[0]], n)
-        ux = np.tile([np.inf, c.y_max_m, np.inf, c.v_bounds_mps[1], c.a_bounds_mps2[1]], n)
-        lbx[self._ix], ubx[self._ix] = lx, ux
-        lbx[self._il] = 0.0
+        lbx, ubx = np.full(lay.size, -np.inf), np.full(lay.size, np.inf)
+        lbx[lay["u"][:, 0]], ubx[lay["u"][:, 0]] = -c.delta_max_rad, c.delta_max_rad
+        xi = lay["x"][1:]
+        lbx[xi[:, 3]], ubx[xi[:, 3]] = c.v_bounds_mps
+        lbx[xi[:, 4]], ubx[xi[:, 4]] = c.a_bounds_mps2
+        ubx[xi[:, 1]] = c.y_max_m
+        lbx[lay["lam"]] = 0.0
         self.lbx, self.ubx = lbx, ubx
-        self._y_idx = self._ix[1::5]
-        self._prev: dict | None = None
 
     def _make_solver(self, warm: bool, max_iter: int | None = None):
         """The nlpsol object; ``warm`` adds the warm-start options (small initial barrier)."""
         import casadi as ca
 
         c = self.cfg.nmpc
-        max_iter = max_iter or c.max_iter
-        opts: dict = {"print_time": False, "error_on_fail": False}
         if c.solver == "ipopt":
-            return ca.nlpsol("nmpc", "ipopt", self._nlp, ipopt_options(self.cfg, warm, max_iter))
-        opts.update({"structure_detection": "manual", **self._layout,
-                     "fatrop": {"print_level": 0, "max_iter": max_iter, "tol": c.tol,
-                                **({"mu_init": 1e-4, "bound_push": 1e-6} if warm else {})}})
-        return ca.nlpsol("nmpc", "fatrop", self._nlp, opts)
-
-    def reset(self) -> None:
-        """Forget the warm start (a new episode)."""
-        self._prev = None
+            return super()._make_solver(warm, max_iter)
+        opts = {"print_time": False, "error_on_fail": False, "structure_detection": "manual",
+                **self._fatrop,
+                "fatrop": {"print_level": 0, "max_iter": max_iter or c.max_iter, "tol": c.tol,
+                           **({"mu_init": 1e-4, "bound_push": 1e-6} if warm else {})}}
+        return ca.nlpsol(self.name, "fatrop", self._nlp, opts)
 
     def lane_low(self, y: float) -> float:
         return lane_low(self.cfg, y)
 
-    def _initial_guess(self, x0: np.ndarray):
-        """(w0, lam_x0, lam_g0): zeros (``warm_start = "none"``, as the authors), the shifted
-        previous solution, or on an episode's first call the state rolled forward with zero
-        input."""
-        if self.cfg.nmpc.warm_start == "none":
-            return np.zeros(self.nw), None, None
-        if self._prev is not None:
-            prev = self._prev
-            return prev["w"], prev["lam_x"], prev["lam_g"]
-        xs, x = [], np.asarray(x0, float)
-        veh = self.cfg.vehicle
-        for _ in range(self.np_):
-            x = ev_step(x, np.zeros(2), self.cfg.scenario.dt_s, veh.lf_m, veh.lr_m)
-            xs.append(x)
-        w0 = np.zeros(self.nw)
-        w0[self._ix0] = x0
-        w0[self._ix] = np.array(xs).ravel()
-        return w0, None, None
+    # -- the cycle's hooks -----------------------------------------------------------
 
-    def _shift(self, w, lam_x, lam_g):
-        """Shift a solution by one stage (the last stage's controls repeated)."""
-        n, st = self.np_, self._stage
+    def _args(self, x0, prob) -> dict:
+        y_ref, v_ref, boxes = prob
+        p = np.concatenate([[y_ref, v_ref], np.asarray(boxes, float).reshape(-1, 2).ravel()])
+        lbx, ubx = self.lbx.copy(), self.ubx.copy()
+        lbx[self.layout["x"][0]] = ubx[self.layout["x"][0]] = x0
+        lbx[self.layout["x"][1:, 1]] = self.lane_low(float(x0[1]))
+        return {"p": p, "lbx": lbx, "ubx": ubx, "lbg": self.lbg, "ubg": self.ubg}
 
-        def shift_w(v):
-            out = v.copy()
-            stages = v[: n * st].reshape(n, st)
-            moved = np.concatenate([stages[1:], stages[-1:]], axis=0)
-            moved[-1, :5] = v[n * st:]  # x_{Np-1} <- x_Np
-            out[: n * st] = moved.ravel()
-            return out
+    def _guess(self, x0, prob) -> np.ndarray:
+        """An episode's first guess: the state rolled forward with zero input."""
+        w = np.zeros(self._nw)
+        w[self.layout["x"]] = rollout_inputs(self.cfg, x0, np.zeros((2, self.np_))).T
+        return w
 
-        blocks = [lam_g[b] for b in self._blocks]
-        g = np.concatenate(blocks[1:] + blocks[-1:])
-        return shift_w(w), shift_w(lam_x), g
+    def _braking(self, x0, prob) -> np.ndarray:
+        """The emergency-brake rollout, with the multipliers that are optimal for its
+        positions (:func:`dual_guess`)."""
+        boxes = np.asarray(prob[2], float)
+        u_plan, x_plan = brake_plan(self.cfg, x0, self.np_)
+        w = np.zeros(self._nw)
+        w[self.layout["x"]] = x_plan.T
+        w[self.layout["u"]] = u_plan.T
+        y_lo, y_hi = self.cfg.reachability.occupancy_y_m
+        w[self.layout["lam"]] = np.array([np.concatenate([
+            dual_guess(x_plan[0, k + 1], x_plan[1, k + 1], *boxes[j, k], y_lo, y_hi)
+            for j in range(self.n_svs)]) for k in range(self.np_)])
+        return w
 
-    def _call(self, args: dict, solver=None):
-        return call_solver(solver or self.solver, args)
-
-    def _result(self, x0: np.ndarray, sol, st: dict, wall: float) -> NMPCResult:
-        n = self.np_
-        w = np.asarray(sol["x"]).ravel() if sol is not None else np.full(self.nw, np.nan)
-        u = w[self._iu].reshape(n, 2).T
-        xs = w[self._ix].reshape(n, 5).T
+    def _decode(self, x0, prob, sol, st: dict, wall: float) -> NMPCResult:
+        w = np.asarray(sol["x"]).ravel() if sol is not None else np.full(self._nw, np.nan)
+        u = w[self.layout["u"]].T
+        xs = w[self.layout["x"][1:]].T
         finite = bool(np.all(np.isfinite(w)))
         status = str(st.get("return_status", "")) if finite or sol is None else "nan_iterate"
         ok = bool(st.get("success", False)) and finite
         if ok and status == "0":  # fatrop reports its return code
             status = "Solve_Succeeded"
-        return NMPCResult(u[:, 0].copy(), np.concatenate([x0[:, None], xs], axis=1), u, ok,
-                          status, int(st.get("iter_count", -1)), wall)
+        res = NMPCResult(u[:, 0].copy(), np.concatenate([x0[:, None], xs], axis=1), u, ok,
+                         status, int(st.get("iter_count", -1)), wall)
+        res.finite = finite
+        return res
 
-    def _braking_guess(self, x0: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-        """An initial guess from the emergency-brake rollout, with the multipliers that are
-        optimal for its positions (:func:`dual_guess`)."""
-        w0 = np.zeros(self.nw)
-        w0[self._ix0] = x0
-        u_plan, x_plan = self._brake_plan(x0)
-        w0[self._iu] = u_plan.T.ravel()
-        w0[self._ix] = x_plan[:, 1:].T.ravel()
-        y_lo, y_hi = self.cfg.reachability.occupancy_y_m
-        lam = np.array([[dual_guess(x_plan[0, k + 1], x_plan[1, k + 1], *boxes[j, k], y_lo, y_hi)
-                         for j in range(self.n_svs)] for k in range(self.np_)])  # [k, s, 4]
-        w0[self._il] = lam.ravel()
-        return w0
+    def _shifted(self, x0, prob, sol: dict, again: bool = False) -> dict:
+        names = ("x", "u", "lam")
+        return {"x": self.layout.shift(sol["x"], names),
+                "lam_x": self.layout.shift(sol["lam_x"], names),
+                "lam_g": self._rows.shift(sol["lam_g"], ("stage",))}
 
-    def _brake_plan(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return brake_plan(self.cfg, x0, self.np_)
-
-    def solve(self, x0: np.ndarray, y_ref: float, v_ref: float, boxes: np.ndarray) -> NMPCResult:
-        """boxes: f[S, Np, 2] longitudinal occupancy boxes at fine steps 1..Np.
-
-        A failed solve (``on_failure = "shift_previous"``) is retried once from the braking
-        plan, which is often feasible when the default guesses lead IPOPT/fatrop to a point
-        of local infeasibility; then the fallback of :meth:`_fallback` applies.
-        """
-        x0 = np.asarray(x0, float)
-        p = np.concatenate([[y_ref, v_ref], np.asarray(boxes, float).reshape(-1, 2).ravel()])
-        lbx, ubx = self.lbx.copy(), self.ubx.copy()
-        lbx[self._ix0] = ubx[self._ix0] = x0
-        lbx[self._y_idx] = self.lane_low(float(x0[1]))
-        w0, lam_x0, lam_g0 = self._initial_guess(x0)
-        w0 = w0.copy()
-        w0[self._ix0] = x0
-        args = {"x0": w0, "p": p, "lbx": lbx, "ubx": ubx, "lbg": self.lbg, "ubg": self.ubg}
-        if lam_x0 is not None:
-            args["lam_x0"], args["lam_g0"] = lam_x0, lam_g0
-        sol, st, wall = self._call(args)
-        res = self._result(x0, sol, st, wall)
-        retry = self.cfg.nmpc.on_failure == "shift_previous"
-        if not res.success and retry:
-            args = {**{k: v for k, v in args.items() if not k.startswith("lam")},
-                    "x0": self._braking_guess(x0, np.asarray(boxes, float))}
-            if self._cold_solver is None:  # cold options; a bounded effort (RETRY_MAX_ITER)
-                self._cold_solver = self._make_solver(
-                    warm=False, max_iter=min(self.cfg.nmpc.max_iter, RETRY_MAX_ITER))
-            sol2, st2, wall2 = self._call(args, self._cold_solver)
-            res2 = self._result(x0, sol2, st2, wall2)
-            res2.wall_s += res.wall_s
-            res2.iterations += max(res.iterations, 0)
-            if res2.success:
-                res2.status += " (retry from the braking plan)"
-            res, sol = res2, sol2
-        finite = bool(np.all(np.isfinite(res.x_pred)))
-        if res.success or (finite and sol is not None and not retry):
-            if self.cfg.nmpc.warm_start == "shift":
-                self._prev = dict(zip(("w", "lam_x", "lam_g"), self._shift(
-                    np.asarray(sol["x"]).ravel(), np.asarray(sol["lam_x"]).ravel(),
-                    np.asarray(sol["lam_g"]).ravel()), strict=True))
-            return res
-        return self._fallback(res, x0)
-
-    def _fallback(self, res: NMPCResult, x0: np.ndarray) -> NMPCResult:
-        """A failed solve: the previous plan shifted by one step, else an emergency brake
-        (:func:`emergency_input` at every predicted state, so the EV stops, not reverses)."""
-        prev = self._prev
+    def _fall_back(self, x0, prob, res: NMPCResult, prev: dict | None) -> NMPCResult:
         if prev is not None:
-            w = prev["w"]  # already shifted when stored
-            u = w[self._iu].reshape(self.np_, 2).T
+            u = prev["x"][self.layout["u"]].T  # already shifted when stored
             res.u0, res.u_pred, res.fallback = u[:, 0].copy(), u, "shift_previous"
-            # shift once more so consecutive failures keep walking along the old plan
-            self._prev = dict(zip(("w", "lam_x", "lam_g"),
-                                  self._shift(w, prev["lam_x"], prev["lam_g"]), strict=True))
             res.x_pred = rollout_inputs(self.cfg, x0, u)
         else:
-            res.u_pred, res.x_pred = self._brake_plan(x0)
+            res.u_pred, res.x_pred = brake_plan(self.cfg, x0, self.np_)
             res.u0, res.fallback = res.u_pred[:, 0].copy(), "emergency_brake"
         return res
+
+    def solve(self, x0: np.ndarray, y_ref: float, v_ref: float, boxes: np.ndarray) -> NMPCResult:
+        """boxes: f[S, Np, 2] longitudinal occupancy boxes at fine steps 1..Np. One
+        :class:`SolveCycle` (warm start, retry from the braking plan, fallback)."""
+        return self._cycle(np.asarray(x0, float), (y_ref, v_ref, boxes))
