@@ -445,7 +445,6 @@ def _merge_trace_parts(d: Path, metadata: dict[str, str]) -> None:
     the first copy of an episode written twice (a resume after a kill between a trace part
     and its episode rows)."""
     import pyarrow as pa
-    import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
     parts = sorted(d.glob("part-*.parquet"))
@@ -474,8 +473,7 @@ def _merge_trace_parts(d: Path, metadata: dict[str, str]) -> None:
                     if name not in t.column_names:
                         t = t.append_column(name, pa.nulls(len(t), schema.field(name).type))
                 t = t.select(names)
-                writer.write_table(pc.cast(t, schema.remove_metadata()).replace_schema_metadata(
-                    meta))
+                writer.write_table(t.cast(schema.remove_metadata()).replace_schema_metadata(meta))
 
     atomic_write(target, write)
     for p in parts:

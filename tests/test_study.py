@@ -243,3 +243,32 @@ def test_a_kill_inside_compaction_loses_and_duplicates_nothing(tmp_path):
     df = out.compact({})
     assert list(df["episode"]) == [0, 1, 2, 3]
     assert [p.name for p in d.glob("part-*.parquet")] == [COMPACT_PART]
+
+
+def test_trace_parts_of_differing_schemas_merge_into_one_file(tmp_path):
+    """Many flushes (one per row) write many trace parts; a column that is all-null in one
+    part (an IA-BMPC step column only later filled) and typed in another is unified."""
+    import pyarrow.parquet as pq
+
+    sw = from_data({**SMALL, "grid": {}, "planners": ["dmpc"], "episodes": 3})
+    run_study(sw, tmp_path / "o", executor="serial", quiet=True, traces=True, flush_rows=1)
+    files = sorted((tmp_path / "o" / "steps").rglob("*.parquet"))
+    assert len(files) == 1  # merged from 3 parts
+    tr = mcjax.load_traces(tmp_path / "o")
+    assert sorted(set(tr["episode"])) == [0, 1, 2] and len(tr) == 3 * 11
+    assert not tr.duplicated(["point", "planner", "episode", "k"]).any()
+    # and directly: a null column in the first part, bool in the second
+    from mcjax.io import _merge_trace_parts
+
+    d = tmp_path / "m" / "planner=x"
+    d.mkdir(parents=True)
+    pd.DataFrame({"point": [0], "episode": [0], "k": [0], "flag": [None]}).to_parquet(
+        d / "part-0000000001.parquet")
+    pd.DataFrame({"point": [0], "episode": [1], "k": [0], "flag": [True],
+                  "extra": [1.5]}).to_parquet(d / "part-0000000002.parquet")
+    _merge_trace_parts(d, {"m": "v"})
+    (only,) = list(d.glob("*.parquet"))
+    t = pq.read_table(only)
+    assert t.num_rows == 2 and str(t.schema.field("flag").type) == "bool"
+    assert t.column("extra").to_pylist() == [None, 1.5]
+    assert t.schema.metadata[b"m"] == b"v"
