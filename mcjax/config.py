@@ -362,6 +362,9 @@ class NMPCConfig:
     # structure); "opti": the authors' exact NLP (spec §5.1: casadi.Opti, every bound a
     # constraint row), which decides where IPOPT stops on an infeasible step
     layout: Literal["stagewise", "opti"] = "stagewise"
+    # compile the NLP's functions with the system C compiler (cached on disk; the same
+    # solutions to rounding, see mcjax.planners.codegen); false: interpret them
+    codegen: bool = True
     linear_solver: str = "mumps"
     warm_start: Literal["none", "shift"] = "shift"
     max_iter: int = 3000

@@ -229,10 +229,11 @@ class SolveCycle:
     _cold_solver = None
 
     def _make_solver(self, warm: bool, max_iter: int | None = None):
-        import casadi as ca
+        from mcjax.planners.codegen import compiled_nlpsol
 
-        return ca.nlpsol(self.name, "ipopt", self._nlp,
-                         ipopt_options(self.cfg, warm, max_iter or self.cfg.nmpc.max_iter))
+        return compiled_nlpsol(self.name, "ipopt", self._nlp,
+                               ipopt_options(self.cfg, warm, max_iter or self.cfg.nmpc.max_iter),
+                               {}, self.cfg.nmpc.codegen)
 
     def reset(self) -> None:
         """Forget the warm start and the fallback plan (a new episode)."""
@@ -364,16 +365,16 @@ class NMPC(SolveCycle):
 
     def _make_solver(self, warm: bool, max_iter: int | None = None):
         """The nlpsol object; ``warm`` adds the warm-start options (small initial barrier)."""
-        import casadi as ca
+        from mcjax.planners.codegen import compiled_nlpsol
 
         c = self.cfg.nmpc
         if c.solver == "ipopt":
             return super()._make_solver(warm, max_iter)
-        opts = {"print_time": False, "error_on_fail": False, "structure_detection": "manual",
-                **self._fatrop,
+        structure = {"structure_detection": "manual", **self._fatrop}
+        opts = {"print_time": False, "error_on_fail": False, **structure,
                 "fatrop": {"print_level": 0, "max_iter": max_iter or c.max_iter, "tol": c.tol,
                            **({"mu_init": 1e-4, "bound_push": 1e-6} if warm else {})}}
-        return ca.nlpsol(self.name, "fatrop", self._nlp, opts)
+        return compiled_nlpsol(self.name, "fatrop", self._nlp, opts, structure, c.codegen)
 
     def lane_low(self, y: float) -> float:
         return lane_low(self.cfg, y)
