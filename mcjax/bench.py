@@ -114,9 +114,28 @@ def numpy_traffic_episode(cfg: Config, dist: Distribution, u: np.ndarray) -> dic
             "acc_bounds": np.array(bounds), "occupancy": occ}
 
 
+def _time_batches(cfg, idx, policies, dist, lean, repeats) -> tuple[float, float]:
+    """(first call incl. compilation, best of ``repeats``) wall time of one batch [s]."""
+    from mcjax.traffic.phase import traffic_batch
+
+    t0 = time.perf_counter()
+    traffic_batch(cfg, idx, policies, dist, lean)
+    first = time.perf_counter() - t0
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        traffic_batch(cfg, idx, policies, dist, lean)
+        runs.append(time.perf_counter() - t0)
+    return first, min(runs)
+
+
 def bench_traffic(cfg: Config, episodes: int = 10_000, loop_episodes: int = 20,
-                  repeats: int = 3) -> dict:
-    """Batched JAX traffic phase vs. the per-episode numpy loop, measured in the same run."""
+                  repeats: int = 3, closed_loop: int = 0) -> dict:
+    """Batched JAX traffic phase vs. the per-episode numpy loop, measured in the same run:
+    all three policies with every output (the API's default), all three as a study stores
+    them (lean), the one policy a planner needs (lean), and that in float32. With
+    ``closed_loop`` > 0: the largest metric difference float32 storage causes over that many
+    episodes per occupancy planner."""
     import jax
 
     from mcjax.traffic.phase import POLICIES, traffic_batch
@@ -124,39 +143,59 @@ def bench_traffic(cfg: Config, episodes: int = 10_000, loop_episodes: int = 20,
     dist = load_distribution(cfg.distribution)
     idx = np.arange(episodes)
     steps = cfg.scenario.steps
-    t0 = time.perf_counter()
     traffic_batch(cfg, idx[: min(episodes, 8)], POLICIES, dist)  # other shape: warm caches
-    t_small = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    traffic_batch(cfg, idx, POLICIES, dist)
-    t_first = time.perf_counter() - t0
-    runs = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        traffic_batch(cfg, idx, POLICIES, dist)
-        runs.append(time.perf_counter() - t0)
-    t_batch = min(runs)
+    f32 = cfg.replace(**{"run.occupancy_dtype": "float32"})
+    setups = {"all_policies_full": (cfg, POLICIES, False),
+              "all_policies_lean": (cfg, POLICIES, True),
+              "one_policy_lean": (cfg, ("estimated",), True),
+              "one_policy_lean_float32": (f32, ("estimated",), True)}
+    rates, compile_s = {}, {}
+    for label, (c, pols, lean) in setups.items():
+        first, best = _time_batches(c, idx, pols, dist, lean, repeats)
+        rates[label] = round(episodes * steps / best)
+        compile_s[label] = round(max(first - best, 0.0), 3)
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()
     for _ in range(loop_episodes):
         numpy_traffic_episode(cfg, dist, rng.random((steps, cfg.scenario.n_svs)))
     t_loop = (time.perf_counter() - t0) / loop_episodes
-    batched = episodes * steps / t_batch
     looped = steps / t_loop
-    return {
-        "episodes": episodes,
-        "steps": steps,
-        "svs": cfg.scenario.n_svs,
-        "horizon": cfg.scenario.horizon,
-        "policies": len(POLICIES),
-        "devices": jax.local_device_count(),
-        "compile_s": round(max(t_first - t_batch, 0.0) + t_small, 3),
-        "batch_s": round(t_batch, 4),
-        "batched_episode_steps_per_s": round(batched),
-        "loop_episodes": loop_episodes,
-        "looped_episode_steps_per_s": round(looped),
-        "speedup": round(batched / looped, 1),
+    out = {
+        "episodes": episodes, "steps": steps, "svs": cfg.scenario.n_svs,
+        "horizon": cfg.scenario.horizon, "policies": len(POLICIES),
+        "devices": jax.local_device_count(), "compile_s": compile_s,
+        "episode_steps_per_s": rates,
+        "batched_episode_steps_per_s": rates["all_policies_full"],
+        "loop_episodes": loop_episodes, "looped_episode_steps_per_s": round(looped),
+        "speedup": round(rates["all_policies_full"] / looped, 1),
     }
+    if closed_loop:
+        out["float32_max_metric_diff"] = _float32_effect(cfg, f32, closed_loop, dist)
+    return out
+
+
+def _float32_effect(cfg: Config, f32: Config, episodes: int, dist) -> dict:
+    """Per occupancy planner: the largest |metric(float32) - metric(float64)| over
+    ``episodes`` episodes (gaps, max |a|, merge time)."""
+    from mcjax.episode import run_episode
+    from mcjax.planners import build_planner, get_spec
+    from mcjax.traffic.phase import episode_slice, traffic_batch
+
+    out = {}
+    for p in ("proposed", "dmpc", "rmpc"):
+        pol = (get_spec(p).occupancy,)
+        b64 = traffic_batch(cfg, np.arange(episodes), pol, dist, lean=True)
+        b32 = traffic_batch(f32, np.arange(episodes), pol, dist, lean=True)
+        obj = build_planner(cfg, p, cfg.scenario.n_svs)
+        worst = 0.0
+        for i in range(episodes):
+            m64 = run_episode(cfg, p, episode_slice(b64, i), obj).metrics
+            m32 = run_episode(cfg, p, episode_slice(b32, i), obj).metrics
+            for k in ("min_d_sv0", "min_d_sv1", "max_abs_acc", "final_speed"):
+                d = abs(m64[k] - m32[k])
+                worst = max(worst, d) if np.isfinite(d) else worst
+        out[p] = float(worst)
+    return out
 
 
 def bench_step(cfg: Config, planners=("proposed", "dmpc", "rmpc", "ia-bmpc"),
@@ -195,9 +234,35 @@ def bench_step(cfg: Config, planners=("proposed", "dmpc", "rmpc", "ia-bmpc"),
     return out
 
 
+def _first_episode_s(steps: int | None) -> float:
+    """Wall time of a whole ``mcjax run`` of one episode in a new process, warm caches: the
+    start-up a user waits for (imports, the traffic phase's compilation or its cache, worker
+    start, solver construction, one episode)."""
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as tmp:
+        sweep = Path(tmp) / "one.toml"
+        sweep.write_text('planners = ["proposed"]\nepisodes = 1\n'
+                         + (f"[base]\nscenario.steps = {steps}\n" if steps else ""))
+        best = float("inf")
+        for i in range(3):  # the first run warms the caches
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "mcjax.cli", "run", str(sweep), "--out",
+                            f"{tmp}/o{i}", "--quiet", "--workers", "1"], check=True,
+                           capture_output=True)
+            if i:
+                best = min(best, time.perf_counter() - t0)
+    return round(best, 2)
+
+
 def bench_sweep(episodes: int = 24, dask: bool = True, steps: int | None = None) -> dict:
-    """The same small sweep with 1 and 2 process workers (and Dask LocalCluster with 2).
-    Wall times include starting the executor (pool or cluster), not the JAX compilation."""
+    """The same small sweep serially, with 1 and 2 process workers and on a Dask
+    LocalCluster with 2 (one episode per Dask task, and batches of 4), side by side; wall
+    times include starting the executor, not the JAX compilation; and the time to a first
+    episode from a new process with warm caches."""
     import tempfile
 
     from mcjax.study import run_study
@@ -209,33 +274,32 @@ def bench_sweep(episodes: int = 24, dask: bool = True, steps: int | None = None)
     n = len(sw.planners) * episodes
     from mcjax.traffic.phase import POLICIES, traffic_for_episodes
 
-    for _ in traffic_for_episodes(sw.points()[0].config, range(episodes), POLICIES):
+    for _ in traffic_for_episodes(sw.points()[0].config, range(episodes), POLICIES, lean=True):
         pass  # compile the traffic phase once, outside the timings
-    res = {}
+    res: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
-        setups = [("process_1", "process", 1, None), ("process_2", "process", 2, None)]
+        setups = [("serial", "serial", None, None, 1), ("process_1", "process", 1, None, 1),
+                  ("process_2", "process", 2, None, 1)]
         if dask:
-            setups.append(("dask_2", "dask", None, 2))
-        for label, ex, w, dl in setups:
+            setups += [("dask_2_batch_1", "dask", None, 2, 1), ("dask_2", "dask", None, 2, 4)]
+        for label, ex, w, dl, batch in setups:
             t0 = time.perf_counter()
-            run_study(sw, f"{tmp}/{label}", executor=ex, workers=w, dask_local=dl, quiet=True)
+            run_study(sw, f"{tmp}/{label}", executor=ex, workers=w, dask_local=dl, quiet=True,
+                      dask_batch=batch)
             dt = time.perf_counter() - t0
             res[label] = {"episodes": n, "wall_s": round(dt, 2),
                           "episodes_per_s": round(n / dt, 2)}
-    if dask:  # the cluster's own start and stop, measured alone
-        from mcjax.executors import DaskExecutor
-
-        t0 = time.perf_counter()
-        DaskExecutor(local_workers=2).close()
-        res["dask_cluster_start_stop_s"] = round(time.perf_counter() - t0, 2)
-        net = res["dask_2"]["wall_s"] - res["dask_cluster_start_stop_s"]
-        res["dask_2"]["episodes_per_s_excluding_cluster_start"] = round(n / max(net, 1e-9), 2)
     base = res["process_1"]["episodes_per_s"]
     res["speedup_2_workers"] = round(res["process_2"]["episodes_per_s"] / base, 2)
-    if "dask_2" in res:
-        res["dask_vs_process_2"] = round(res["dask_2"]["episodes_per_s"]
-                                         / res["process_2"]["episodes_per_s"], 2)
-        res["dask_vs_process_2_excluding_cluster_start"] = round(
-            res["dask_2"]["episodes_per_s_excluding_cluster_start"]
-            / res["process_2"]["episodes_per_s"], 2)
+    if dask:
+        from mcjax.executors import DaskExecutor
+
+        t0 = time.perf_counter()  # the cluster's own start and stop, measured alone
+        DaskExecutor(local_workers=2).close()
+        res["dask_cluster_start_stop_s"] = round(time.perf_counter() - t0, 2)
+        for label in ("dask_2_batch_1", "dask_2"):
+            res[f"{label}_vs_process_2"] = round(res[label]["episodes_per_s"]
+                                                 / res["process_2"]["episodes_per_s"], 2)
+        res["dask_vs_process_2"] = res["dask_2_vs_process_2"]
+    res["first_episode_s"] = _first_episode_s(steps)
     return res

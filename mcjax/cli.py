@@ -215,6 +215,8 @@ def episode_cmd(config_path, planner, seed, index, replay, sets, trace_out, plot
 @click.option("--scheduler", default=None, help="Address of an existing Dask scheduler.")
 @click.option("--dask-local", type=click.IntRange(min=1), default=None,
               help="Start a Dask LocalCluster with N workers.")
+@click.option("--dask-batch", type=click.IntRange(min=1), default=4, show_default=True,
+              help="Episodes per Dask task.")
 @click.option("--resume", is_flag=True, help="Continue a killed run in --out.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing --out.")
 @click.option("--format", "fmt", type=click.Choice(["parquet", "csv"]), default="parquet",
@@ -222,8 +224,8 @@ def episode_cmd(config_path, planner, seed, index, replay, sets, trace_out, plot
 @click.option("--traces", is_flag=True, help="Also write per-step traces (large).")
 @click.option("--quiet", is_flag=True)
 @set_option
-def run_cmd(sweep_path, out_dir, episodes, executor, workers, scheduler, dask_local, resume,
-            overwrite, fmt, traces, quiet, sets):
+def run_cmd(sweep_path, out_dir, episodes, executor, workers, scheduler, dask_local, dask_batch,
+            resume, overwrite, fmt, traces, quiet, sets):
     """Run the study SWEEP_PATH into --out, then print its Table-III summary and draw it."""
     from pathlib import Path
 
@@ -236,7 +238,7 @@ def run_cmd(sweep_path, out_dir, episodes, executor, workers, scheduler, dask_lo
         executor = "dask"
     sw = load_sweep(sweep_path, episodes, _overrides(sets))
     df = run_study(sw, out_dir, executor, workers, scheduler, dask_local, resume, overwrite,
-                   traces, fmt, quiet)
+                   traces, fmt, quiet, dask_batch=dask_batch)
     click.echo(render(table3(df), "markdown", "3"))
     summary_figure(df, Path(out_dir) / "summary.png")
     click.echo(f"wrote {out_dir}/episodes/ ({len(df)} rows), manifest.json, summary.png")
@@ -286,9 +288,11 @@ def bench() -> None:
 @click.option("--loop-episodes", type=click.IntRange(min=1), default=20, show_default=True)
 @click.option("--devices", type=click.IntRange(min=1), default=1, show_default=True,
               help="Split the batch over N host CPU devices (one thread each).")
+@click.option("--closed-loop", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Episodes per planner to measure float32 storage's effect on metrics.")
 @click.option("--json", "as_json", is_flag=True, help="End with one JSON line of the figures.")
 @set_option
-def bench_traffic_cmd(episodes, loop_episodes, devices, as_json, sets):
+def bench_traffic_cmd(episodes, loop_episodes, devices, closed_loop, as_json, sets):
     """Batched traffic phase (sampling + bounds + 3 occupancy policies) vs a numpy loop."""
     if devices > 1:
         if "jax" in sys.modules:
@@ -300,16 +304,17 @@ def bench_traffic_cmd(episodes, loop_episodes, devices, as_json, sets):
     from mcjax.bench import bench_traffic
 
     cfg = load_config(None, _overrides(sets))
-    r = bench_traffic(cfg, episodes, loop_episodes)
+    r = bench_traffic(cfg, episodes, loop_episodes, closed_loop=closed_loop)
     click.echo(f"traffic phase: B={r['episodes']} episodes x K={r['steps']} steps, "
-               f"{r['svs']} SVs, N={r['horizon']}, {r['policies']} policies, "
-               f"{r['devices']} device(s)")
-    click.echo(f"  compile            {r['compile_s']:10.2f} s")
-    click.echo(f"  batched (jax)      {r['batched_episode_steps_per_s']:12,d} episode-steps/s "
-               f"({r['batch_s']:.3f} s per batch)")
-    click.echo(f"  per-episode loop   {r['looped_episode_steps_per_s']:12,d} episode-steps/s "
-               f"({r['loop_episodes']} episodes)")
-    click.echo(f"  ratio              {r['speedup']:12,.1f} x")
+               f"{r['svs']} SVs, N={r['horizon']}, {r['devices']} device(s)")
+    for label, rate in r["episode_steps_per_s"].items():
+        click.echo(f"  {label:26s} {rate:12,d} episode-steps/s  "
+                   f"(compile {r['compile_s'][label]:.2f} s)")
+    click.echo(f"  per-episode numpy loop     {r['looped_episode_steps_per_s']:12,d} "
+               f"episode-steps/s ({r['loop_episodes']} episodes, all policies)")
+    click.echo(f"  ratio, all policies        {r['speedup']:12,.1f} x")
+    for p, d in r.get("float32_max_metric_diff", {}).items():
+        click.echo(f"  float32 storage, {p:9s} max |metric difference| {d:.2e}")
     if as_json:
         click.echo(json.dumps(r))
 
@@ -354,13 +359,14 @@ def bench_sweep_cmd(episodes, steps, no_dask, as_json):
     r = bench_sweep(episodes, not no_dask, steps)
     for k, v in r.items():
         if isinstance(v, dict):
-            click.echo(f"  {k:12s} {v['episodes_per_s']:8.2f} episodes/s ({v['wall_s']} s, "
+            click.echo(f"  {k:16s} {v['episodes_per_s']:8.2f} episodes/s ({v['wall_s']} s, "
                        f"{v['episodes']} episodes)")
     click.echo(f"  2 workers vs 1: {r['speedup_2_workers']:.2f}x")
     if "dask_vs_process_2" in r:
-        click.echo(f"  dask(2) vs process(2): {r['dask_vs_process_2']:.2f}x "
-                   f"({r['dask_vs_process_2_excluding_cluster_start']:.2f}x without the "
-                   f"cluster's {r['dask_cluster_start_stop_s']} s start/stop)")
+        click.echo(f"  dask(2) vs process(2): {r['dask_vs_process_2']:.2f}x with 4 episodes per "
+                   f"task, {r['dask_2_batch_1_vs_process_2']:.2f}x with 1 (cluster start/stop "
+                   f"{r['dask_cluster_start_stop_s']} s, included)")
+    click.echo(f"  first episode from a new process (warm caches): {r['first_episode_s']} s")
     if as_json:
         click.echo(json.dumps(r))
 

@@ -470,6 +470,10 @@ class RunConfig:
     # wall-clock limit of one episode [s]; past it the episode is recorded as failed
     # (cause episode_timeout). 0 = no limit
     episode_timeout_s: float = 600.0
+    # how a study stores the occupancies it hands its workers: float64 (the closed loops of
+    # the planners exactly) or float32 (half the memory traffic; positions near 1000 m then
+    # carry ~6e-5 m of rounding into the QP bounds, see mcjax bench traffic)
+    occupancy_dtype: Literal["float64", "float32"] = "float64"
 
     def __post_init__(self) -> None:
         _check(0 <= self.seed <= MAX_SEED, "run.seed", self.seed, f"must be in 0..{MAX_SEED}")

@@ -191,6 +191,11 @@ def run_task(task: dict) -> dict:
             timer.cancel()
 
 
+def run_tasks(tasks: list[dict]) -> list[dict]:
+    """Several tasks in one call (a Dask task): their results, in order."""
+    return [run_task(t) for t in tasks]
+
+
 class SerialExecutor:
     name = "serial"
     workers = 1
@@ -314,9 +319,10 @@ class DaskExecutor:
     name = "dask"
 
     def __init__(self, scheduler: str | None = None, local_workers: int | None = None,
-                 prebuild=()):
+                 prebuild=(), batch: int = 4):
         from dask.distributed import Client, LocalCluster
 
+        self.batch = max(1, batch)
         self._cluster = None
         if scheduler:
             try:
@@ -334,16 +340,18 @@ class DaskExecutor:
             self._client.run(init_worker, list(prebuild))
 
     def run(self, tasks: Iterable[dict], on_result: Callable[[dict], None]) -> None:
+        """Tasks go to the cluster ``batch`` at a time (one Dask task runs several episodes:
+        the scheduler's per-task cost is paid once per batch); results are the same."""
         from dask.distributed import wait as dask_wait
 
-        window = 4 * max(self.workers, 1)
+        window = 2 * max(self.workers, 1)
         it = iter(tasks)
         inflight: dict = {}
 
         def submit() -> None:
-            t = next(it, None)
-            if t is not None:
-                inflight[self._client.submit(run_task, t, pure=False)] = t
+            group = [t for _, t in zip(range(self.batch), it, strict=False)]
+            if group:
+                inflight[self._client.submit(run_tasks, group, pure=False)] = group
 
         for _ in range(window):
             submit()
@@ -355,14 +363,15 @@ class DaskExecutor:
             except TimeoutError:
                 continue
             for f in done:
-                t = inflight.pop(f)
+                group = inflight.pop(f)
                 try:
-                    res = f.result()
+                    results = f.result()
                 except Exception as e:  # noqa: BLE001 - e.g. KilledWorker after dask's retries
-                    res = {"row": failure_row(t, f"dask: {type(e).__name__}: {e}"),
-                           "trace": None}
+                    results = [{"row": failure_row(t, f"dask: {type(e).__name__}: {e}"),
+                                "trace": None} for t in group]
                 f.release()
-                on_result(res)
+                for res in results:
+                    on_result(res)
                 submit()
 
     def close(self, kill: bool = False) -> None:
@@ -381,7 +390,7 @@ CONNECT_TIMEOUT_S = 5.0
 
 
 def make_executor(kind: str, workers: int | None = None, scheduler: str | None = None,
-                  dask_local: int | None = None, prebuild=()):
+                  dask_local: int | None = None, prebuild=(), dask_batch: int = 4):
     import os
 
     if kind == "serial":
@@ -390,6 +399,6 @@ def make_executor(kind: str, workers: int | None = None, scheduler: str | None =
         n = workers or os.cpu_count() or 1
         return ProcessExecutor(max(1, n), prebuild)
     if kind == "dask":
-        return DaskExecutor(scheduler, dask_local or workers, prebuild)
+        return DaskExecutor(scheduler, dask_local or workers, prebuild, dask_batch)
     raise ValueError(f"--executor {kind!r}: unknown (serial, process, dask)")
 

@@ -76,7 +76,7 @@ def _tasks(sweep: Sweep, points, done: set, traces: bool, chunk: int | None) -> 
             continue
         policies = sorted({get_spec(p).occupancy for p in sweep.planners if get_spec(p).occupancy},
                           key=POLICIES.index) or ["estimated"]
-        for idx, batch in traffic_for_episodes(cfg, todo, policies, chunk):
+        for idx, batch in traffic_for_episodes(cfg, todo, policies, chunk, lean=True):
             check_stop()
             for j, e in enumerate(idx):
                 shared = {"sv_x": batch.sv_x[j], "sv_v": batch.sv_v[j], "sv_a": batch.sv_a[j],
@@ -114,8 +114,9 @@ def run_study(sweep: Sweep, out_dir: str | Path, executor: str = "process",
               workers: int | None = None, scheduler: str | None = None,
               dask_local: int | None = None, resume: bool = False, overwrite: bool = False,
               traces: bool = False, fmt: str = "parquet", quiet: bool = False,
-              flush_rows: int = 50, flush_s: float = 10.0):
-    """Run ``sweep`` into ``out_dir``; returns the final episode DataFrame."""
+              flush_rows: int = 50, flush_s: float = 10.0, dask_batch: int = 4):
+    """Run ``sweep`` into ``out_dir``; returns the final episode DataFrame. ``dask_batch``:
+    episodes per Dask task."""
     from tqdm import tqdm
 
     from mcjax.executors import check_stop, make_executor
@@ -126,14 +127,17 @@ def run_study(sweep: Sweep, out_dir: str | Path, executor: str = "process",
     old = out.check()
     _check_resume(old, sweep, inputs, out.root)
     total = len(points) * len(sweep.planners) * sweep.episodes
-    prebuild = [(config_hash(p.config), to_dict(p.config), planner, p.config.scenario.n_svs)
-                for p in points for planner in sweep.planners]
+    # workers build the first point's planners while phase 1 starts; the others lazily, on
+    # their first task (a sweep of many points need not wait for all of them)
+    first = points[0]
+    prebuild = [(config_hash(first.config), to_dict(first.config), planner,
+                 first.config.scenario.n_svs) for planner in sweep.planners]
     out.open()
     wrote = False
     ex = None
     try:
         done = out.done_keys() if resume else set()
-        ex = make_executor(executor, workers, scheduler, dask_local, prebuild)
+        ex = make_executor(executor, workers, scheduler, dask_local, prebuild, dask_batch)
         manifest = {
             "sweep": sweep.to_dict(),
             "points": [{"point": p.index, "params": p.params,

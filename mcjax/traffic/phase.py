@@ -83,9 +83,13 @@ class TrafficSpec:
     models: tuple[str, ...]
     init: InitSpec
     policies: tuple[str, ...] = POLICIES
+    # a study's tasks: no empty-set flags, occupancies stored as ``run.occupancy_dtype``
+    lean: bool = False
+    occupancy_dtype: str = "float64"
 
     @classmethod
-    def from_config(cls, cfg: Config, policies: Sequence[str] = POLICIES) -> TrafficSpec:
+    def from_config(cls, cfg: Config, policies: Sequence[str] = POLICIES,
+                    lean: bool = False) -> TrafficSpec:
         for p in policies:
             if p not in POLICIES:
                 raise ValueError(f"policy {p!r}: unknown (known: {list(POLICIES)})")
@@ -98,7 +102,8 @@ class TrafficSpec:
             worst_case=cfg.reachability.worst_case_acc_mps2,
             initial=cfg.estimation.initial, initial_values=cfg.estimation.initial_values,
             initial_size=cfg.estimation.initial_size, models=model_names(cfg),
-            init=init_params(cfg)[0], policies=tuple(policies),
+            init=init_params(cfg)[0], policies=tuple(policies), lean=lean,
+            occupancy_dtype=cfg.run.occupancy_dtype,
         )
 
 
@@ -142,7 +147,10 @@ def derive_traffic(sv_x, sv_v, sv_a, init_bounds, spec: TrafficSpec,
                                half_extent=spec.half_extent, method=method,
                                coarse_steps=spec.coarse_steps, full=full)
         box, e, nf = jax.vmap(jax.vmap(fn))(px, vx, lo, hi)  # over steps, then SVs
-        occ[policy], empty[policy] = box, e
+        if spec.lean:  # what the workers read, no more (the output is memory bound)
+            occ[policy] = box.astype(spec.occupancy_dtype)
+        else:
+            occ[policy], empty[policy] = box, e
         needs = needs | jnp.any(nf)
     ev0 = jnp.asarray(ev_init, jnp.float64) if ev_init is not None else jnp.zeros(5)
     return EpisodeTraffic(ev0, jnp.asarray(init_draws), jnp.asarray(init_ok), sv_x, sv_v, sv_a,
@@ -213,17 +221,18 @@ def check_indices(indices) -> np.ndarray:
 
 
 def traffic_batch(cfg: Config, indices: Sequence[int] | np.ndarray,
-                  policies: Sequence[str] = POLICIES, dist: Distribution | None = None
-                  ) -> EpisodeTraffic:
+                  policies: Sequence[str] = POLICIES, dist: Distribution | None = None,
+                  lean: bool = False) -> EpisodeTraffic:
     """Traffic of the given episode indices in one vmapped, jitted call (leading axis E),
-    as numpy arrays.
+    as numpy arrays. ``lean``: only what a study's workers read (no empty-set flags,
+    occupancies in ``run.occupancy_dtype``).
 
     Episodes that need the O(N^2) reachability sweep (``needs_full``, see
     :mod:`mcjax.traffic.reachability`) are recomputed with it, in a second call on those alone.
     """
     setup()
     dist = dist or load_distribution(cfg.distribution)
-    spec = TrafficSpec.from_config(cfg, policies)
+    spec = TrafficSpec.from_config(cfg, policies, lean)
     params = make_params(cfg, dist)
     ip = init_params(cfg)[1]
     idx = check_indices(indices)
@@ -247,7 +256,8 @@ def traffic_batch(cfg: Config, indices: Sequence[int] | np.ndarray,
 
 
 def traffic_for_episodes(cfg: Config, indices: Sequence[int], policies: Sequence[str] = POLICIES,
-                         chunk_size: int | None = None, dist: Distribution | None = None):
+                         chunk_size: int | None = None, dist: Distribution | None = None,
+                         lean: bool = False):
     """Yield ``(chunk_indices, EpisodeTraffic)`` chunk by chunk, memory bounded by the chunk.
 
     Every chunk but possibly the last has the same size, so one compilation serves them; the
@@ -261,7 +271,7 @@ def traffic_for_episodes(cfg: Config, indices: Sequence[int], policies: Sequence
     for start in range(0, len(idx), size):
         chunk = idx[start:start + size]
         padded = np.concatenate([chunk, np.full(size - len(chunk), chunk[-1])])
-        out = traffic_batch(cfg, padded, policies, dist)
+        out = traffic_batch(cfg, padded, policies, dist, lean)
         n = len(chunk)
         yield chunk, jax.tree_util.tree_map(lambda a: a[:n], out)  # noqa: B023
 
