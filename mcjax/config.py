@@ -434,6 +434,10 @@ class BranchConfig:
     accel_emergency_mps2: float = -8.0
     comfort_penalty: float = 1e2
     soft_penalty: float = 1e4
+    # the last level, when even the less likely modes relaxed leave nothing feasible: the
+    # most likely modes' keep-outs at this penalty per metre (0: none; the remembered plan
+    # shifted, then the emergency brake, as after any failed solve)
+    rescue_penalty: float = 1e6
     max_iter: int = 200  # IPOPT iterations per relaxation level (a bounded effort)
 
     def __post_init__(self) -> None:
@@ -441,6 +445,7 @@ class BranchConfig:
         _positive("branch.prob_eps", self.prob_eps)
         _nonneg("branch.soft_penalty", self.soft_penalty)
         _nonneg("branch.comfort_penalty", self.comfort_penalty)
+        _nonneg("branch.rescue_penalty", self.rescue_penalty)
         _positive("branch.v_r_max_mps", self.v_r_max_mps)
         _positive("branch.lane_end_scale_m", self.lane_end_scale_m)
         _positive("branch.fallback_brake_mps2", self.fallback_brake_mps2)

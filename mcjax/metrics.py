@@ -325,8 +325,9 @@ def solver(log: EpisodeLog, cfg: Config) -> dict[str, Any]:
     it = _col(log, "nmpc_iter", 0).astype(float)
     return {"qp_infeasible": int(_col(log, "qp_infeasible", 0).astype(float).sum()),
             "nmpc_failures": int((~ok).sum()),
-            "fallbacks": int(((fb != "") & (fb != "relaxed")).sum()),
+            "fallbacks": int(((fb != "") & (fb != "relaxed") & (fb != "rescued")).sum()),
             "relaxed_steps": int((fb == "relaxed").sum()),
+            "rescued_steps": int((fb == "rescued").sum()),
             "nmpc_iter_mean": float(it.mean()) if it.size else math.nan,
             "steps": int(log.ev.shape[0] - 1)}
 

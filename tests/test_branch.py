@@ -192,10 +192,12 @@ def _check_branch_constraints(cfg, x0, sv_x, sv_v, sol, info):
     assert sol.x.shape == (nb, 5, n + 1) and sol.u.shape == (nb, 2, n)
     np.testing.assert_array_equal(sol.u[:, :, :ks], np.broadcast_to(sol.u[:1, :, :ks],
                                                                      (nb, 2, ks)))
-    # the hard set: each SV's most likely mode
+    # the hard set: each SV's most likely mode; none on a rescued step (level 2)
     hard = np.zeros((len(sv_x), 3), bool)
-    hard[np.arange(len(sv_x)), np.argmax(md.prob, axis=1)] = True
+    if info["relax_level"] < 2:
+        hard[np.arange(len(sv_x)), np.argmax(md.prob, axis=1)] = True
     np.testing.assert_array_equal(sol.hard, hard.reshape(-1))
+    assert info["relax_level"] == sol.level
     t = dt * np.arange(1, n + 1)
     worst_pen, worst_acc = 0.0, 0.0
     for b in range(nb):
@@ -235,6 +237,9 @@ def _check_branch_constraints(cfg, x0, sv_x, sv_v, sol, info):
     if relaxed:
         b = [f"sv{s}_{m}" for s in range(len(sv_x)) for m in MODES].index(info["relax_branch"])
         assert not sol.hard[b]
+        assert sol.level >= 1
+    if info["relax_level"] == 0:  # level 0: no keep-out relaxed
+        assert worst_pen <= 1e-6
     if sol.fallback_x is not None:  # the lane-1 braking branch, while kept
         fx = sol.fallback_x
         assert np.all(fx[1, 1:] <= y_lo - c.d_min_m + 1e-6)
@@ -272,7 +277,9 @@ def test_relaxation_follows_its_order(vb_cfg):
     second level relaxes only the less likely modes, never the most likely ones."""
     hard = BranchNMPC(vb_cfg.replace(**{"branch.soft_penalty": 0.0}), 2)
     soft = BranchNMPC(vb_cfg, 2)
-    assert hard._levels(None) == 1 and soft._levels(None) == 2
+    assert hard._levels(None) == 1 and soft._levels(None) == 3
+    no_rescue = BranchNMPC(vb_cfg.replace(**{"branch.rescue_penalty": 0.0}), 2)
+    assert no_rescue._levels(None) == 2
     x = np.array(vb_cfg.scenario.ev_init, float)
     md = predict_modes(vb_cfg, x, np.array(VB_X0), np.array([30.0, 30.0]))
     cen = md.pos[:, :, :vb_cfg.nmpc.horizon].reshape(6, -1)
@@ -285,6 +292,20 @@ def test_relaxation_follows_its_order(vb_cfg):
         sig = soft.layout[("sig", b)]
         assert np.all(lvl0["ubx"][sig] == 0.0)  # level 0: every keep-out hard
         assert np.all(lvl1["ubx"][sig] == (0.0 if prob[4][b] else np.inf))
+    # level 2 (the rescue): every keep-out soft, the most likely modes at rescue_penalty,
+    # the others at their own penalty, the braking branch off; the road as at level 0
+    prob_fb = prob[:5] + (True,) + prob[6:]
+    lvl2 = soft._args(x, prob_fb, 2)
+    for b in range(6):
+        assert np.all(lvl2["ubx"][soft.layout[("sig", b)]] == np.inf)
+    nx = 5 + 1 + 6
+    pen2 = lvl2["p"][nx:nx + 6]
+    np.testing.assert_array_equal(pen2, np.where(most_likely, vb_cfg.branch.rescue_penalty,
+                                                 1.0))
+    assert lvl2["p"][-1] == 0.0 and soft._args(x, prob_fb, 0)["p"][-1] == 1.0
+    for k in (soft.layout[("x", 0)],):
+        np.testing.assert_array_equal(lvl2["lbx"][k], lvl0["lbx"][k])
+        np.testing.assert_array_equal(lvl2["ubx"][k], lvl0["ubx"][k])
 
 
 def test_failed_solve_never_raises_and_falls_back(vb_cfg, vb_traffic):
@@ -370,31 +391,48 @@ def test_vb_episode_runs_with_well_formed_trace(vb_cfg, vb_episode):
     assert np.all(w > 0) and np.allclose(w.sum(axis=1), 1.0)
     assert m["approach"] in ("ahead", "between")  # it merges in front of SV1
     for c in ("relax_comfort_mps2", "relax_keepout_m", "relax_branch", "relax_weight",
-              "fallback_branch"):
+              "relax_level", "fallback_branch"):
         assert c in df.columns
 
 
-# The paper's Fig. (Section V-B) shows IA-BMPC merging ahead of SV0 with a smaller gap than
-# the proposed method. With the spec's formulation solved to convergence at every step this
-# holds for about 3 traffic seeds in 10 (and then with an SV collision). In the others the
-# keep-speed branch of SV0 makes the EV duck back to y ~ 4.1, alongside SV0 (the
-# super-ellipse allows that up to x ~ 1041), and merge between SV1 and SV0. The authors'
-# single run also had 25-40 % unsolved steps whose last iterates were applied.
-PAPER_VB = ("paper §V-B: not reproduced with converged solves; the EV mostly ducks behind "
-            "SV0 (see tests/test_branch.py)")
+@pytest.fixture(scope="module", params=["V-B", "default"])
+def study100(request, tmp_path_factory):
+    """proposed and ia-bmpc on 100 episodes of a scenario (2 workers)."""
+    from mcjax.study import run_study
+    from mcjax.sweep import from_data
+
+    base = {"scenario": {"sv_x0_m": VB_X0}} if request.param == "V-B" else {}
+    sw = from_data({"name": request.param, "planners": ["proposed", "ia-bmpc"],
+                    "episodes": 100, "seed": 0, "base": base})
+    df = run_study(sw, tmp_path_factory.mktemp("s") / "o", workers=2, quiet=True)
+    return request.param, df
+
+
+@pytest.mark.slow
+def test_ia_bmpc_never_collides_nor_crosses_the_lane_end(study100):
+    _, df = study100
+    b = df[df["planner"] == "ia-bmpc"]
+    assert len(b) == 100 and not b["failed"].any()
+    assert not b["collision_sv"].any() and not b["lane_end"].any()
+    assert b["success"].all()
+
+
+# The paper (Section V-B) shows IA-BMPC merging ahead of SV0 with a smaller minimum
+# distance to SV0 than the proposed method. Measured (tests above, 100 episodes): a
+# collision-free IA-BMPC merges between SV0 and SV1 in the V-B scenario (SV0 accelerates and
+# never yields, and the acceleration margins that keep the EV safe close the gap ahead of
+# it), so the claim does not hold; the test asserts it and is expected to fail.
+PAPER_VB = ("paper §V-B: IA-BMPC merges ahead of SV0 closer than the proposed planner; "
+            "measured: it merges between SV0 and SV1 (see tests/test_branch.py)")
 
 
 @pytest.mark.slow
 @pytest.mark.xfail(reason=PAPER_VB, strict=True)
-def test_vb_min_distance_to_sv0_below_proposed(vb_cfg):
-    idx = list(range(6))
-    batch = traffic_batch(vb_cfg, idx)
-    pb = build_planner(vb_cfg, "ia-bmpc", 2)
-    pp = build_planner(vb_cfg, "proposed", 2)
-    for i in idx:
-        tr = episode_slice(batch, i)
-        mb = run_episode(vb_cfg, "ia-bmpc", tr, pb).metrics
-        mp = run_episode(vb_cfg, "proposed", tr, pp).metrics
-        assert mp["approach"] == "ahead"
-        assert mb["approach"] == "ahead", i
-        assert mb["min_d_sv0"] < mp["min_d_sv0"], i
+def test_vb_paper_claim_ahead_of_sv0_and_closer_than_proposed(study100):
+    scenario, df = study100
+    if scenario != "V-B":
+        pytest.skip("the claim is about Section V-B")
+    b = df[df["planner"] == "ia-bmpc"].set_index("episode")
+    p = df[df["planner"] == "proposed"].set_index("episode")
+    assert (b["approach"] == "ahead").all()
+    assert (b["min_d_sv0"] < p.loc[b.index, "min_d_sv0"]).all()

@@ -12,48 +12,56 @@ Per step, for every SV s (state (p, v) at y = lane-2 centre):
 4. an SV weight w_s ∝ 1/D_s, D_s the EV-SV centre distance (spec §7.4; for two SVs exactly
    w_0 = D_1/(D_0 + D_1)).
 
-Then one NLP (spec §7.5) with B = 3 S branches, each its own X, U, lambda, all started at
-the current EV state, with the first input shared (non-anticipativity: one variable u_0).
-Branch (s, m) avoids only SV s in mode m, through the exact dual of
-dist(p, box) >= d_min (:func:`mcjax.planners.nmpc.dual_collision`); all branches keep to the road
-box and outside the super-ellipse that closes lane 1. Total cost
-sum_s w_s sum_m P_{s,m} [q_d sum delta^2 + q_e sum eta^2 + q_v (v_Np - v_nom)^2
+Then one NLP (spec §7.5) with B = 3 S branches, each with its own states, inputs and dual
+multipliers, all started at the current EV state. Branch (s, m) avoids SV s in mode m
+through the exact dual of dist(p, box) >= d_min (:func:`mcjax.planners.nmpc.dual_collision`).
+Total cost sum_s w_s sum_m P_{s,m} [q_d sum delta^2 + q_e sum eta^2 + q_v (v_Np - v_nom)^2
 + q_y (y_Np - y_lane2)^2], v_nom = SV 0's current speed.
 
-Reliability (measured; numbers in the commit messages). With the spec's hard constraints
-and warm starts the NLP fails on a quarter of all steps of the default scenario (two fifths
-after 5 s), as the authors reported; NMPC's retry from the braking plan brings that to a
-sixth (a quarter after 5 s). Re-solving every failed step from 12 initial guesses found a
-feasible point for only 4 of 52: the cause is the formulation, not the solver. Only u_0 is
-shared, so the unlikely branches (SV 0 keeping its speed) keep deferring their escape to
-later steps while the dominant branch (SV 0 yields) sets u_0. SV 0 in fact accelerates, and
-within a few seconds the keep branch's first steps are unavoidable (the EV's position one
-step ahead is fixed by its state). The shift-previous fallback then walks along a stale
-plan and makes later steps infeasible too (EV driven off the road box). So, by default:
+The spec's formulation collides in half of the Section V-B episodes and crosses the lane-1
+end in all of them: its super-ellipse lets the EV pass x = 1000 m at y = 4, only u_0 is
+shared so the unlikely branches postpone their escape, nothing keeps a way out reachable,
+and its relaxed (exact-penalty) version trades collisions for feasibility. What mcjax builds
+instead, each choice measured on the default and the Section V-B scenarios (the commit
+messages and the study of sweeps/ia_bmpc.toml and sweeps/section5b.toml):
 
-- collision and keep-out constraints are *soft with an exact penalty* (slacks sigma >= 0,
-  cost rho sum sigma, rho = ``branch.soft_penalty``). The solution equals the hard problem's
-  whenever that is feasible and is the least-violating plan when it is not. Such steps
-  report ``fallback = "relaxed"`` and ``slack_max`` > 0; rho = 0 restores the hard spec
-  formulation;
-- 1^T lambda >= 1 is added to each dual collision constraint. It leaves the feasible set
-  of positions unchanged (the optimal multiplier, the unit normal, has 1^T lambda >= 1).
-  It removes the degenerate lambda = 0, and it makes max (Hp - h)^T lambda the *signed*
-  distance, so that a slack measures penetration (without it any slack >= d_min switches
-  the constraint off);
-- the EV's x enters relative to the current x_0 (the road x-bounds become per-call
-  bounds). The variables are then O(10-100) m instead of O(1000) m, and ``"none"`` cold
-  starts from zeros *in this frame* (the EV at x_0);
-- the first solve of an episode starts from a zero-input rollout with the multipliers and
-  slacks that fit it (:func:`signed_distance_dual`), not from lambda = 0;
-- as in NMPC, a failed solve is retried once from the braking plan (cold options) before
-  the fallback, and an exception inside CasADi counts as a failed solve;
-- the super-ellipse residual is scaled by r_x/p, to about metres near the boundary.
+- **the road every metric applies**: y >= :func:`lane_end_floor` (x), a smooth inner corner
+  of "x <= x_ter while y < w_lane", on every state of every branch; the super-ellipse is
+  ``branch.road = "super_ellipse"``;
+- **a branching time**: the first ``branch.shared_steps`` inputs are one plan for every
+  branch (not only u_0); with one shared step collisions came back;
+- **a safe fallback kept reachable**: while the EV is in lane 1 (y <= the commit height) and
+  can still stop before the lane end, a braking branch shares the first inputs and must
+  stay in lane 1 and be able to stop before x_ter: the EV never commits to a lane change it
+  could not abort until it does so on purpose;
+- **a terminal set invariant beyond the horizon**: past the lane line and ahead of an SV,
+  every branch ends at least as fast as that SV in its mode, so that constant speeds keep
+  the order (braking in front of a faster SV is what a 2.5 s horizon cannot see);
+- **acceleration margins**: every mode's box grows by ``accel_margin_mps2`` t^2/2 over the
+  prediction. The modes are speed targets; the SVs of this scenario accelerate (SV 0 by up
+  to 1.05 m/s^2) and never yield. Smaller margins collided in most episodes;
+- **an explicit relaxation order**, one level per solve of the same NLP, taken only while
+  the previous level is infeasible: (0) every keep-out and terminal order hard, the comfort
+  bound a >= a_min relaxable down to ``accel_emergency_mps2`` at a small penalty; (1) the
+  keep-outs and terminal orders of each SV's less likely modes relaxed with the
+  mode-probability-weighted exact penalty ``soft_penalty`` w_s P_sm. Never relaxed while
+  anything else is feasible: each SV's most likely mode; never at all: the road, the lane
+  end. (2) The rescue, when even level 1 has no solution (the SVs' boxes, grown by the
+  margins, leave no gap): the most likely modes' keep-outs at ``rescue_penalty`` per metre,
+  the braking branch dropped, so the plan violates the predicted boxes least. Without it
+  the cycle walked along the last plan, checked against nothing: in 1 of 100 default
+  episodes 19 such steps in a row braked the EV to a stop in lane 2 in front of SV 1. If
+  the rescue fails too, the shared :class:`mcjax.planners.nmpc.SolveCycle` retries from the
+  braking plan and falls back;
+- 1^T lambda >= 1 in each dual constraint (the feasible positions are unchanged; it removes
+  the degenerate lambda = 0 and makes a slack the penetration depth), the EV's x relative to
+  x_0 (variables of O(10 m), not O(1000 m)), and a bounded IPOPT effort per level
+  (``branch.max_iter``).
 
-Warm start (``nmpc.warm_start = "shift"``), the iterate/fallback policy
-(``nmpc.on_failure``) and the emergency brake are those of :class:`mcjax.planners.nmpc.NMPC`; the
-solver is always IPOPT (``nmpc.linear_solver``). The tree of branches is not the chain that
-fatrop needs.
+The trace says what was relaxed at every step (``relax_comfort_mps2``,
+``relax_keepout_m``, ``relax_branch``, ``relax_weight``, ``relax_level``,
+``fallback_branch``; ``fallback`` = "relaxed" / "rescued"). The solver is
+IPOPT: the tree of branches is not the chain fatrop needs.
 """
 
 from __future__ import annotations
@@ -219,6 +227,7 @@ class BranchSolution:
     slack: np.ndarray  # f[B, Np] keep-out relaxation [m] (0: satisfied)
     accel_slack: np.ndarray  # f[B, Np] comfort relaxation of a >= a_min [m/s^2]
     fallback_x: np.ndarray | None = None  # f[5, Np+1] the lane-1 braking branch, if active
+    level: int = 0  # the relaxation level solved (0 all hard, 1 less likely, 2 rescue)
 
 
 RELAX_TOL = 1e-6  # a slack above this is a relaxed constraint
@@ -425,15 +434,23 @@ class BranchNMPC(SolveCycle):
 
     def _args(self, x0, prob, level: int = 0) -> dict:
         """Level 0: every keep-out and terminal order hard; level 1: those of each SV's
-        less likely modes relaxed (the most likely mode's stay hard)."""
+        less likely modes relaxed (the most likely mode's stay hard); level 2, the rescue
+        when even that has no solution: the most likely modes' too, at
+        ``branch.rescue_penalty`` per metre (the plan that violates them least, rather than
+        a stale plan checked against nothing), the lane-1 braking branch dropped. The road
+        and the lane end stay hard at every level."""
         v_nom, boxes, cw, pen, hard, fb_on, order, v_end = prob
+        if level == 2:
+            pen = np.where(hard, self.cfg.branch.rescue_penalty, pen)
+            fb_on = False
+        self._level = level
         p = np.concatenate([x0, [v_nom], cw, pen, boxes.reshape(-1), order, v_end,
                             [float(fb_on)]])
         lbx, ubx = self.lbx.copy(), self.ubx.copy()
         rx = self.cfg.branch.road_x_m
         lbx[self._x_rows], ubx[self._x_rows] = rx[0] - x0[0], rx[1] - x0[0]
         for b in range(self.n_branches):
-            if level == 0 or hard[b]:
+            if level == 0 or (level == 1 and hard[b]):
                 ubx[self.layout[("sig", b)]] = 0.0
                 ubx[self.layout[("sigT", b)]] = 0.0
         return {"p": p, "lbx": lbx, "ubx": ubx, "lbg": self.lbg, "ubg": self.ubg}
@@ -485,7 +502,10 @@ class BranchNMPC(SolveCycle):
                 np.concatenate([np.asarray(x0, float)[:, None], fb], axis=1))
 
     def _levels(self, prob) -> int:
-        return 2 if self.cfg.branch.soft_penalty > 0 else 1
+        br = self.cfg.branch
+        if br.soft_penalty == 0:
+            return 1
+        return 3 if br.rescue_penalty > 0 else 2
 
     def _decode(self, x0, prob, sol, st: dict, wall: float) -> NMPCResult:
         v_nom, boxes, cw, pen, hard, fb_on, order, v_end = prob
@@ -498,10 +518,14 @@ class BranchNMPC(SolveCycle):
         res = NMPCResult(ub[report, :, 0].copy(), xb[report], ub[report], ok, status,
                          int(st.get("iter_count", -1)), wall)
         res.finite = finite
-        res.branches = BranchSolution(xb, ub, boxes, cw, report, np.asarray(hard, bool),
-                                      sig, sa, fb if fb_on else None)
+        level = getattr(self, "_level", 0)
+        hard = np.asarray(hard, bool) if level < 2 else np.zeros(len(hard), bool)
+        res.branches = BranchSolution(xb, ub, boxes, cw, report, hard, sig, sa,
+                                      fb if fb_on and level < 2 else None, level)
         if ok and (sig.max() > RELAX_TOL or sa.max() > RELAX_TOL):
-            res.fallback = "relaxed"  # the problem with every constraint had no solution
+            # the problem with every constraint had no solution; "rescued": not even with
+            # the less likely modes relaxed
+            res.fallback = "rescued" if level == 2 else "relaxed"
         return res
 
     def _shifted(self, x0, prob, sol: dict, again: bool = False) -> dict:
@@ -649,13 +673,16 @@ def relaxation_info(bsol: BranchSolution, names: list[str]) -> dict:
     """The per-step trace columns of what was relaxed and by how much: the comfort bound
     (``relax_comfort_mps2``, the largest slack of a >= a_min over all branches) and the
     keep-outs (``relax_keepout_m``, the largest penetration allowed, ``relax_branch`` the
-    branch it belongs to, ``relax_weight`` its w_s P_sm); NaN after a fallback."""
+    branch it belongs to, ``relax_weight`` its w_s P_sm) and the level solved
+    (``relax_level``: 0 every constraint, 1 the less likely modes relaxed, 2 the rescue);
+    NaN after a fallback."""
     sig, sa = bsol.slack, bsol.accel_slack
     if not np.all(np.isfinite(sig)):
         return {"relax_comfort_mps2": np.nan, "relax_keepout_m": np.nan, "relax_branch": "",
-                "relax_weight": np.nan}
+                "relax_weight": np.nan, "relax_level": np.nan}
     b = int(np.argmax(sig.max(axis=1)))
     keep = float(sig[b].max())
     return {"relax_comfort_mps2": float(sa.max()), "relax_keepout_m": keep,
             "relax_branch": names[b] if keep > RELAX_TOL else "",
-            "relax_weight": float(bsol.cost_weight[b]) if keep > RELAX_TOL else 0.0}
+            "relax_weight": float(bsol.cost_weight[b]) if keep > RELAX_TOL else 0.0,
+            "relax_level": float(bsol.level)}
