@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test test-all run bench lint clean reproduction mutate
+.PHONY: venv test test-all run bench lint clean reproduction studies mutate
 
 venv: $(STAMP)
 
@@ -32,6 +32,16 @@ reproduction: $(STAMP)
 	    > /dev/null || exit 1; done
 	$(BIN)/python analysis/reproduction.py --code $(REPRO)/code --reference $(REPRO)/reference \
 	  --paper $(REPRO)/paper --out docs/reproduction.md
+
+# docs/studies.md: proposed vs IA-BMPC in Section V-B and the default scenario (100 episodes
+# each), the dense 5-SV study (200 episodes), with episode figures in docs/figures/
+STUDIES := results/studies
+studies: $(STAMP)
+	for s in section5b ia_bmpc dense; do \
+	  $(BIN)/mcjax run sweeps/$$s.toml --out $(STUDIES)/$$s --traces --overwrite --quiet \
+	    > /dev/null || exit 1; done
+	$(BIN)/python analysis/studies.py --section5b $(STUDIES)/section5b \
+	  --default $(STUDIES)/ia_bmpc --dense $(STUDIES)/dense --out docs/studies.md
 
 bench: $(STAMP)
 	$(BIN)/mcjax bench traffic

@@ -81,6 +81,10 @@ def test_bench_step_smoke():
     assert r.returncode == 0, r.stderr
     fig = json.loads(r.stdout.strip().splitlines()[-1])
     assert fig["dmpc"]["steps"] == 3 and fig["dmpc"]["total_ms"]["median"] > 0
+    # compiled and interpreted side by side, on the same steps
+    assert fig["dmpc (interpreted)"]["steps"] == 3
+    assert fig["dmpc"]["interpreted_vs_compiled"] > 0
+    assert "interpreted/compiled" in r.stdout
 
 
 def test_bench_sweep_smoke():
@@ -172,4 +176,36 @@ def test_reproduction_page_from_three_tiny_runs(tmp_path):
     r = _run("analysis/reproduction.py", "--code", dirs["paper"], "--reference",
              dirs["reference"], "--paper", dirs["paper"], "--out", tmp_path / "x.md")
     assert r.returncode != 0 and "ran variant 'paper'" in r.stderr
+    assert not (tmp_path / "x.md").exists()
+
+
+def test_studies_page_from_tiny_runs(tmp_path):
+    """analysis/studies.py on a tiny proposed + ia-bmpc run (used for all three inputs):
+    a comparison row per planner and scenario with counts read from the data, the figures
+    drawn, and an unfinished run refused without writing the page."""
+    sw = from_data({"name": "s", "planners": ["proposed", "ia-bmpc"], "episodes": 2,
+                    "seed": 0, "base": {"scenario": {"steps": 5}}})
+    d = tmp_path / "o"
+    df = run_study(sw, d, executor="serial", quiet=True, traces=True)
+    page = tmp_path / "docs" / "s.md"
+    r = _run("analysis/studies.py", "--section5b", d, "--default", d, "--dense", d, "--out", page)
+    assert r.returncode == 0, r.stderr
+    text = page.read_text()
+    assert text.startswith("# Studies: IA-BMPC")
+    for planner in ("proposed", "ia-bmpc"):
+        g = df[df["planner"] == planner]
+        rows = [ln for ln in text.splitlines() if ln.startswith(f"| {planner} | ")]
+        assert len(rows) == 2  # Section V-B and the default scenario
+        cells = rows[0].split(" | ")
+        assert f"{int(g['nmpc_failures'].sum())} / {int(g['steps'].sum())}" in cells
+        assert cells[1].startswith(f"{100 * g['success'].mean():.1f}%")
+    figs = sorted(p.name for p in (page.parent / "figures").glob("*.png"))
+    assert len(figs) == 6 and all(f"(figures/{f})" in text for f in figs)
+    assert all((page.parent / "figures" / f).read_bytes()[:4] == b"\x89PNG" for f in figs)
+    m = json.loads((d / "manifest.json").read_text())
+    m["status"] = "interrupted"
+    (d / "manifest.json").write_text(json.dumps(m))
+    r = _run("analysis/studies.py", "--section5b", d, "--default", d, "--dense", d, "--out",
+             tmp_path / "x.md")
+    assert r.returncode != 0 and "not complete" in r.stderr
     assert not (tmp_path / "x.md").exists()

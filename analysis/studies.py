@@ -1,0 +1,170 @@
+"""docs/studies.md: the IA-BMPC study (Section V-B and the default scenario, `proposed` vs
+`ia-bmpc`) and the dense 5-SV study, from real runs.
+
+`python analysis/studies.py --section5b DIR --default DIR --dense DIR [--out FILE]`, where the
+DIRs are `mcjax run sweeps/{section5b,ia_bmpc,dense}.toml --traces` outputs; `make studies`
+runs the three studies and this script. Every number on the page is read from those outputs;
+the figures are drawn from their traces into docs/figures/.
+"""
+
+import argparse
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+import mcjax
+from mcjax.config import from_dict
+from mcjax.io import atomic_write
+from mcjax.plots import plot_episode, save_figure
+from mcjax.stats import render, table3, table4, wilson
+
+HERE = Path(__file__).resolve().parent
+
+
+def _read(d: str) -> tuple[pd.DataFrame, dict]:
+    root = Path(d)
+    manifest = json.loads((root / "manifest.json").read_text())
+    if manifest.get("status") != "complete":
+        raise SystemExit(f"{d}: the run is not complete (status {manifest.get('status')!r})")
+    return mcjax.load(root), manifest
+
+
+def _ms(x: pd.Series, nd: int = 2) -> str:
+    x = x.to_numpy(float)
+    x = x[np.isfinite(x)]
+    if not x.size:
+        return "–"
+    return f"{x.mean():.{nd}f} ± {x.std(ddof=1) if x.size > 1 else math.nan:.{nd}f}"
+
+
+def _provenance(name: str, m: dict) -> str:
+    return (f"`{name}`: {m['sweep']['name']}, {m['counts']['rows']} rows, mcjax commit "
+            f"`{(m.get('git_commit') or 'unknown')[:7]}`, host {m.get('host', '?')}, wall "
+            f"{m.get('wall_s', '?')} s")
+
+
+def _comparison(df: pd.DataFrame) -> str:
+    """proposed vs ia-bmpc: outcomes, gaps (default and same-lane), relaxation and solver
+    counts, and the per-step time with its ratio to proposed."""
+    t4 = table4(df).set_index("planner")
+    rows = []
+    for planner, g in df.groupby("planner", sort=False):
+        ok = g[~g["failed"].astype(bool)]
+        n, k = len(g), int(ok["success"].sum())
+        lo, hi = wilson(k, n)
+        appr = ok.loc[ok["success"].astype(bool), "approach"].value_counts()
+        causes = ok["failure_cause"].replace("", np.nan).dropna().value_counts()
+        steps = int(ok["steps"].sum())
+        r = t4.loc[planner]
+        rows.append([
+            planner, f"{100 * k / n:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]",
+            " / ".join(str(int(appr.get(a, 0))) for a in ("ahead", "between", "after")),
+            ", ".join(f"{c} {v}" for c, v in causes.items()) or "none",
+            _ms(ok["min_d_sv0"]), _ms(ok["min_d_lane2_sv0"]), _ms(ok["min_d_sv1"]),
+            _ms(ok["min_d_lane2_sv1"]), _ms(ok["max_abs_acc"]),
+            f"{int(ok['relaxed_steps'].sum())} ({int((ok['relaxed_steps'] > 0).sum())} eps)"
+            if "relaxed_steps" in ok else "–",
+            f"{int(ok['rescued_steps'].sum())} ({int((ok['rescued_steps'] > 0).sum())} eps)"
+            if "rescued_steps" in ok else "–",
+            f"{int(ok['nmpc_failures'].sum())} / {steps}",
+            f"{int(ok['fallbacks'].sum())}",
+            f"{r['step_ms_mean']:.2f} ± {r['step_ms_std']:.2f}",
+            f"{r['ratio_to_proposed']:.1f}",
+        ])
+    head = ["planner", "success (95% CI)", "ahead / between / after", "failures",
+            "min d_sv0", "min d_sv0 (same lane)", "min d_sv1", "min d_sv1 (same lane)",
+            "max|a|", "relaxed steps", "rescued steps", "NMPC failures / steps", "fallbacks",
+            "step [ms] mean ± std", "× proposed"]
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    out += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+def _claims(df: pd.DataFrame) -> str:
+    """The paper's V-B claims about IA-BMPC, as measured: it merges ahead of SV0, with a
+    smaller minimum distance to SV0 than the proposed planner."""
+    ia = df[df["planner"] == "ia-bmpc"]
+    pr = df[df["planner"] == "proposed"].set_index("episode")
+    ahead = int((ia["approach"] == "ahead").sum())
+    both = ia.set_index("episode")[["min_d_sv0"]].join(
+        pr[["min_d_sv0"]].rename(columns={"min_d_sv0": "min_d_sv0_p"})).dropna()
+    closer = int((both["min_d_sv0"] < both["min_d_sv0_p"]).sum())
+    return (f"IA-BMPC merged ahead of SV0 in {ahead} of {len(ia)} episodes (the paper: ahead); "
+            f"its minimum distance to SV0 was smaller than `proposed`'s in {closer} of "
+            f"{len(both)} paired episodes (mean {both['min_d_sv0'].mean():.2f} m vs "
+            f"{both['min_d_sv0_p'].mean():.2f} m).")
+
+
+def _figure(root: str, manifest: dict, planner: str, episode: int, out: Path) -> str:
+    cfg = from_dict(manifest["points"][0]["config"])
+    tr = mcjax.load_traces(root, planner=planner, episodes=[episode], points=[0])
+    if tr.empty:
+        raise SystemExit(f"{root}: no trace of {planner} episode {episode} (run with --traces)")
+    tr = tr.drop(columns=["point", "planner", "episode"]).reset_index(drop=True)
+    save_figure(plot_episode(tr, cfg, f"{planner}, episode {episode}"), out)
+    return out.name
+
+
+def _median_episode(df: pd.DataFrame, planner: str, col: str) -> int:
+    """The episode whose ``col`` is closest to the planner's median (a typical one; the
+    first episode if ``col`` is never finite)."""
+    g = df[df["planner"] == planner]
+    f = g.dropna(subset=[col])
+    if f.empty:
+        return int(g["episode"].min())
+    return int(f.iloc[int(np.argmin(np.abs(f[col] - f[col].median()).to_numpy()))]["episode"])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--section5b", required=True)
+    ap.add_argument("--default", required=True)
+    ap.add_argument("--dense", required=True)
+    ap.add_argument("--out", default=str(HERE.parent / "docs" / "studies.md"))
+    a = ap.parse_args()
+    out = Path(a.out)
+    figs = out.parent / "figures"
+    figs.mkdir(parents=True, exist_ok=True)
+    runs = {k: _read(getattr(a, k)) for k in ("section5b", "default", "dense")}
+    buf = io.StringIO()
+    w = buf.write
+    w("# Studies: IA-BMPC next to the proposed planner, and a dense 5-SV lane\n\n")
+    w("Generated by `make studies` (`analysis/studies.py`) from these runs; nothing on this "
+      "page is typed by hand.\n\n")
+    for k, (_, m) in runs.items():
+        w(f"- {_provenance(k, m)}\n")
+    w("\nGaps are bumper-to-bumper distances along x while the boxes overlap laterally "
+      "(`min_d_sv*`) and while both vehicles are in lane 2 (\"same lane\"), in metres, "
+      "mean ± std over the episodes. Step time: the planner's wall time per closed-loop step "
+      "(decision + NMPC), pooled over all steps.\n")
+    for key, title in (("section5b", "Section V-B (SV0 starts at 815 m)"),
+                       ("default", "The default scenario (Section V-A initial states)")):
+        df, m = runs[key]
+        w(f"\n## {title}: `proposed` vs `ia-bmpc`, {df['episode'].nunique()} episodes\n\n")
+        w(_comparison(df) + "\n\n")
+        w(_claims(df) + "\n\n")
+        ep = _median_episode(df, "ia-bmpc", "min_d_sv0")
+        names = [_figure(getattr(a, key), m, p, ep, figs / f"{key}_{p}_{ep}.png")
+                 for p in ("ia-bmpc", "proposed")]
+        w(f"Episode {ep} (IA-BMPC's median minimum distance to SV0):\n\n")
+        for p, nm in zip(("ia-bmpc", "proposed"), names, strict=True):
+            w(f"![{p}, episode {ep}](figures/{nm})\n")
+    df, m = runs["dense"]
+    w(f"\n## Dense lane 2: 5 IDM SVs, randomised gaps and speeds, "
+      f"{df['episode'].nunique()} episodes\n\n")
+    w(m["sweep"].get("description", "") + "\n\n")
+    w(render(table3(df), "markdown", "3") + "\n\n")
+    ep = _median_episode(df, "proposed", "merge_time_s")
+    for p in sorted(set(df["planner"])):
+        nm = _figure(a.dense, m, p, ep, figs / f"dense_{p}_{ep}.png")
+        w(f"![{p}, episode {ep}](figures/{nm})\n")
+    atomic_write(out, lambda t: Path(t).write_text(buf.getvalue()))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
