@@ -199,17 +199,31 @@ def _float32_effect(cfg: Config, f32: Config, episodes: int, dist) -> dict:
 
 
 def bench_step(cfg: Config, planners=("proposed", "dmpc", "rmpc", "ia-bmpc"),
-               episodes: int = 2) -> dict:
+               episodes: int = 2, interpreted: bool = True) -> dict:
     """Per-step wall time of the decision layer, the NMPC and their sum, with IPOPT
-    iterations, per planner; plus the proposed planner with a cold-started NMPC."""
+    iterations, per planner, with compiled NLP functions and (``interpreted``) with the
+    interpreted ones side by side; plus the proposed planner's NMPC with each solver
+    (fatrop, IPOPT), warm-started and cold. The same episodes for every row."""
     from mcjax.episode import run_episode
     from mcjax.planners import planner_names
     from mcjax.traffic.phase import episode_slice, traffic_batch
 
     batch = traffic_batch(cfg, np.arange(episodes))
-    runs = [(p, cfg, p) for p in planners if p in planner_names()]
-    cold = cfg.replace(**{"nmpc.warm_start": "none"})
-    runs.append(("proposed (cold NMPC)", cold, "proposed"))
+    comp = cfg.replace(**{"nmpc.codegen": True})
+    runs = []
+    for p in planners:
+        if p not in planner_names():
+            continue
+        runs.append((p, comp, p))
+        if interpreted:
+            runs.append((f"{p} (interpreted)", cfg.replace(**{"nmpc.codegen": False}), p))
+    if "proposed" in planners:
+        for solver in ("fatrop", "ipopt"):
+            for warm in ("shift", "none"):
+                c = comp.replace(**{"nmpc.solver": solver, "nmpc.warm_start": warm})
+                if c != comp:
+                    runs.append((f"proposed {solver} {'warm' if warm == 'shift' else 'cold'}",
+                                 c, "proposed"))
     out = {}
     for label, c, p in runs:
         dec, mpc, it = [], [], []
@@ -231,6 +245,10 @@ def bench_step(cfg: Config, planners=("proposed", "dmpc", "rmpc", "ia-bmpc"),
             "iterations": {"median": float(np.median(it)), "mean": float(np.mean(it))},
             "steps": int(len(t)),
         }
+    for p in planners:  # compiled vs interpreted, median step
+        a, b = out.get(p, {}), out.get(f"{p} (interpreted)", {})
+        if "total_ms" in a and "total_ms" in b:
+            out[p]["interpreted_vs_compiled"] = b["total_ms"]["median"] / a["total_ms"]["median"]
     return out
 
 

@@ -330,18 +330,24 @@ def bench_step_cmd(episodes, planners, as_json, sets):
     from mcjax.bench import bench_step
 
     cfg = load_config(None, _overrides(sets))
+    import os
+
     r = bench_step(cfg, planners, episodes)
-    click.echo(f"per-step wall time [ms], {episodes} episodes per planner ({cfg.variant} variant)")
-    click.echo(f"  {'planner':22s} {'decision med/p95':>18s} {'NMPC med/p95':>16s} "
+    click.echo(f"per-step wall time [ms], {episodes} episodes per planner ({cfg.variant} variant)"
+               + (" -- MCJAX_CODEGEN=0: every row interpreted"
+                  if os.environ.get("MCJAX_CODEGEN") == "0" else ""))
+    click.echo(f"  {'planner':28s} {'decision med/p95':>18s} {'NMPC med/p95':>16s} "
                f"{'total med/p95':>16s} {'iter med':>9s}")
     for label, v in r.items():
         if "error" in v:
-            click.echo(f"  {label:22s} unavailable: {v['error']}")
+            click.echo(f"  {label:28s} unavailable: {v['error']}")
             continue
         d, m, t = v["decision_ms"], v["nmpc_ms"], v["total_ms"]
-        click.echo(f"  {label:22s} {d['median']:8.3f} / {d['p95']:7.3f} "
+        ratio = v.get("interpreted_vs_compiled")
+        click.echo(f"  {label:28s} {d['median']:8.3f} / {d['p95']:7.3f} "
                    f"{m['median']:7.2f} / {m['p95']:6.2f} {t['median']:7.2f} / {t['p95']:6.2f} "
-                   f"{v['iterations']['median']:9.0f}")
+                   f"{v['iterations']['median']:9.0f}"
+                   + (f"   interpreted/compiled {ratio:.2f}x" if ratio else ""))
     if as_json:
         click.echo(json.dumps(r))
 
