@@ -278,9 +278,9 @@ def _first_episode_s(steps: int | None) -> float:
 
 def bench_sweep(episodes: int = 24, dask: bool = True, steps: int | None = None) -> dict:
     """The same small sweep serially, with 1 and 2 process workers and on a Dask
-    LocalCluster with 2 (one episode per Dask task, and batches of 4), side by side; wall
-    times include starting the executor, not the JAX compilation; and the time to a first
-    episode from a new process with warm caches."""
+    LocalCluster with 2 (batches of 4 episodes per Dask task, the default, and one), side by
+    side; wall times include starting the executor, not the JAX compilation or dask's
+    imports; and the time to a first episode from a new process with warm caches."""
     import tempfile
 
     from mcjax.study import run_study
@@ -295,11 +295,18 @@ def bench_sweep(episodes: int = 24, dask: bool = True, steps: int | None = None)
     for _ in traffic_for_episodes(sw.points()[0].config, range(episodes), POLICIES, lean=True):
         pass  # compile the traffic phase once, outside the timings
     res: dict = {}
+    if dask:
+        from mcjax.executors import DaskExecutor
+
+        DaskExecutor(local_workers=2).close()  # dask's imports, outside the timings
+        t0 = time.perf_counter()  # the cluster's own start and stop, measured alone
+        DaskExecutor(local_workers=2).close()
+        res["dask_cluster_start_stop_s"] = round(time.perf_counter() - t0, 2)
     with tempfile.TemporaryDirectory() as tmp:
         setups = [("serial", "serial", None, None, 1), ("process_1", "process", 1, None, 1),
                   ("process_2", "process", 2, None, 1)]
         if dask:
-            setups += [("dask_2_batch_1", "dask", None, 2, 1), ("dask_2", "dask", None, 2, 4)]
+            setups += [("dask_2", "dask", None, 2, 4), ("dask_2_batch_1", "dask", None, 2, 1)]
         for label, ex, w, dl, batch in setups:
             t0 = time.perf_counter()
             run_study(sw, f"{tmp}/{label}", executor=ex, workers=w, dask_local=dl, quiet=True,
@@ -310,12 +317,7 @@ def bench_sweep(episodes: int = 24, dask: bool = True, steps: int | None = None)
     base = res["process_1"]["episodes_per_s"]
     res["speedup_2_workers"] = round(res["process_2"]["episodes_per_s"] / base, 2)
     if dask:
-        from mcjax.executors import DaskExecutor
-
-        t0 = time.perf_counter()  # the cluster's own start and stop, measured alone
-        DaskExecutor(local_workers=2).close()
-        res["dask_cluster_start_stop_s"] = round(time.perf_counter() - t0, 2)
-        for label in ("dask_2_batch_1", "dask_2"):
+        for label in ("dask_2", "dask_2_batch_1"):
             res[f"{label}_vs_process_2"] = round(res[label]["episodes_per_s"]
                                                  / res["process_2"]["episodes_per_s"], 2)
         res["dask_vs_process_2"] = res["dask_2_vs_process_2"]

@@ -323,7 +323,7 @@ class DaskExecutor:
         from dask.distributed import Client, LocalCluster
 
         self.batch = max(1, batch)
-        self._cluster = None
+        self._cluster, self._warm = None, []
         if scheduler:
             try:
                 self._client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
@@ -335,9 +335,13 @@ class DaskExecutor:
             self._cluster = LocalCluster(n_workers=local_workers or 2, threads_per_worker=1,
                                          processes=True, dashboard_address=None)
             self._client = Client(self._cluster)
-        self.workers = len(self._client.scheduler_info().get("workers", {})) or (local_workers or 1)
-        if prebuild:
-            self._client.run(init_worker, list(prebuild))
+        addrs = list(self._client.scheduler_info().get("workers", {}))
+        self.workers = len(addrs) or (local_workers or 1)
+        # each worker builds its planners as its first task, while phase 1 starts here (as
+        # the process pool's initializer does); a blocking client.run would serialise them
+        self._warm = [self._client.submit(init_worker, list(prebuild), workers=[a],
+                                          allow_other_workers=False, pure=False)
+                      for a in addrs] if prebuild else []
 
     def run(self, tasks: Iterable[dict], on_result: Callable[[dict], None]) -> None:
         """Tasks go to the cluster ``batch`` at a time (one Dask task runs several episodes:
@@ -375,6 +379,10 @@ class DaskExecutor:
                 submit()
 
     def close(self, kill: bool = False) -> None:
+        for f in self._warm:
+            with contextlib.suppress(Exception):
+                f.release()
+        self._warm = []
         with contextlib.suppress(Exception):
             self._client.close()
         if self._cluster is not None:

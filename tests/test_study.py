@@ -54,6 +54,10 @@ def test_same_rows_on_dask(tmp_path):
     a = run_study(sw, tmp_path / "serial", executor="serial", quiet=True)
     d = run_study(sw, tmp_path / "dask", executor="dask", dask_local=2, quiet=True)
     pd.testing.assert_frame_equal(_metrics(a), _metrics(d))
+    # several episodes per Dask task: the same rows
+    e = run_study(sw, tmp_path / "dask3", executor="dask", dask_local=2, quiet=True,
+                  dask_batch=5)
+    pd.testing.assert_frame_equal(_metrics(a), _metrics(e))
 
 
 def test_common_random_numbers_across_planners_and_points(tmp_path):
