@@ -9,14 +9,13 @@ generated from the same numbers.
 
 import argparse
 import io
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from common import read_complete
 
-import mcjax
 from mcjax.io import atomic_write
 from mcjax.stats import FAILURE_CAUSES, bootstrap_mean_ci, table3, wilson
 
@@ -24,14 +23,6 @@ HERE = Path(__file__).resolve().parent
 PLANNERS = ("proposed", "dmpc", "rmpc")
 VARIANTS = ("code", "reference", "paper")
 GAPS = ("min_d_sv0", "min_d_sv1")
-
-
-def _read(d: str) -> tuple[pd.DataFrame, dict]:
-    root = Path(d)
-    manifest = json.loads((root / "manifest.json").read_text())
-    if manifest.get("status") != "complete":
-        raise SystemExit(f"{d}: the run is not complete (status {manifest.get('status')!r})")
-    return mcjax.load(root), manifest
 
 
 def _f(v, nd=2):
@@ -110,7 +101,7 @@ def main() -> None:
     a = ap.parse_args()
     paper = pd.read_csv(HERE / "paper_table3.csv", comment="#").set_index("planner")
     quoted = pd.read_csv(HERE / "paper_table3.csv", comment="#", dtype=str).set_index("planner")
-    runs = {v: _read(getattr(a, v)) for v in VARIANTS}
+    runs = {v: read_complete(getattr(a, v)) for v in VARIANTS}
     for v, (_, man) in runs.items():
         if man["points"][0]["config"]["variant"] != v:
             raise SystemExit(f"--{v}: that directory ran variant "

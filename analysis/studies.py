@@ -9,12 +9,12 @@ the figures are drawn from their traces into docs/figures/.
 
 import argparse
 import io
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from common import read_complete
 
 import mcjax
 from mcjax.config import from_dict
@@ -23,14 +23,6 @@ from mcjax.plots import plot_episode, save_figure
 from mcjax.stats import render, table3, table4, wilson
 
 HERE = Path(__file__).resolve().parent
-
-
-def _read(d: str) -> tuple[pd.DataFrame, dict]:
-    root = Path(d)
-    manifest = json.loads((root / "manifest.json").read_text())
-    if manifest.get("status") != "complete":
-        raise SystemExit(f"{d}: the run is not complete (status {manifest.get('status')!r})")
-    return mcjax.load(root), manifest
 
 
 def _ms(x: pd.Series, nd: int = 2) -> str:
@@ -129,7 +121,7 @@ def main() -> None:
     out = Path(a.out)
     figs = out.parent / "figures"
     figs.mkdir(parents=True, exist_ok=True)
-    runs = {k: _read(getattr(a, k)) for k in ("section5b", "default", "dense")}
+    runs = {k: read_complete(getattr(a, k)) for k in ("section5b", "default", "dense")}
     buf = io.StringIO()
     w = buf.write
     w("# Studies: IA-BMPC next to the proposed planner, and a dense 5-SV lane\n\n")
