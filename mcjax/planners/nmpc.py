@@ -160,7 +160,10 @@ def make_nmpc(cfg: Config, n_svs: int):
     return NMPC(cfg, n_svs)
 
 
-RETRY_MAX_ITER = 200  # iterations of the retry from the braking plan
+# iterations of the retry from the braking plan: in 100 episodes per planner of the code
+# and paper variants (205 failed steps) no retry succeeded at any count up to 200, so the
+# retry is kept cheap (the fallback then takes over, as before)
+RETRY_MAX_ITER = 30
 
 
 class VariableLayout:
