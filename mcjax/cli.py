@@ -10,9 +10,16 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
 
-import click
+if __name__ == "__main__":  # python -m mcjax.cli: as the console script (mcjax.entry)
+    from mcjax.entry import early_interrupt
+
+    signal.signal(signal.SIGINT, early_interrupt)
+    signal.signal(signal.SIGTERM, early_interrupt)
+
+import click  # noqa: E402
 
 from mcjax.config import MAX_EPISODES, MAX_SEED, ConfigError, load_config, parse_override, to_toml
 from mcjax.executors import Terminated, install_signal_handlers

@@ -361,6 +361,24 @@ def test_7_ctrl_c_during_start_up_is_a_clean_exit(tmp_path, delay):
         assert not out.exists()  # no rows yet: nothing left behind, no "running" manifest
 
 
+@pytest.mark.parametrize("delay", [0.05, 0.1, 0.15, 0.25])
+def test_7_ctrl_c_while_the_console_script_imports_is_one_line(tmp_path, delay):
+    """The installed `mcjax` script: a Ctrl-C before the command line's handlers are in
+    place (mcjax.entry's early handler) is exit code 130 and one line, never a traceback."""
+    script = Path(sys.executable).with_name("mcjax")
+    out = tmp_path / "out"
+    p = subprocess.Popen([str(script), "run", str(_sweep(tmp_path, 30, steps=8)), "--out",
+                          str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    time.sleep(delay)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode in (130, 0), (p.returncode, err[-1500:])
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err[-1500:]
+    if p.returncode == 130:
+        assert len(err.strip().splitlines()) == 1 and err.startswith("mcjax: interrupted")
+
+
 # 8 ------------------------------------------------------------------------------------
 
 
