@@ -14,6 +14,7 @@ import re
 import shutil
 import subprocess
 import sys
+from collections import Counter
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -77,17 +78,23 @@ def main() -> int:
             subprocess.run([mutmut, "run", *pick], cwd=ROOT, capture_output=True)
             res = _results()
             done = {n: res.get(n, "?") for n in pick}
-            killed = sum(v == "killed" for v in done.values())
+            killed = sum(v in ("killed", "timeout") for v in done.values())
             survived = sorted(n for n, v in done.items() if v == "survived")
-            rows.append((module, len(names), len(pick), killed, survived))
-            print(f"{module}: {killed}/{len(pick)} killed ({100 * killed / len(pick):.0f} %) "
-                  f"of a sample of {len(names)} mutants; survived: {', '.join(survived)}",
-                  flush=True)
+            untested = sum(v.startswith("no") for v in done.values())  # "no tests"
+            rows.append((module, len(names), len(pick), killed, survived, untested))
+            counts = ", ".join(f"{k} {v}" for k, v in sorted(Counter(done.values()).items()))
+            print(f"{module}: {counts}")
+            print(f"{module}: {killed}/{len(pick)} killed (timeouts included), "
+                  f"{len(survived)} survived, {untested} in code no selected test runs, of a "
+                  f"sample of {len(names)} mutants; survived: {', '.join(survived)}", flush=True)
     finally:
         SETUP_CFG.unlink(missing_ok=True)
-    print("\n| module | mutants | sampled | killed | kill rate |\n|---|---|---|---|---|")
-    for module, total, n, killed, _ in rows:
-        print(f"| {module} | {total} | {n} | {killed} | {100 * killed / n:.0f} % |")
+    print("\n| module | mutants | sampled | killed | survived | not run by the tests | "
+          "kill rate (of those run) |\n|---|---|---|---|---|---|---|")
+    for module, total, n, killed, survived, untested in rows:
+        ran = killed + len(survived)
+        rate = f"{100 * killed / ran:.0f} %" if ran else "-"
+        print(f"| {module} | {total} | {n} | {killed} | {len(survived)} | {untested} | {rate} |")
     return 0
 
 
