@@ -276,3 +276,41 @@ def test_trace_parts_of_differing_schemas_merge_into_one_file(tmp_path):
     assert t.num_rows == 2 and str(t.schema.field("flag").type) == "bool"
     assert t.column("extra").to_pylist() == [None, 1.5]
     assert t.schema.metadata[b"m"] == b"v"
+
+
+def test_the_manifest_records_what_a_resume_and_a_reader_need(tmp_path, monkeypatch):
+    """In process (where mutation testing sees it): the manifest names each point's config
+    and its hash, the executor, the counts and the input files by content hash; a run that
+    fails after writing rows keeps all of that and says "interrupted"."""
+    import hashlib
+    import json
+    from importlib import resources
+
+    from mcjax.config import config_hash
+    from mcjax.distribution import BUILTIN_FILE
+    from mcjax.io import OutputDir, file_sha256
+
+    shipped = resources.files("mcjax").joinpath("data", BUILTIN_FILE).read_bytes()
+    user = tmp_path / "dist.csv"
+    user.write_bytes(shipped)
+    sw = from_data({**SMALL, "episodes": 1, "base": {**SMALL["base"],
+                                                     "distribution": {"path": str(user)}}})
+    d = tmp_path / "o"
+    run_study(sw, d, executor="serial", quiet=True)
+    m = json.loads((d / "manifest.json").read_text())
+    assert m["executor"] == "serial" and m["counts"]["total"] == 2 * 2 * 1
+    assert m["counts"]["rows"] == 4 and m["counts"]["done_before"] == 0
+    for p, pt in zip(sw.points(), m["points"], strict=True):
+        assert pt["config_hash"] == config_hash(p.config)
+    assert m["inputs"][f"distribution {user}"] == hashlib.sha256(shipped).hexdigest()
+    assert file_sha256(user) == hashlib.sha256(shipped).hexdigest()
+
+    def broken(self, metadata):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(OutputDir, "compact", broken)
+    with pytest.raises(OSError):
+        run_study(sw, tmp_path / "x", executor="serial", quiet=True)
+    m2 = json.loads((tmp_path / "x" / "manifest.json").read_text())
+    assert m2["status"] == "interrupted" and "disk full" in m2["error"]
+    assert m2["sweep"] == m["sweep"] and m2["points"] == m["points"]
