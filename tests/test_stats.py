@@ -178,6 +178,37 @@ def test_table4_pools_the_per_step_times_exactly():
     assert f"{allx.mean():.2f} ± {allx.std():.2f}" in md and "| 2.00 |" in md
 
 
+def test_table4_iterations_and_episodes_without_per_step_spread():
+    """The NMPC iteration mean per planner (one decimal in the table); an output without
+    the per-episode std columns pools the episode means alone (within-episode spread 0)."""
+    rows = [{"point": 0, "planner": "dmpc", "episode": e, "failed": False, "steps": 10,
+             "nmpc_failures": 0, "step_ms_mean": m, "nmpc_ms_mean": m, "decision_ms_mean": 0.1,
+             "nmpc_iter_mean": it} for e, (m, it) in enumerate([(1.0, 4.0), (3.0, 7.5)])]
+    t = table4(pd.DataFrame(rows)).iloc[0]
+    assert t["nmpc_iter_mean"] == pytest.approx(5.75)
+    assert t["step_ms_mean"] == pytest.approx(2.0) and t["step_ms_std"] == pytest.approx(1.0)
+    md = render(table4(pd.DataFrame(rows)), "markdown", "4")
+    assert "| 5.8 |" in md  # 5.75 to one decimal
+
+
+def test_rendered_tables_name_each_sweep_point_by_its_parameters():
+    """A grid column ("decision.d_min_m") labels its point "0 (d_min_m=0.5)" in Tables III
+    and IV; the failure header reads as documented."""
+    df = _rows()
+    df["decision.d_min_m"] = 0.5
+    t3 = table3(df)
+    assert "decision.d_min_m" in t3.columns
+    md3 = render(t3, "markdown", "3")
+    assert "| failures (SV / lane end / not in lane 2) |" in md3.splitlines()[0]
+    assert all(ln.startswith("| 0 (d_min_m=0.5) | ") for ln in md3.splitlines()[2:])
+    rows = [{"point": 0, "planner": "dmpc", "episode": 0, "failed": False, "steps": 5,
+             "nmpc_failures": 0, "step_ms_mean": 1.0, "step_ms_std": 0.0,
+             "nmpc_ms_mean": 1.0, "nmpc_ms_std": 0.0, "decision_ms_mean": 0.1,
+             "decision_ms_std": 0.0, "decision.d_min_m": 0.5}]
+    md4 = render(table4(pd.DataFrame(rows)), "markdown", "4")
+    assert md4.splitlines()[2].startswith("| 0 (d_min_m=0.5) | dmpc |")
+
+
 # ----------------------------------------------------------------------------- paired
 
 
