@@ -314,3 +314,20 @@ def test_the_manifest_records_what_a_resume_and_a_reader_need(tmp_path, monkeypa
     m2 = json.loads((tmp_path / "x" / "manifest.json").read_text())
     assert m2["status"] == "interrupted" and "disk full" in m2["error"]
     assert m2["sweep"] == m["sweep"] and m2["points"] == m["points"]
+
+
+def test_readers_return_exactly_the_rows_asked_for(tmp_path):
+    """mcjax.load: the key and metric columns only (no pandas index column); load_traces
+    filters by point as well as planner and episode, and ignores files that are not its
+    parts (a user's note in steps/)."""
+    sw = from_data({**SMALL, "episodes": 1})
+    d = tmp_path / "o"
+    run_study(sw, d, executor="serial", quiet=True, traces=True)
+    df = load(d)
+    assert "index" not in df.columns and list(df.columns[:3]) == ["point", "planner", "episode"]
+    assert list(df.index) == list(range(len(df)))
+    (d / "steps" / "planner=dmpc" / "README.txt").write_text("my notes")
+    tr = mcjax.load_traces(d, points=[1])
+    assert set(tr["point"]) == {1} and set(tr["planner"]) == {"proposed", "dmpc"}
+    both = mcjax.load_traces(d)
+    assert len(tr) == len(both) / 2 and set(both["point"]) == {0, 1}
