@@ -313,8 +313,6 @@ class OutputDir:
             st.mkdir()
             self._lock(st, f"{str(st)!r}")
             self.work = st
-        elif self.overwrite:  # an empty DIR: nothing to replace
-            self.overwrite = False
         for stale in self.work.rglob(".*.tmp"):  # a write interrupted by a kill
             stale.unlink()
 
