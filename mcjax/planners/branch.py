@@ -443,7 +443,6 @@ class BranchNMPC(SolveCycle):
         if level == 2:
             pen = np.where(hard, self.cfg.branch.rescue_penalty, pen)
             fb_on = False
-        self._level = level
         p = np.concatenate([x0, [v_nom], cw, pen, boxes.reshape(-1), order, v_end,
                             [float(fb_on)]])
         lbx, ubx = self.lbx.copy(), self.ubx.copy()
@@ -507,7 +506,7 @@ class BranchNMPC(SolveCycle):
             return 1
         return 3 if br.rescue_penalty > 0 else 2
 
-    def _decode(self, x0, prob, sol, st: dict, wall: float) -> NMPCResult:
+    def _decode(self, x0, prob, sol, st: dict, wall: float, level: int = 0) -> NMPCResult:
         v_nom, boxes, cw, pen, hard, fb_on, order, v_end = prob
         w = np.asarray(sol["x"]).ravel() if sol is not None else np.full(self._nw, np.nan)
         xb, ub, sig, sa, fb = self._unpack(w, x0, float(x0[0]))
@@ -518,7 +517,6 @@ class BranchNMPC(SolveCycle):
         res = NMPCResult(ub[report, :, 0].copy(), xb[report], ub[report], ok, status,
                          int(st.get("iter_count", -1)), wall)
         res.finite = finite
-        level = getattr(self, "_level", 0)
         hard = np.asarray(hard, bool) if level < 2 else np.zeros(len(hard), bool)
         res.branches = BranchSolution(xb, ub, boxes, cw, report, hard, sig, sa,
                                       fb if fb_on and level < 2 else None, level)
@@ -528,7 +526,7 @@ class BranchNMPC(SolveCycle):
             res.fallback = "rescued" if level == 2 else "relaxed"
         return res
 
-    def _shifted(self, x0, prob, sol: dict, again: bool = False) -> dict:
+    def _shifted(self, x0, prob, sol: dict) -> dict:
         """A solution shifted by one step (each branch's last step repeated), its x kept
         relative to the x_0 it was computed from (``x_ref``)."""
         keys = [("u", b) for b in range(self.n_branches)] + [("u", "fb")]

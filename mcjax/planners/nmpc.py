@@ -221,9 +221,10 @@ class SolveCycle:
        walk along it), else the emergency brake (the EV stops, it does not reverse).
 
     A subclass builds ``self._nlp`` and implements the problem-specific hooks: ``_args``
-    (parameters and bounds of this step), ``_guess`` (the cold first guess), ``_braking``
-    (the braking-plan guess), ``_decode`` (a solution -> a result with ``success`` and
-    ``finite``), ``_shifted`` (a solution shifted by one step) and ``_fall_back``.
+    (parameters and bounds of this step at a relaxation level), ``_guess`` (the cold first
+    guess), ``_braking`` (the braking-plan guess, built once per failed step),
+    ``_decode`` (a solution of a level -> a result with ``success`` and ``finite``),
+    ``_shifted`` (a solution shifted by one step) and ``_fall_back``.
     """
 
     cfg: Config
@@ -261,23 +262,24 @@ class SolveCycle:
                      "lam_g0": self._prev["lam_g"]}
         else:
             guess = {"x0": self._guess(x0, prob)}
-        res = None
+        res, braking = None, None
         for level in range(self._levels(prob)):  # relax, in order, only while infeasible
-            args = self._args(x0, prob, level) if level else self._args(x0, prob)
+            args = self._args(x0, prob, level)
             sol, st, wall = call_solver(self.solver, {**args, **guess})
-            new = self._decode(x0, prob, sol, st, wall)
+            new = self._decode(x0, prob, sol, st, wall, level)
             if res is not None:
                 new.wall_s += res.wall_s
                 new.iterations += max(res.iterations, 0)
             res = new
             if res.success:
                 break
-            guess = {"x0": self._braking(x0, prob)}
+            if braking is None:  # the next level, and the retry, start from it
+                braking = self._braking(x0, prob)
+            guess = {"x0": braking}
         retry = c.on_failure == "shift_previous"
         if not res.success and retry:
-            sol2, st2, wall2 = call_solver(self._cold(),
-                                           {**args, "x0": self._braking(x0, prob)})
-            res2 = self._decode(x0, prob, sol2, st2, wall2)
+            sol2, st2, wall2 = call_solver(self._cold(), {**args, "x0": braking})
+            res2 = self._decode(x0, prob, sol2, st2, wall2, level)
             res2.wall_s += res.wall_s
             res2.iterations += max(res.iterations, 0)
             if res2.success:
@@ -291,7 +293,7 @@ class SolveCycle:
             return res
         prev = self._prev
         if prev is not None:  # walk along the old plan once more next time
-            self._prev = self._shifted(x0, prob, prev, again=True)
+            self._prev = self._shifted(x0, prob, prev)
         return self._fall_back(x0, prob, res, prev)
 
 
@@ -384,7 +386,7 @@ class NMPC(SolveCycle):
 
     # -- the cycle's hooks -----------------------------------------------------------
 
-    def _args(self, x0, prob) -> dict:
+    def _args(self, x0, prob, level: int = 0) -> dict:
         y_ref, v_ref, boxes = prob
         p = np.concatenate([[y_ref, v_ref], np.asarray(boxes, float).reshape(-1, 2).ravel()])
         lbx, ubx = self.lbx.copy(), self.ubx.copy()
@@ -412,7 +414,7 @@ class NMPC(SolveCycle):
             for j in range(self.n_svs)]) for k in range(self.np_)])
         return w
 
-    def _decode(self, x0, prob, sol, st: dict, wall: float) -> NMPCResult:
+    def _decode(self, x0, prob, sol, st: dict, wall: float, level: int = 0) -> NMPCResult:
         w = np.asarray(sol["x"]).ravel() if sol is not None else np.full(self._nw, np.nan)
         u = w[self.layout["u"]].T
         xs = w[self.layout["x"][1:]].T
@@ -426,7 +428,7 @@ class NMPC(SolveCycle):
         res.finite = finite
         return res
 
-    def _shifted(self, x0, prob, sol: dict, again: bool = False) -> dict:
+    def _shifted(self, x0, prob, sol: dict) -> dict:
         names = ("x", "u", "lam")
         return {"x": self.layout.shift(sol["x"], names),
                 "lam_x": self.layout.shift(sol["lam_x"], names),
