@@ -11,7 +11,11 @@ built-ins below register themselves the same way a user's metric does::
         return float(abs(log.step["delta"]).max())
 
 A sweep file names extra metrics by ``module:function`` (``metrics = ["mypkg.m:fn"]``); they
-are imported in every worker and appear as columns. The same code computes the metrics of a
+are imported in every worker and appear as columns. A user metric's columns are its own: a
+name or a returned column that is already a row's column (:func:`column_clash`: the key
+``point, planner, episode``, the bookkeeping ``failed, error, init_draws``, a config key,
+i.e. a swept parameter, or a built-in metric's) is refused, at load by the sweep and at run
+time by :func:`compute_metrics` (:class:`MetricError`). The same code computes the metrics of a
 running episode and of a saved trace (:meth:`EpisodeLog.from_trace`), so any metric can be
 recomputed from a trace.
 
@@ -39,22 +43,31 @@ and width and x_ter the end of lane 1:
 
 from __future__ import annotations
 
+import functools
 import importlib
 import math
-from collections.abc import Callable, Mapping
+import re
+import sys
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from mcjax.config import Config, ConfigError
+from mcjax.config import Config, ConfigError, to_dict
 
 __all__ = [
     "EpisodeLog",
+    "MetricError",
     "register_metric",
     "registered_metrics",
     "resolve_metric",
     "compute_metrics",
+    "add_import_paths",
+    "builtin_columns",
+    "column_clash",
+    "KEY_COLUMNS",
+    "BOOKKEEPING_COLUMNS",
     "step_geometry",
     "box_distance",
     "FAILURE_CAUSES",
@@ -62,15 +75,29 @@ __all__ = [
 
 FAILURE_CAUSES = ("collision_sv", "lane_end", "not_in_lane2")
 
+# the columns of every row besides its metrics (mcjax.executors.run_task / failure_row):
+# the key of a row (mcjax.io.KEY) and its bookkeeping
+KEY_COLUMNS = ("point", "planner", "episode")
+BOOKKEEPING_COLUMNS = ("failed", "error", "init_draws")
+
 MetricFn = Callable[["EpisodeLog", Config], Any]
 _REGISTRY: dict[str, MetricFn] = {}
+BUILTIN: tuple[str, ...] = ()  # the built-in metrics' names, set below them
+
+
+class MetricError(ValueError):
+    """A metric broke the row contract (a column already taken, a wrong shape); the
+    message names the metric and the column."""
 
 
 def register_metric(name: str, fn: MetricFn | None = None):
     """Register ``fn`` under ``name`` (usable as a decorator). Re-registering a name
-    replaces it (a module reloaded in a worker)."""
+    replaces it (a module reloaded in a worker), except a built-in's: that is refused."""
 
     def deco(f: MetricFn) -> MetricFn:
+        if name in BUILTIN and _REGISTRY[name] is not f:
+            raise ValueError(f"register_metric: {name!r} is a built-in metric (choose another "
+                             "name)")
         _REGISTRY[name] = f
         return f
 
@@ -91,16 +118,29 @@ def resolve_metric(spec: str) -> str:
     mod, _, attr = spec.partition(":")
     try:
         fn = getattr(importlib.import_module(mod), attr)
-    except (ImportError, AttributeError) as e:
-        raise ConfigError(f"metrics = {spec!r}: cannot import ({type(e).__name__}: {e})"
+    except Exception as e:  # noqa: BLE001 - the user's module may raise anything on import
+        msg = " ".join(str(e).split())[:300]
+        raise ConfigError(f"metrics = {spec!r}: cannot import ({type(e).__name__}: {msg})"
                           ) from None
     if not callable(fn):
         raise ConfigError(f"metrics = {spec!r}: not a function")
     for name, f in _REGISTRY.items():
         if f is fn:
             return name
+    if attr in BUILTIN:  # registering would replace the built-in in this process
+        raise ConfigError(f"metrics = {spec!r}: {attr!r} is a built-in metric's name "
+                          "(rename the function)")
     register_metric(attr, fn)
     return attr
+
+
+def add_import_paths(paths: Iterable[str]) -> None:
+    """Put folders (a sweep file's, :attr:`mcjax.sweep.Sweep.import_paths`) on ``sys.path``,
+    at the end: a user's module there is found without PYTHONPATH but cannot shadow mcjax,
+    the standard library or an installed package."""
+    for p in paths:
+        if p not in sys.path:
+            sys.path.append(p)
 
 
 @dataclass(frozen=True, eq=False)
@@ -347,6 +387,72 @@ def timing(log: EpisodeLog, cfg: Config) -> dict[str, float]:
 BUILTIN = tuple(_REGISTRY)
 
 
+@functools.cache
+def _builtin_shapes() -> tuple[dict[str, str], dict[str, str]]:
+    """The built-in metrics' columns, from the built-ins themselves run on a tiny synthetic
+    episode (1 SV, 1 step), so that the list cannot drift from the code: {column: metric}
+    for the fixed columns and {stem: metric} for the per-SV ones (``{stem}_sv{s}``)."""
+    cfg = Config()
+    sc = cfg.scenario
+    ev = np.tile(np.asarray(sc.ev_init, float), (2, 1))
+    sv_x = np.full((2, 1), sc.sv_x0_m[0])
+    log = EpisodeLog(sc.dt_s, ev, sv_x, np.full((2, 1), sc.sv_v0_mps[0]),
+                     np.full((2, 1), sc.lane_center_m(1)))
+    fixed: dict[str, str] = {}
+    per_sv: dict[str, str] = {}
+    for name in BUILTIN:
+        value = _REGISTRY[name](log, cfg)
+        if isinstance(value, Mapping):
+            fixed.update(dict.fromkeys(value, name))
+        elif np.ndim(value) == 1:
+            per_sv[name] = name
+        else:
+            fixed[name] = name
+    return fixed, per_sv
+
+
+def builtin_columns(n_svs: int) -> tuple[str, ...]:
+    """The columns the built-in metrics give an episode with ``n_svs`` SVs."""
+    fixed, per_sv = _builtin_shapes()
+    return (*fixed, *(f"{stem}_sv{s}" for stem in per_sv for s in range(n_svs)))
+
+
+@functools.cache
+def _config_columns() -> frozenset[str]:
+    """Every config key by its dotted name: a swept parameter's column (mcjax.sweep)."""
+
+    def walk(d, prefix=""):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                yield from walk(v, f"{prefix}{k}.")
+            else:
+                yield f"{prefix}{k}"
+
+    return frozenset(walk(to_dict(Config())))
+
+
+_PER_SV = re.compile(r"(.+)_sv\d+")
+
+
+def column_clash(col: str) -> str | None:
+    """Why ``col`` cannot be a user metric's name or column (it is already a row's), or
+    None if it can."""
+    if col in KEY_COLUMNS:
+        return f"is a key column ({', '.join(KEY_COLUMNS)})"
+    if col in BOOKKEEPING_COLUMNS:
+        return f"is a bookkeeping column of every row ({', '.join(BOOKKEEPING_COLUMNS)})"
+    if col in BUILTIN:
+        return "is a built-in metric's name"
+    fixed, per_sv = _builtin_shapes()
+    m = _PER_SV.fullmatch(col)
+    owner = fixed.get(col) or (per_sv.get(m.group(1)) if m else None)
+    if owner:
+        return f"is a column of the built-in metric {owner!r}"
+    if col in _config_columns():
+        return "is a config key (the column of a swept parameter)"
+    return None
+
+
 def _columns(name: str, value: Any, n_svs: int) -> dict[str, Any]:
     if isinstance(value, Mapping):
         return dict(value)
@@ -356,14 +462,28 @@ def _columns(name: str, value: Any, n_svs: int) -> dict[str, Any]:
                 for s in range(n_svs)}
     if arr.ndim == 0:
         return {name: value.item() if hasattr(value, "item") else value}
-    raise ValueError(f"metric {name!r}: returned shape {arr.shape}; expected a scalar, f[S] "
-                     f"with S = {n_svs} or a dict")
+    raise MetricError(f"metric {name!r}: returned shape {arr.shape}; expected a scalar, f[S] "
+                      f"with S = {n_svs} or a dict")
 
 
 def compute_metrics(log: EpisodeLog, cfg: Config, names: tuple[str, ...] | None = None
                     ) -> dict[str, Any]:
-    """Every registered metric (or ``names``) of one episode, as flat columns."""
+    """Every registered metric (or ``names``) of one episode, as flat columns. A user
+    metric's column that is already taken (:func:`column_clash`, or an earlier metric's) is
+    a :class:`MetricError`: it would replace a key, a swept parameter or a built-in."""
     out: dict[str, Any] = {}
+    owner: dict[str, str] = {}
     for name in names if names is not None else tuple(_REGISTRY):
-        out.update(_columns(name, _REGISTRY[name](log, cfg), log.n_svs))
+        cols = _columns(name, _REGISTRY[name](log, cfg), log.n_svs)
+        for col in cols:
+            if not isinstance(col, str):
+                raise MetricError(f"metric {name!r}: column {col!r} is not a string")
+            if col in owner:
+                raise MetricError(f"metric {name!r}: column {col[:80]!r} is also the column of "
+                                  f"metric {owner[col]!r} (one column, one metric)")
+            why = None if name in BUILTIN else column_clash(col)
+            if why:
+                raise MetricError(f"metric {name!r}: column {col[:80]!r} {why}")
+            owner[col] = name
+        out.update(cols)
     return out

@@ -17,7 +17,14 @@ variant = "paper"
 
 ``seed`` is the base config's ``run.seed``; a grid or zip over ``run.seed`` gives each point
 its own seed (replications with other traffic). Every point's config is built (and
-validated) before any work starts.
+validated) before any work starts. A grid value listed twice, or a zip combination listed
+twice, is refused (it would run the same point twice); so is an empty sweep file.
+
+``metrics`` imports and runs the named code in every process (it is as trusted as the sweep
+file). The sweep file's folder is appended to ``sys.path`` (:attr:`Sweep.import_paths`), so a
+metric module beside it is found without PYTHONPATH. A user metric's name must not already
+be a column of the rows (a key, bookkeeping, swept-parameter or built-in metric column, see
+:func:`mcjax.metrics.column_clash`), nor another user metric's.
 """
 
 from __future__ import annotations
@@ -63,6 +70,12 @@ class Sweep:
     zip: dict[str, list] = field(default_factory=dict)
     description: str = ""
     metrics: tuple[str, ...] = ()  # user metrics, module:function
+    # folders appended to sys.path before the metrics are imported, here and in every
+    # worker: the sweep file's (empty for a sweep not read from a file). Not in to_dict: where
+    # a sweep file lies does not shape the results, its metric modules' contents do, and a
+    # resume compares those by content hash (mcjax.study.input_hashes); a sweep moved to
+    # another folder resumes its run
+    import_paths: tuple[str, ...] = ()
 
     def points(self) -> list[SweepPoint]:
         """All sweep points (grid x zip), each with its validated config."""
@@ -89,7 +102,20 @@ def _hashable(params: dict[str, Any]) -> dict[str, Any]:
     return {k: (json.dumps(v) if isinstance(v, (list, dict)) else v) for k, v in params.items()}
 
 
-def from_data(raw: dict[str, Any], source: str = "sweep") -> Sweep:
+def _repeated(values: list) -> tuple[int, int] | None:
+    """The positions (i, j), i < j, of the first value equal to an earlier one, or None.
+    Compared with ``==`` (list values are unhashable; the lists are short)."""
+    for j, v in enumerate(values):
+        for i in range(j):
+            if values[i] == v:
+                return i, j
+    return None
+
+
+def from_data(raw: dict[str, Any], source: str = "sweep",
+              import_paths: tuple[str, ...] = ()) -> Sweep:
+    """A validated sweep from the data of a sweep file (``source`` names it; the default
+    name is its stem). ``import_paths``: folders to import user metrics from."""
     for k in raw:
         if k not in _KEYS:
             raise ConfigError(f"{k} = {raw[k]!r}: unknown sweep key (known: {sorted(_KEYS)})")
@@ -129,25 +155,49 @@ def from_data(raw: dict[str, Any], source: str = "sweep") -> Sweep:
         for k, v in t.items():
             if not isinstance(v, list) or not v:
                 raise ConfigError(f"{table}.{k} = {v!r}: must be a non-empty list of values")
+            rep = _repeated(v) if table == "grid" else None
+            if rep:
+                raise ConfigError(f"grid.{k} = {v!r}: {v[rep[1]]!r} is listed twice (the same "
+                                  "sweep point would run twice; remove one)")
     z = raw.get("zip", {})
     lens = {len(v) for v in z.values()}
     if len(lens) > 1:
         raise ConfigError(f"zip = {z!r}: all lists must have the same length")
+    # a value repeated within one zip list is another combination; the same combination
+    # twice is the same point twice
+    combos = [dict(zip(z, c, strict=True)) for c in zip(*z.values(), strict=True)]
+    rep = _repeated(combos)
+    if rep:
+        raise ConfigError(f"zip = {combos[rep[1]]!r}: this combination is listed twice (at "
+                          f"positions {rep[0]} and {rep[1]}; the same sweep point would run "
+                          "twice; remove one)")
     both = sorted(set(raw.get("grid", {})) & set(z))
     if both:
         raise ConfigError(f"{both[0]} = {z[both[0]]!r}: swept in both grid and zip (choose one)")
     sw = Sweep(name=str(raw.get("name", Path(source).stem)), planners=tuple(planners),
                episodes=episodes, seed=seed, base=base, grid=raw.get("grid", {}), zip=z,
-               description=str(raw.get("description", "")), metrics=tuple(metrics))
+               description=str(raw.get("description", "")), metrics=tuple(metrics),
+               import_paths=tuple(import_paths))
     known = _config_keys()
     for key in (*sw.grid, *sw.zip):  # a bare sweep key must be a config field
         if key not in known:
             raise ConfigError(f"{key}: unknown config key in grid/zip")
     from mcjax.distribution import load_distribution, read_values
-    from mcjax.metrics import resolve_metric
+    from mcjax.metrics import add_import_paths, column_clash, resolve_metric
 
+    add_import_paths(sw.import_paths)
+    swept = {*sw.grid, *sw.zip}
+    names: dict[str, str] = {}
     for m in sw.metrics:  # importable now, not in the middle of the run
-        resolve_metric(m)
+        name = resolve_metric(m)
+        if name in names:  # one registry entry, so one of the two would silently vanish
+            raise ConfigError(f"metrics = {m!r}: " + (
+                "is listed twice" if names[name] == m else
+                f"registers the name {name!r}, as {names[name]!r} does (rename one)"))
+        why = ("is a swept parameter's column" if name in swept else column_clash(name))
+        if why:  # its column would replace that one in every row
+            raise ConfigError(f"metrics = {m!r}: its name {name!r} {why} (rename the metric)")
+        names[name] = m
     seen: set = set()
     for pt in sw.points():  # validates every point now, before any work starts
         if pt.config.distribution not in seen:  # and every distribution file it names
@@ -187,10 +237,13 @@ def load_sweep(path: str | Path, episodes: int | None = None,
     """Read and validate a sweep file; ``episodes`` and dotted ``overrides`` of the base
     config (e.g. from ``--set``) apply on top."""
     raw = read_toml(path)
+    if not raw:  # a truncated or wrong file must not run the full default study
+        raise ConfigError(f"sweep file {str(path)!r}: empty; name at least planners and "
+                          'episodes (e.g. planners = ["proposed"] and episodes = 10)')
     if episodes is not None:
         raw["episodes"] = episodes
     if overrides:
         raw["base"] = apply_overrides(raw.get("base", {}), overrides)
         if "run.seed" in overrides:  # --set run.seed wins over the file's seed
             raw["seed"] = overrides["run.seed"]
-    return from_data(raw, str(path))
+    return from_data(raw, str(path), (str(Path(path).resolve().parent),))

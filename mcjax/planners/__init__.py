@@ -25,9 +25,13 @@ PLANNERS: dict[str, PlannerSpec] = {}
 
 
 def register_planner(spec: PlannerSpec) -> PlannerSpec:
-    """Add (or replace) a planner; sweeps and ``mcjax episode --planner`` may then name it."""
+    """Add (or replace) a planner; sweeps and ``mcjax episode --planner`` may then name it.
+    Its name becomes a folder of the dataset (``planner=NAME``): a name that is not a safe
+    path component is refused (ValueError, by :class:`PlannerSpec` and here again, for a
+    spec whose name was changed after it was made)."""
     if not isinstance(spec, PlannerSpec):
         raise TypeError(f"register_planner: expected a PlannerSpec, got {type(spec).__name__}")
+    spec.__post_init__()
     PLANNERS[spec.name] = spec
     return spec
 

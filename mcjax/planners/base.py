@@ -7,6 +7,7 @@ solvers are built there), reset at the start of each episode and asked for one
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -19,6 +20,10 @@ __all__ = ["Observation", "StepPlan", "Planner", "PlannerSpec", "OCCUPANCY_POLIC
 
 # the occupancies the traffic side can compute for a planner (mcjax.traffic.phase.POLICIES)
 OCCUPANCY_POLICIES = ("estimated", "zero", "worst_case")
+# a planner's name is a path component of the dataset (episodes/planner=NAME/): no '/',
+# no '..', not hidden
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+NAME_MAX = 64
 
 
 @dataclass(frozen=True)
@@ -57,8 +62,9 @@ class Planner(Protocol):
 
 @dataclass(frozen=True, kw_only=True)
 class PlannerSpec:
-    """A registered planner: its name, how to build it (once per worker), which occupancy
-    the traffic side must compute for it (one of :data:`OCCUPANCY_POLICIES`, or None)."""
+    """A registered planner: its name (a safe path component, :data:`NAME_PATTERN`), how to
+    build it (once per worker), which occupancy the traffic side must compute for it (one
+    of :data:`OCCUPANCY_POLICIES`, or None)."""
 
     name: str
     build: Callable[[Config, int], Planner]
@@ -66,6 +72,11 @@ class PlannerSpec:
     description: str = ""
 
     def __post_init__(self) -> None:
+        if (not isinstance(self.name, str) or len(self.name) > NAME_MAX
+                or not NAME_PATTERN.fullmatch(self.name)):
+            raise ValueError(f"planner name {self.name!r}: must be 1..{NAME_MAX} characters "
+                             "A-Z a-z 0-9 _ . -, starting with a letter or digit (it names "
+                             "the planner's folder in the dataset)")
         if self.occupancy is not None and self.occupancy not in OCCUPANCY_POLICIES:
             raise ValueError(f"planner {self.name!r}: occupancy = {self.occupancy!r} unknown "
                              f"(known: {', '.join(OCCUPANCY_POLICIES)})")
