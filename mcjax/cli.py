@@ -57,9 +57,13 @@ class _Group(click.Group):
     def invoke(self, ctx):
         from mcjax.executors import ExecutorError
         from mcjax.io import OutputError
+        from mcjax.study import IncompleteRun
 
         try:
             return super().invoke(ctx)
+        except IncompleteRun as e:  # not an input error: the run could not finish
+            click.echo(f"mcjax: error: {e}", err=True)
+            sys.exit(3)
         except (ConfigError, FileNotFoundError, OutputError, ExecutorError) as e:
             _fail(str(e))
         except KeyboardInterrupt as e:
@@ -260,17 +264,24 @@ def run_cmd(sweep_path, out_dir, episodes, executor, workers, scheduler, dask_lo
               help="Paired differences A - B on the same episodes.")
 def report_cmd(out_dir, fmt, table, compare):
     """Print a study's Table III (or IV) with confidence intervals."""
-    from mcjax.io import load, read_manifest
+    from mcjax.io import leftovers, load, read_manifest
     from mcjax.stats import paired, render, table3, table4
 
     man = read_manifest(out_dir) or {}
     df = load(out_dir)
-    if man.get("status") != "complete":
-        total = man.get("counts", {}).get("total", "?")
-        click.echo(f"note: this run is not complete (status {man.get('status', 'unknown')}, "
-                   f"{len(df)} of {total} episodes); the table covers the rows so far")
+    for line in leftovers(out_dir):
+        click.echo(line)
+    status = man.get("status", "unknown")
     if df.empty:
-        raise ConfigError(f"{out_dir!r}: no episode rows yet")
+        raise ConfigError(f"{out_dir!r}: no episode rows yet (status {status}); `mcjax run "
+                          f"SWEEP --out {out_dir} --resume` continues the run")
+    if status != "complete":
+        total = man.get("counts", {}).get("total", "?")
+        infra = man.get("infrastructure_failures") or []
+        click.echo(f"note: this run is not complete (status {status}, "
+                   f"{len(df)} of {total} episodes); the table covers the rows so far"
+                   + (f"; {len(infra)} episodes lost to infrastructure failures (e.g. "
+                      f"{infra[0]}), not counted as planner failures" if infra else ""))
     if compare:
         known = sorted(set(df["planner"]))
         for p in compare:

@@ -26,9 +26,11 @@ import time
 import traceback
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, CancelledError, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from types import SimpleNamespace
+
+from mcjax.io import worker_fingerprint
 
 __all__ = ["run_task", "failure_row", "SerialExecutor", "ProcessExecutor", "DaskExecutor",
            "ExecutorError", "make_executor"]
@@ -104,23 +106,37 @@ TIMEOUT_GRACE_S = 30.0  # a stuck solver call may overrun the episode limit by t
 _WATCHDOG_DIR: str | None = None  # pool workers: where a timed-out task leaves its marker
 
 
-def _die_with_parent() -> None:
-    """Linux: deliver SIGKILL to this worker when the process that started it dies."""
+def _die_with_parent(parent_pid: int) -> None:
+    """Linux: deliver SIGKILL to this worker when the process that started it dies; and, as
+    that only covers a death after this call, exit now if it has already died.
+
+    A spawned worker runs this only from its initializer: before it comes Python's start-up,
+    spawn's re-import of the main module (``mcjax.cli``: click, the config) and the unpickling
+    of the pool's worker function, some 0.15 s on an idle machine and seconds on a loaded
+    one; arming the signal at import time instead would put it in every process spawned from
+    mcjax (Dask's too) and still leave Python's start-up uncovered. If the main process dies
+    in that gap (SIGKILL during start-up), this worker is reparented (to init or a
+    subreaper) and ``os.getppid()`` no longer names the main process: it exits at once
+    instead of waiting for tasks forever on a queue it holds both ends of. A death after the
+    ``prctl`` call is the kernel's to signal; so either way the worker goes."""
     with contextlib.suppress(Exception):
         import ctypes
 
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    if os.getppid() != parent_pid:
+        os._exit(1)
 
 
-def init_worker(prebuild: list[tuple[str, dict, str, int]], watchdog_dir: str | None = None
-                ) -> None:
+def init_worker(prebuild: list[tuple[str, dict, str, int]], watchdog_dir: str | None = None,
+                parent_pid: int | None = None) -> None:
     """Build the CasADi solvers of the given (config key, config, planner, SVs) once. In a
-    pool worker (``watchdog_dir`` set): ignore Ctrl-C and die with the main process."""
+    pool worker (``watchdog_dir`` set): die with the main process (``parent_pid``, first,
+    before the slow solver builds) and ignore Ctrl-C."""
     global _WATCHDOG_DIR
     if watchdog_dir is not None:
+        _die_with_parent(os.getppid() if parent_pid is None else parent_pid)
         _WATCHDOG_DIR = watchdog_dir
         signal.signal(signal.SIGINT, signal.SIG_IGN)
-        _die_with_parent()
     for key, data, planner, n_svs in prebuild:
         _planner(key, _config(key, data), planner, n_svs)
 
@@ -154,15 +170,23 @@ def failure_row(task: dict, reason: str) -> dict:
 
 
 def run_task(task: dict) -> dict:
-    """Run one episode task; never raises. Returns {"row": ..., "trace": DataFrame | None}."""
+    """Run one episode task; never raises. Returns {"row": ..., "trace": DataFrame | None,
+    "worker": the fingerprint of the code and versions that computed it}."""
+    res = _run_task(task)
+    res["worker"] = worker_fingerprint()
+    return res
+
+
+def _run_task(task: dict) -> dict:
     if task.get("die"):  # fault-injection hook for tests: the worker process dies
         os.kill(os.getpid(), signal.SIGKILL)
     timer = None
     try:
         from mcjax.episode import EpisodeTimeout, run_episode
-        from mcjax.metrics import resolve_metric
+        from mcjax.metrics import MetricError, add_import_paths, resolve_metric
 
         cfg = _config(task["cfg_key"], task["cfg"])
+        add_import_paths(task.get("import_paths", ()))  # the sweep file's folder
         for spec in task.get("metrics", ()):
             resolve_metric(spec)  # a user metric, imported in this worker
         tr = task["traffic"]
@@ -183,12 +207,24 @@ def run_task(task: dict) -> dict:
         return {"row": row, "trace": res.trace}
     except EpisodeTimeout as e:
         return {"row": failure_row(task, f"episode_timeout: {e}"), "trace": None}
+    except MetricError as e:  # a broken row contract: "metric: " lets the main process abort
+        return {"row": failure_row(task, f"metric: {str(e)[:480]}"), "trace": None}
     except Exception as e:  # noqa: BLE001 - one episode's crash is that episode's failure
         msg = f"{type(e).__name__}: {e} | {traceback.format_exc(limit=3)}"
         return {"row": failure_row(task, msg), "trace": None}
     finally:
         if timer is not None:
             timer.cancel()
+
+
+def _key(task: dict) -> dict:
+    return {k: task[k] for k in ("point", "planner", "episode")}
+
+
+def infra_result(task: dict, reason: str) -> dict:
+    """An episode that got no result through no fault of its planner (a worker died, a
+    cluster lost it): no row; ``--resume`` computes it."""
+    return {"task": _key(task), "infra": reason[-300:]}
 
 
 def run_tasks(tasks: list[dict]) -> list[dict]:
@@ -228,7 +264,7 @@ class ProcessExecutor:
     def _new_pool(self) -> ProcessPoolExecutor:
         return ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
                                    initializer=init_worker,
-                                   initargs=(self.prebuild, self._markers.name))
+                                   initargs=(self.prebuild, self._markers.name, os.getpid()))
 
     def _timed_out(self, t: dict) -> bool:
         """The task's watchdog killed its worker (it left a marker)."""
@@ -279,14 +315,14 @@ class ProcessExecutor:
                 on_result({"row": failure_row(t, "episode_timeout: a solver call exceeded "
                                                  "run.episode_timeout_s + "
                                                  f"{TIMEOUT_GRACE_S:g} s; worker ended"),
-                           "trace": None})
+                           "trace": None, "worker": worker_fingerprint()})
             if len(lost) == 1 and solo:  # died alone: this task kills its worker
                 t = lost[0]
                 k = (t["point"], t["planner"], t["episode"])
                 deaths[k] = deaths.get(k, 0) + 1
                 if deaths[k] > self.max_retries:
-                    on_result({"row": failure_row(t, "worker process died (retried "
-                                                     f"{self.max_retries}x)"), "trace": None})
+                    on_result(infra_result(t, "its worker process died (retried "
+                                              f"{self.max_retries}x)"))
                 else:
                     suspects.insert(0, t)
             else:
@@ -344,6 +380,17 @@ class DaskExecutor:
                       for a in addrs] if prebuild else []
 
     def run(self, tasks: Iterable[dict], on_result: Callable[[dict], None]) -> None:
+        try:
+            self._run(tasks, on_result)
+        except (CancelledError, OSError) as e:
+            if self._client.status in ("running", "connecting") and not isinstance(
+                    e, CancelledError):
+                raise
+            raise ExecutorError(f"the Dask scheduler was lost ({type(e).__name__}); rows "
+                                "written so far are kept; `mcjax run ... --resume` continues "
+                                "once it is back") from None
+
+    def _run(self, tasks: Iterable[dict], on_result: Callable[[dict], None]) -> None:
         """Tasks go to the cluster ``batch`` at a time (one Dask task runs several episodes:
         the scheduler's per-task cost is paid once per batch); results are the same."""
         from dask.distributed import wait as dask_wait
@@ -370,9 +417,11 @@ class DaskExecutor:
                 group = inflight.pop(f)
                 try:
                     results = f.result()
+                except CancelledError:
+                    raise
                 except Exception as e:  # noqa: BLE001 - e.g. KilledWorker after dask's retries
-                    results = [{"row": failure_row(t, f"dask: {type(e).__name__}: {e}"),
-                                "trace": None} for t in group]
+                    results = [infra_result(t, f"dask: {type(e).__name__}: {e}")
+                               for t in group]
                 f.release()
                 for res in results:
                     on_result(res)

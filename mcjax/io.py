@@ -1,42 +1,50 @@
 """Outputs of a study: Hive-partitioned parquet datasets of episode rows and (optionally)
-per-step traces, and a manifest with full provenance. Every file is written to a temp file
-and renamed; nothing partial is ever left under its final name.
+per-step traces, and a manifest with full provenance (docs/design.md §4.4).
 
 Layout of ``DIR``::
 
     manifest.json                          resolved sweep, inputs by content hash, versions,
-                                           git commit, host, counts, status
+                                           git commit, host, counts, status, output options
     episodes/planner=NAME/part-*.parquet   one row per (point, planner, episode)
+    episodes/planner=NAME/.part-*.sha256   the checksum of each part (sha256 and size)
     steps/planner=NAME/part-*.parquet      with --traces: one row per step, with point and
-                                           episode columns
+                                           episode columns (and their checksums)
     episodes.csv                           with --format csv
+    quarantine/                            parts that failed their checksum and rows outside
+                                           the sweep, set aside (never read, never deleted)
     .mcjax.lock                            held (flock) by the run writing DIR
 
-Safety rules (each a precondition checked before anything is touched):
+The rules (each a precondition checked before anything is touched):
 
-- a directory mcjax did not write (no manifest.json) is never resumed, overwritten or
-  written into; a non-empty one is refused;
-- one run per directory at a time: an exclusive lock on ``DIR/.mcjax.lock`` for the whole
-  run, naming the holder's pid and host; a stale lock left by a dead run is taken over
-  and reported;
-- ``--overwrite`` builds the new output beside the old one (``.DIR.mcjax-new``) and swaps
-  them only when the run completes (an atomic exchange where the OS has one); an
-  interrupted or failed overwrite leaves the old output as it was. Files in DIR that mcjax
-  did not write are carried over into the new output;
-- ``--resume`` continues only the same sweep with the same inputs (every input file by
-  content hash, and mcjax's own code), and recomputes the rows of an unreadable part file,
-  which it sets aside as ``*.corrupt``.
+- mcjax deletes, moves or truncates only entries it created and named itself. ``--out`` is
+  resolved (symbolic links, ``..``) before anything is named; a directory mcjax did not
+  write (no manifest) is never resumed, overwritten or written into.
+- one run per directory at a time: an exclusive lock on ``DIR/.mcjax.lock`` (opened without
+  following links, a regular file only) naming the holder's pid and host; a stale lock left
+  by a dead run is taken over and reported.
+- ``--overwrite`` builds the new output beside the old one (``.DIR.mcjax-new``, never
+  inside it) and, once complete, swaps mcjax's own entries only: the old ones move into the
+  staging folder (the manifest first, so DIR is never a mix of two runs), the new ones into
+  DIR (the manifest last). The user's entries in DIR are never moved. A journal in the
+  staging folder lets the next run finish a swap that a kill interrupted; a staging folder
+  left by a killed build is reported and removed by the next ``--overwrite`` only when it
+  holds nothing but mcjax's own files.
+- every byte read back is verified: each parquet file has a checksum recorded when it was
+  written (before it got its final name) and checked when it is read; a part that fails is
+  named in one line, and ``--resume`` sets it aside in ``quarantine/`` and recomputes its
+  rows.
+- every file is written to a temp file (``.NAME.mcjax-*.tmp``) and renamed; nothing partial
+  is ever left under its final name, and only those temp names are cleaned up.
 
-Resume: completed (point, planner, episode) keys are read back from the parts; when a run
-completes, each planner's episode parts are compacted into one file sorted by (point,
-episode), so an interrupted-then-resumed run ends with the same dataset as an uninterrupted
-one; trace parts are merged into one file per planner.
+Resume: completed (point, planner, episode) keys are read back from the verified parts;
+when a run completes, each planner's episode parts are compacted into one file sorted by
+(point, episode), so an interrupted-then-resumed run ends with the same dataset as an
+uninterrupted one; trace parts are merged into one file per planner.
 """
 
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import errno
 import functools
 import hashlib
@@ -44,8 +52,9 @@ import json
 import logging
 import os
 import platform
-import shutil
+import re
 import socket
+import stat
 import subprocess
 import tempfile
 import time
@@ -55,41 +64,66 @@ from typing import Any
 
 import pandas as pd
 
-__all__ = ["OutputDir", "OutputError", "load", "load_traces", "provenance", "atomic_write",
-           "file_sha256", "code_fingerprint", "read_manifest", "MANIFEST"]
+__all__ = ["OutputDir", "OutputError", "CorruptFile", "load", "load_traces", "provenance",
+           "atomic_write", "file_sha256", "code_fingerprint", "read_manifest", "leftovers",
+           "MANIFEST", "FORMAT", "DEPENDENCIES"]
 
 log = logging.getLogger("mcjax")
 
 KEY = ["point", "planner", "episode"]
 MANIFEST = "manifest.json"
 LOCK = ".mcjax.lock"
+QUARANTINE = "quarantine"
+FORMAT = 2  # 2: every parquet file has a checksum; 1 (no "format" key): none
 COMPACT_PART = "part-0000000000.parquet"  # sorts first: its rows win over duplicates
-# what a run writes into DIR; anything else there is the user's and is never removed
-OWN_ENTRIES = {MANIFEST, "episodes", "steps", "episodes.csv", "summary.png", LOCK}
+TMP_TAG = ".mcjax-"  # atomic_write's temp files are named .NAME.mcjax-XXXXXXXX.tmp
+SWAP_JOURNAL = ".mcjax-swap"  # in a staging folder: the swap into DIR is under way
+OLD = ".mcjax-old"  # in a staging folder: the old output's entries, removed after the swap
+# what a run writes into DIR; anything else there is the user's and is never touched
+OWN_ENTRIES = {MANIFEST, "episodes", "steps", "episodes.csv", "summary.png", QUARANTINE, LOCK}
+DATASETS = ("episodes", "steps")
+# the packages whose versions shape the results: a resume refuses to mix them
+DEPENDENCIES = ("mcjax", "python", "jax", "jaxlib", "casadi", "numpy", "scipy", "pandas",
+                "pyarrow", "osqp", "qpsolvers", "daqp")
 
 
 class OutputError(RuntimeError):
     """A problem with the output directory (exists, unwritable, not a study, in use)."""
 
 
+class CorruptFile(OutputError):
+    """A file mcjax wrote that fails its checksum or cannot be parsed."""
+
+    def __init__(self, path: Path, reason: str):
+        self.path, self.reason = Path(path), reason
+        super().__init__(f"{str(path)!r}: {reason}; `mcjax run ... --resume` sets it aside "
+                         "and recomputes its rows")
+
+
 def _umask() -> int:
-    m = os.umask(0)
-    os.umask(m)
-    return m
+    """The process umask, read without changing it (another thread may create files)."""
+    with contextlib.suppress(OSError, ValueError):
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    return 0o022
 
 
 _UMASK = _umask()
 
 
-def atomic_write(path: Path, write) -> None:
-    """Call ``write(tmp_path)`` then rename onto ``path``; nothing partial is left behind."""
+def atomic_write(path: Path, write, before_rename=None) -> None:
+    """Call ``write(tmp_path)``, then ``before_rename(tmp_path)`` if given, then rename onto
+    ``path``; nothing partial is left behind under ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}{TMP_TAG}", suffix=".tmp")
     os.close(fd)
     try:
         write(tmp)
         os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp creates 0600; give the usual permissions
+        if before_rename is not None:
+            before_rename(tmp)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -140,45 +174,166 @@ def _git_commit() -> str | None:
         return None
 
 
-def provenance() -> dict[str, Any]:
-    """Versions and host facts (no JAX import here: workers never need it)."""
+@functools.cache
+def versions() -> dict[str, str | None]:
+    """The versions of :data:`DEPENDENCIES` in this process (no import of any of them)."""
     import importlib.metadata as md
 
     def ver(pkg):
+        if pkg == "python":
+            return platform.python_version()
         try:
             return md.version(pkg)
         except md.PackageNotFoundError:
             return None
 
-    return {
-        "mcjax": ver("mcjax"), "git_commit": _git_commit(), "code_sha256": code_fingerprint(),
-        "python": platform.python_version(), "jax": ver("jax"), "casadi": ver("casadi"),
-        "numpy": ver("numpy"), "pandas": ver("pandas"), "pyarrow": ver("pyarrow"),
-        "host": socket.gethostname(), "platform": platform.platform(),
-    }
+    return {p: ver(p) for p in DEPENDENCIES}
+
+
+@functools.cache
+def worker_fingerprint() -> str:
+    """What a worker computes with: mcjax's code and the dependency versions, hashed. Every
+    result carries it, so that rows of a worker running other code are never mixed in."""
+    h = hashlib.sha256(code_fingerprint().encode())
+    h.update(json.dumps(versions(), sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def provenance() -> dict[str, Any]:
+    """Versions and host facts (no JAX import here: workers never need it)."""
+    return {**versions(), "git_commit": _git_commit(), "code_sha256": code_fingerprint(),
+            "host": socket.gethostname(), "platform": platform.platform()}
+
+
+# the manifest's fields that mcjax reads back, with their types
+_MANIFEST_TYPES = {"sweep": dict, "points": list, "status": str, "counts": dict,
+                   "inputs": dict, "format": int, "options": dict}
 
 
 def read_manifest(root: str | Path) -> dict[str, Any] | None:
-    """The manifest of an output directory, None if it has none."""
+    """The manifest of an output directory, None if it has none; an unreadable or invalid
+    one is an :class:`OutputError` that says what to do."""
     p = Path(root) / MANIFEST
     if not p.is_file():
         return None
+    way = ("if this is an mcjax output, restore manifest.json from a copy; otherwise choose "
+           "another --out")
     try:
         data = json.loads(p.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise OutputError(f"{str(p)!r}: unreadable manifest ({e})") from None
+        raise OutputError(f"{str(p)!r}: unreadable manifest ({type(e).__name__}); {way}"
+                          ) from None
     if not isinstance(data, dict) or "sweep" not in data:
-        raise OutputError(f"{str(p)!r}: not an mcjax manifest")
+        raise OutputError(f"{str(p)!r}: not an mcjax manifest; {way}")
+    for k, t in _MANIFEST_TYPES.items():
+        if k in data and not isinstance(data[k], t) or (t is int and isinstance(data.get(k),
+                                                                                bool)):
+            raise OutputError(f"{str(p)!r}: invalid manifest ({k} = "
+                              f"{str(data[k])[:40]!r} is not a {t.__name__}); {way}")
     return data
+
+
+# ----------------------------------------------------------------------------- checksums
+
+
+def _sidecar(path: Path) -> Path:
+    return path.with_name(f".{path.name}.sha256")
+
+
+def _digest_bytes(data: bytes) -> str:
+    return f"{hashlib.sha256(data).hexdigest()} {len(data)}"
+
+
+def _digest_file(path: str | Path) -> str:
+    return f"{file_sha256(path)} {os.path.getsize(path)}"
+
+
+_DIGEST = re.compile(r"[0-9a-f]{64} [0-9]+")
+
+
+def _accepted(path: Path) -> set[str] | None:
+    """The digests a file may have (None: no checksum file)."""
+    side = _sidecar(path)
+    try:
+        text = side.read_text()
+    except FileNotFoundError:
+        return None
+    except (OSError, UnicodeDecodeError):
+        return set()
+    return {ln for ln in text.splitlines() if _DIGEST.fullmatch(ln)}
+
+
+def _write_checked(path: Path, write) -> None:
+    """Write ``path`` atomically with its checksum. The checksum file names both the old and
+    the new digest while the file is renamed into place, then the new one only: a kill at
+    any point leaves a file that matches its checksum file."""
+    def record(tmp):
+        new = _digest_file(tmp)
+        old = _accepted(path) if path.exists() else None
+        keep = sorted((old or set()) | {new})
+        atomic_write(_sidecar(path), lambda t: Path(t).write_text("\n".join(keep) + "\n"))
+        record.new = new
+
+    atomic_write(path, write, before_rename=record)
+    atomic_write(_sidecar(path), lambda t: Path(t).write_text(record.new + "\n"))
+
+
+def _verify_bytes(path: Path, data: bytes) -> None:
+    ok = _accepted(path)
+    if ok is None:
+        raise CorruptFile(path, "no checksum recorded (not written completely by mcjax)")
+    if _digest_bytes(data) not in ok:
+        raise CorruptFile(path, "fails its checksum (the file changed after mcjax wrote it)")
+
+
+def verify_file(path: Path) -> None:
+    """Check a file against its checksum without reading it into memory."""
+    ok = _accepted(path)
+    if ok is None:
+        raise CorruptFile(path, "no checksum recorded (not written completely by mcjax)")
+    if _digest_file(path) not in ok:
+        raise CorruptFile(path, "fails its checksum (the file changed after mcjax wrote it)")
+
+
+def _read_table(path: Path, verify: bool, columns: list[str] | None = None):
+    """A parquet file as a pyarrow Table, verified first."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    data = path.read_bytes()
+    if verify:
+        _verify_bytes(path, data)
+    try:
+        return pq.read_table(pa.BufferReader(data), columns=columns)
+    except Exception as e:  # noqa: BLE001 - pyarrow raises several kinds
+        raise CorruptFile(path, f"unreadable part file ({type(e).__name__})") from None
+
+
+def _legacy_note(root: Path) -> None:
+    log.warning("%s: written by an older mcjax without checksums; read unverified", root)
+
+
+def _verifies(root: Path, manifest: dict | None) -> bool:
+    """Whether the parquet files under ``root`` carry checksums (format 2)."""
+    if manifest is not None:
+        return int(manifest.get("format", 1)) >= FORMAT
+    return any(root.glob("*/planner=*/.part-*.sha256"))
 
 
 # ----------------------------------------------------------------------------- locking
 
 
+def _printable(raw: bytes, limit: int = 160) -> str:
+    text = raw[:limit].decode(errors="replace")
+    text = "".join(c if c.isprintable() else "?" for c in text.strip())
+    return (text + ("…" if len(raw) > limit else "")) or "unknown"
+
+
 class DirLock:
     """An exclusive ``flock`` on ``DIR/.mcjax.lock`` holding the holder's pid, host and start
     time. The OS releases it when the holder dies; the text it leaves behind then marks the
-    lock as stale. The file is never unlinked (that would race with a waiting run)."""
+    lock as stale. The file is opened without following a symbolic link and must be a
+    regular file; it is never unlinked while a run may wait on it."""
 
     def __init__(self, root: Path):
         self.path = Path(root) / LOCK
@@ -188,18 +343,30 @@ class DirLock:
     def acquire(self, what: str) -> None:
         import fcntl
 
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666 & ~_UMASK)
+        flags = os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC
+        try:
+            fd = os.open(self.path, flags, 0o666 & ~_UMASK)
+        except OSError as e:
+            kind = {errno.ELOOP: "is a symbolic link", errno.EISDIR: "is a directory"}.get(
+                e.errno, f"cannot be opened ({e.strerror})")
+            raise OutputError(f"{what}: its lock file {str(self.path)!r} {kind}; mcjax never "
+                              "follows or replaces it (remove it yourself if no mcjax run "
+                              "uses the directory)") from None
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            os.close(fd)
+            raise OutputError(f"{what}: its lock file {str(self.path)!r} is not a regular "
+                              "file; mcjax never replaces it (remove it yourself)")
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as e:
-            holder = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "unknown"
+            holder = _printable(os.pread(fd, 4096, 0))
             os.close(fd)
             if e.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
                 raise OutputError(f"{what}: in use by another mcjax run ({holder}); one run "
                                   "per output directory at a time") from None
             raise OutputError(f"{what}: cannot lock ({e.strerror})") from None
-        old = os.pread(fd, 4096, 0).decode(errors="replace").strip()
-        self.stale = old or None
+        old = os.pread(fd, 4096, 0)
+        self.stale = _printable(old) if old.strip() else None
         text = (f"pid {os.getpid()} on host {socket.gethostname()}, since "
                 f"{datetime.now(UTC).isoformat(timespec='seconds')}\n").encode()
         os.ftruncate(fd, 0)
@@ -218,22 +385,105 @@ class DirLock:
         self.fd = None
 
 
-def _exchange(a: Path, b: Path) -> None:
-    """Swap two directories: atomically with renameat2(RENAME_EXCHANGE) on Linux, else by
-    two renames (a crash between them leaves both under their temporary names)."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        fn = libc.renameat2
-    except (OSError, AttributeError):
-        fn = None
-    if fn is not None:
-        at_fdcwd, rename_exchange = -100, 2
-        if fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
-            return
-    tmp = a.with_name(a.name + ".mcjax-swap")
-    os.rename(a, tmp)
-    os.rename(b, a)
-    os.rename(tmp, b)
+# ----------------------------------------------------------------------------- own entries
+
+_PART = re.compile(r"part-[0-9]+\.parquet")
+_OWN_TMP = re.compile(r"\..+" + re.escape(TMP_TAG) + r".+\.tmp")
+_QUARANTINED = re.compile(r"\.?(part|outside-sweep)-[0-9]+\.parquet(~[0-9]+)?(\.sha256)?")
+_LEGACY_TMP = re.compile(r"\.part-[0-9]+\.parquet\..+\.tmp|part-[0-9]+\.parquet\.corrupt")
+
+
+def _own_file_in_dataset(name: str) -> bool:
+    """A file mcjax writes into ``episodes/planner=X/`` or ``steps/planner=X/``."""
+    return bool(_PART.fullmatch(name) or (name.startswith(".") and name.endswith(".sha256")
+                                          and _PART.fullmatch(name[1:-7]))
+                or _OWN_TMP.fullmatch(name) or _LEGACY_TMP.fullmatch(name))
+
+
+def _walk_own(root: Path, top_level: bool = True):
+    """Split what is under an output (or staging) folder ``root`` into mcjax's own files and
+    directories (deepest first) and entries mcjax did not write."""
+    own, dirs, foreign = [], [], []
+
+    def dataset(d: Path) -> None:
+        for sub in sorted(d.iterdir()):
+            if sub.is_dir() and not sub.is_symlink() and sub.name.startswith("planner="):
+                for f in sorted(sub.iterdir()):
+                    (own if f.is_file() and not f.is_symlink() and _own_file_in_dataset(f.name)
+                     else foreign).append(f)
+                dirs.append(sub)
+            else:
+                foreign.append(sub)
+        dirs.append(d)
+
+    for e in sorted(root.iterdir()):
+        name = e.name
+        if e.is_symlink():
+            foreign.append(e)
+        elif e.is_dir() and name in DATASETS:
+            dataset(e)
+        elif e.is_dir() and name == QUARANTINE:
+            for sub in sorted(e.rglob("*"), reverse=True):
+                if sub.is_dir() and not sub.is_symlink():
+                    dirs.append(sub)
+                else:
+                    (own if sub.is_file() and not sub.is_symlink()
+                     and (_QUARANTINED.fullmatch(sub.name) or _OWN_TMP.fullmatch(sub.name))
+                     else foreign).append(sub)
+            dirs.append(e)
+        elif e.is_dir() and name == OLD and top_level:
+            o, d, f = _walk_own(e, top_level=False)
+            own += o
+            dirs += d + [e]
+            foreign += f
+        elif e.is_file() and (name in OWN_ENTRIES or name == SWAP_JOURNAL
+                              or _OWN_TMP.fullmatch(name)):
+            own.append(e)
+        else:
+            foreign.append(e)
+    return own, dirs, foreign
+
+
+def _remove_own(root: Path) -> list[Path]:
+    """Remove mcjax's own files under ``root`` and the folders left empty, ``root`` too;
+    entries mcjax did not write stay where they are and are returned."""
+    own, dirs, foreign = _walk_own(root)
+    for f in own:
+        f.unlink(missing_ok=True)
+    for d in [*dirs, root]:
+        with contextlib.suppress(OSError):
+            d.rmdir()  # only empty ones: a foreign entry keeps its folder
+    return foreign
+
+
+def leftovers(root: str | Path) -> list[str]:
+    """One line per leftover of an interrupted ``--overwrite`` beside ``root``."""
+    r = Path(os.path.realpath(root))
+    st = r.parent / f".{r.name}.mcjax-new"
+    if not st.is_dir() or st.is_symlink():
+        return []
+    foreign = _walk_own(st)[2]
+    if (st / SWAP_JOURNAL).exists():
+        return [f"note: {str(st)!r} holds a complete new output whose swap into {str(r)!r} "
+                "was interrupted; the next `mcjax run` on this directory finishes it"]
+    if foreign:
+        return [f"note: {str(st)!r} is left from an interrupted --overwrite and holds entries "
+                f"mcjax did not write (e.g. {foreign[0].name!r}); remove it yourself"]
+    return [f"note: {str(st)!r} is left from an interrupted --overwrite (mcjax's own files "
+            f"only); the next `mcjax run --overwrite` of {str(r)!r} removes it, or remove it "
+            "yourself"]
+
+
+def _resolve_out(given: str | Path) -> Path:
+    """``--out`` with symbolic links and ``..`` resolved, before anything is named."""
+    p = Path(given).expanduser()
+    if p.is_symlink() and not p.exists():
+        raise OutputError(f"--out {str(given)!r}: a symbolic link to a missing directory "
+                          f"({os.readlink(p)!r}); mcjax does not create the target of a link")
+    r = Path(os.path.realpath(p))
+    if r.parent == r:
+        raise OutputError(f"--out {str(given)!r}: the file system root cannot be an output")
+    return r
 
 
 # ----------------------------------------------------------------------------- output dir
@@ -249,14 +499,23 @@ class OutputDir:
     """
 
     def __init__(self, root: str | Path, resume: bool = False, overwrite: bool = False):
-        self.root = Path(root)
+        self.given = str(root)
+        self.root = _resolve_out(root)
         self.resume, self.overwrite = resume, overwrite
         self.work = self.root
         self._locks: list[DirLock] = []
         self._created = False
         self._fresh = True  # DIR empty or absent before this run
+        self._pending_swap = False  # an earlier overwrite's complete output waits beside DIR
+        self.verify = True
         self._part = int(time.time() * 1e3) % 10**10
         self._trace_parts = 0
+
+    @property
+    def label(self) -> str:
+        """``--out`` as given, and where it resolves to when that differs."""
+        same = os.path.abspath(self.given) == str(self.root)
+        return repr(self.given) if same else f"{self.given!r} (= {str(self.root)!r})"
 
     @property
     def episodes_dir(self) -> Path:
@@ -273,81 +532,123 @@ class OutputDir:
     # ------------------------------------------------------------------ preconditions
     def check(self) -> dict[str, Any] | None:
         """Every precondition of this run; returns the existing manifest (resume) or None."""
-        r = self.root
+        r, st = self.root, self.staging
         if self.resume and self.overwrite:
             raise OutputError("--resume and --overwrite: choose one")
         if r.exists() and not r.is_dir():
-            raise OutputError(f"--out {str(r)!r}: exists and is not a directory")
+            raise OutputError(f"--out {self.label}: exists and is not a directory")
+        self._pending_swap = (st.is_dir() and not st.is_symlink()
+                              and (st / SWAP_JOURNAL).is_file())
         entries = [p.name for p in r.iterdir()] if r.is_dir() else []
-        self._fresh = not [e for e in entries if e != LOCK]
+        self._fresh = not [e for e in entries if e != LOCK] and not self._pending_swap
+        if self.resume and self._fresh:
+            raise OutputError(f"--resume {self.label}: "
+                              f"{'is empty' if r.is_dir() else 'does not exist'}; there is "
+                              "nothing to resume (run without --resume)")
         manifest = None
         if not self._fresh:
             manifest = read_manifest(r)
+            if manifest is None and self._pending_swap:
+                manifest = read_manifest(st)
             if manifest is None:
                 raise OutputError(
-                    f"--out {str(r)!r}: exists, is not empty and is not an mcjax output "
+                    f"--out {self.label}: exists, is not empty and is not an mcjax output "
                     f"(no {MANIFEST}); mcjax never writes into it (choose another --out)")
             if not (self.resume or self.overwrite):
-                raise OutputError(f"--out {str(r)!r}: exists and is not empty (use --resume "
+                raise OutputError(f"--out {self.label}: exists and is not empty (use --resume "
                                   "to continue it or --overwrite to replace it)")
+            self.verify = _verifies(r, manifest)
         check_writable(r / ".probe" if r.is_dir() else r, "--out")
+        if st.exists() and (st.is_symlink() or not st.is_dir()):
+            raise OutputError(f"{str(st)!r}: exists and is not mcjax's staging directory "
+                              "(remove it yourself)")
         if self.overwrite and not self._fresh:
-            check_writable(self.staging, "--out (the new output is built beside the old one)")
-            if self.staging.exists() and read_manifest(self.staging) is None and any(
-                    p.name != LOCK for p in self.staging.iterdir()):
-                raise OutputError(f"{str(self.staging)!r}: exists and is not mcjax's staging "
-                                  "directory (remove it yourself)")
+            check_writable(st / ".probe" if st.is_dir() else st,
+                           "--out (the new output is built beside the old one)")
+            if st.is_dir() and not self._pending_swap:
+                foreign = _walk_own(st)[2]
+                if foreign:
+                    raise OutputError(
+                        f"{str(st)!r}: left from an interrupted --overwrite, it holds entries "
+                        f"mcjax did not write (e.g. {foreign[0].name!r}); move them or remove "
+                        "it yourself")
+        elif st.is_dir() and not self._pending_swap:
+            for line in leftovers(r):
+                log.warning(line.removeprefix("note: "))
         return manifest if self.resume else None
 
     # ------------------------------------------------------------------ life cycle
     def open(self) -> None:
-        """Lock DIR, prepare the directory the rows go to."""
+        """Lock DIR, finish an interrupted swap, prepare the directory the rows go to."""
         self._created = not self.root.exists()
         self.root.mkdir(parents=True, exist_ok=True)
-        self._lock(self.root, f"--out {str(self.root)!r}")
+        self._lock(self.root, f"--out {self.label}")
+        st = self.staging
+        if self._pending_swap:
+            lock = self._lock(st, repr(str(st)))
+            _complete_swap(self.root, st)
+            log.warning("--out %s: finished the swap of an --overwrite that was interrupted "
+                        "(its new output was complete)", self.label)
+            lock.release()
+            self._locks.remove(lock)
         if self.overwrite and not self._fresh:
-            st = self.staging
-            if st.exists():  # left by an interrupted overwrite: mcjax's own, unlocked
-                self._lock(st, f"{str(st)!r}")
-                shutil.rmtree(st)
+            if st.exists():  # left by an interrupted overwrite: mcjax's own files only
+                lock = self._lock(st, repr(str(st)))
+                foreign = _remove_own(st)
+                lock.release()
+                self._locks.remove(lock)
+                if foreign:
+                    raise OutputError(f"{str(st)!r}: holds entries mcjax did not write (e.g. "
+                                      f"{foreign[0].name!r}); move them or remove it yourself")
+                log.warning("removed %r, left from an interrupted --overwrite (mcjax's own "
+                            "files only)", str(st))
             st.mkdir()
-            self._lock(st, f"{str(st)!r}")
+            self._lock(st, repr(str(st)))
             self.work = st
-        for stale in self.work.rglob(".*.tmp"):  # a write interrupted by a kill
-            stale.unlink()
+        self._remove_stale_tmp()
 
-    def _lock(self, d: Path, what: str) -> None:
+    def _remove_stale_tmp(self) -> None:
+        """Temp files of a write that a kill interrupted: mcjax's own names, in its own
+        folders only."""
+        folders = [self.work] + [d for ds in DATASETS for d in (self.work / ds).glob("planner=*")
+                                 if d.is_dir() and not d.is_symlink()]
+        for d in folders:
+            for f in d.iterdir():
+                if f.is_file() and not f.is_symlink() and _OWN_TMP.fullmatch(f.name):
+                    f.unlink()
+
+    def _lock(self, d: Path, what: str) -> DirLock:
         lock = DirLock(d)
         lock.acquire(what)
         if lock.stale:
             log.warning("%s: took over a stale lock (%s; that run ended without releasing "
                         "it)", what, lock.stale)
         self._locks.append(lock)
+        return lock
 
     def finish(self) -> None:
-        """The run completed: an overwrite swaps the new output in, carrying over any file
-        mcjax did not write, and removes the old one."""
+        """The run completed: an overwrite swaps its new output in (mcjax's own entries
+        only) and removes the old one."""
         if self.work != self.root:
-            for p in self.root.iterdir():
-                if p.name not in OWN_ENTRIES and not (self.work / p.name).exists():
-                    os.rename(p, self.work / p.name)
-            _exchange(self.root, self.work)
-            shutil.rmtree(self.work)  # the old output, now under the staging name
+            atomic_write(self.work / SWAP_JOURNAL, lambda t: Path(t).write_text("2\n"))
+            _complete_swap(self.root, self.work)
             self.work = self.root
 
     def abort(self, wrote_rows: bool) -> None:
         """A run that failed or was interrupted: an overwrite's staging directory is removed
         (DIR stays as it was); a fresh DIR without rows is removed again."""
         if self.work != self.root:
-            shutil.rmtree(self.work, ignore_errors=True)
+            for f in _remove_own(self.work):
+                log.warning("kept %s: not written by mcjax", f)
             self.work = self.root
-        elif self._fresh and not wrote_rows:
-            for name in (MANIFEST, "episodes", "steps"):
-                p = self.root / name
-                if p.is_dir():
-                    shutil.rmtree(p, ignore_errors=True)
-                elif p.exists():
-                    p.unlink()
+        elif self._fresh and not wrote_rows:  # everything of mcjax's in DIR is this run's
+            own, dirs, _ = _walk_own(self.root)
+            for f in own:
+                if f.name != LOCK or f.parent != self.root:
+                    f.unlink(missing_ok=True)
+            for d in dirs:
+                with contextlib.suppress(OSError):
+                    d.rmdir()
             if self._created:
                 self.close()
                 with contextlib.suppress(OSError):
@@ -368,14 +669,59 @@ class OutputDir:
         atomic_write(self.work / MANIFEST, lambda t: Path(t).write_text(text))
 
     # ------------------------------------------------------------------ episodes
-    def done_keys(self) -> set[tuple[int, str, int]]:
-        """Keys of the rows already written; an unreadable part is set aside (renamed to
-        ``*.corrupt``) and its rows are recomputed."""
-        df = _read_parts(self.episodes_dir, on_bad="quarantine")
+    def done_keys(self, expected: set[tuple[int, str, int]] | None = None,
+                  traces: bool = False) -> set[tuple[int, str, int]]:
+        """Keys of the rows already written and verified (within ``expected``; with
+        ``traces`` only those whose trace is there too). A part that fails its checksum or
+        cannot be read is set aside in ``quarantine/`` and its rows are recomputed."""
+        df = self._read(self.episodes_dir, quarantine=True)
         if df.empty:
             return set()
-        return set(zip(df["point"].astype(int), df["planner"].astype(str),
-                       df["episode"].astype(int), strict=True))
+        keys = row_keys(df)
+        if expected is not None:
+            outside = keys - expected
+            if outside:
+                log.warning("--out %s: %d rows lie outside the sweep (e.g. %s); they are set "
+                            "aside when the run completes", self.label, len(outside),
+                            sorted(outside)[0])
+            keys &= expected
+        if traces:  # an episode whose trace is lost is recomputed; a failed one has none
+            failed = row_keys(df[df["failed"].astype(bool)]) if "failed" in df else set()
+            keys &= self._trace_keys() | failed
+        return keys
+
+    def _trace_keys(self) -> set[tuple[int, str, int]]:
+        out: set[tuple[int, str, int]] = set()
+        for p in sorted(self.steps_dir.glob("planner=*/part-*.parquet")):
+            try:
+                t = _read_table(p, self.verify, columns=["point", "episode"])
+            except CorruptFile as e:
+                self._quarantine(p, e.reason)
+                continue
+            planner = p.parent.name.split("=", 1)[1]
+            out.update((int(a), planner, int(b)) for a, b in
+                       zip(t["point"].to_pylist(), t["episode"].to_pylist(), strict=True))
+        return out
+
+    def _quarantine(self, p: Path, reason: str) -> None:
+        rel = p.relative_to(self.work)
+        dest = self.work / QUARANTINE / rel
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        n = 1
+        while dest.exists():
+            dest = dest.with_name(f"{rel.name}~{n}")
+            n += 1
+        os.rename(p, dest)
+        side = _sidecar(p)
+        if side.exists():
+            os.rename(side, dest.with_name(f".{dest.name}.sha256"))
+        log.warning("%s: %s; set aside in %s, its rows are recomputed", p, reason,
+                    dest.relative_to(self.work))
+
+    def _read(self, d: Path, quarantine: bool = False) -> pd.DataFrame:
+        if quarantine:
+            return _read_parts(d, self.verify, on_bad=self._quarantine)
+        return _read_parts(d, self.verify)
 
     def write_rows(self, rows: list[dict[str, Any]], metadata: dict[str, str],
                    traces: list[pd.DataFrame] | None = None) -> None:
@@ -399,14 +745,26 @@ class OutputDir:
             _write_parquet(part.drop(columns=["planner"]), path, metadata)
 
     def read_episodes(self) -> pd.DataFrame:
-        return _read_parts(self.episodes_dir)
+        return self._read(self.episodes_dir)
 
-    def compact(self, metadata: dict[str, str]) -> pd.DataFrame:
+    def compact(self, metadata: dict[str, str],
+                expected: set[tuple[int, str, int]] | None = None) -> pd.DataFrame:
         """One sorted file per planner (the reader has dropped duplicate keys already), and
-        the trace parts merged into one file per planner."""
+        the trace parts merged into one file per planner. Rows outside ``expected`` are set
+        aside in ``quarantine/``."""
         df = self.read_episodes()
         if df.empty:
             return df
+        if expected is not None:
+            inside = pd.Series([k in expected for k in _key_list(df)], index=df.index)
+            if not inside.all():
+                bad = df[~inside]
+                self._part += 1
+                path = self.work / QUARANTINE / f"outside-sweep-{self._part:010d}.parquet"
+                _write_parquet(bad, path, metadata)
+                log.warning("--out %s: %d rows outside the sweep set aside in %s", self.label,
+                            len(bad), path.relative_to(self.work))
+                df = df[inside]
         df = df.sort_values(KEY, kind="stable").reset_index(drop=True)
         for planner, part in df.groupby("planner", sort=True):
             d = self.episodes_dir / f"planner={planner}"
@@ -419,12 +777,46 @@ class OutputDir:
             for p in d.glob("part-*.parquet"):
                 if p != target:
                     p.unlink()
+                    _sidecar(p).unlink(missing_ok=True)
         for d in sorted(self.steps_dir.glob("planner=*")):
-            _merge_trace_parts(d, metadata)
+            _merge_trace_parts(d, metadata, self.verify)
         return load(self.work)
 
     def write_csv(self, df: pd.DataFrame) -> None:
         atomic_write(self.work / "episodes.csv", lambda t: df.to_csv(t, index=False))
+
+
+def _key_list(df: pd.DataFrame) -> list[tuple[int, str, int]]:
+    return list(zip(df["point"].astype(int), df["planner"].astype(str),
+                    df["episode"].astype(int), strict=True))
+
+
+def row_keys(df: pd.DataFrame) -> set[tuple[int, str, int]]:
+    """The (point, planner, episode) keys of episode rows."""
+    return set(_key_list(df))
+
+
+def _complete_swap(root: Path, staging: Path) -> None:
+    """Swap a complete new output (in ``staging``) into ``root``, mcjax's entries only, in
+    two journalled phases so that a kill at any point can be finished by the next run:
+    2: the old entries move into ``staging/.mcjax-old`` (the manifest first: from then on
+    ``root`` is no readable output, never a mix of two runs); 3: the new entries move into
+    ``root`` (the manifest last). Then the staging folder (mcjax's files only) is removed."""
+    journal = staging / SWAP_JOURNAL
+    old = staging / OLD
+    if journal.read_text().strip() == "2":
+        old.mkdir(exist_ok=True)
+        names = sorted((n for n in OWN_ENTRIES - {LOCK} if (root / n).exists()
+                        and not (root / n).is_symlink()), key=lambda n: n != MANIFEST)
+        for n in names:
+            os.rename(root / n, old / n)
+        atomic_write(journal, lambda t: Path(t).write_text("3\n"))
+    new = sorted((n for n in OWN_ENTRIES - {LOCK} if (staging / n).exists()),
+                 key=lambda n: n == MANIFEST)
+    for n in new:
+        os.rename(staging / n, root / n)
+    for f in _remove_own(staging):
+        log.warning("kept %s: not written by mcjax", f)
 
 
 def _write_parquet(df: pd.DataFrame, path: Path, metadata: dict[str, str]) -> None:
@@ -435,10 +827,10 @@ def _write_parquet(df: pd.DataFrame, path: Path, metadata: dict[str, str]) -> No
     meta = dict(table.schema.metadata or {})
     meta.update({k.encode(): v.encode() for k, v in metadata.items()})
     table = table.replace_schema_metadata(meta)
-    atomic_write(path, lambda t: pq.write_table(table, t))
+    _write_checked(path, lambda t: pq.write_table(table, t, write_page_checksum=True))
 
 
-def _merge_trace_parts(d: Path, metadata: dict[str, str]) -> None:
+def _merge_trace_parts(d: Path, metadata: dict[str, str], verify: bool = True) -> None:
     """Stream a planner's trace parts into one file (one part in memory at a time), keeping
     the first copy of an episode written twice (a resume after a kill between a trace part
     and its episode rows)."""
@@ -452,16 +844,23 @@ def _merge_trace_parts(d: Path, metadata: dict[str, str]) -> None:
     seen: set[tuple[int, int]] = set()
     # one schema for all parts: a column that was all-null in one part has another type in
     # the next (permissive promotion: null -> bool, int -> float, ...)
-    schemas = [pq.read_schema(p).remove_metadata() for p in parts]
+    schemas = []
+    for p in parts:
+        if verify:
+            verify_file(p)
+        try:
+            schemas.append(pq.read_schema(p).remove_metadata())
+        except Exception as e:  # noqa: BLE001 - pyarrow raises several kinds
+            raise CorruptFile(p, f"unreadable part file ({type(e).__name__})") from None
     schema = pa.unify_schemas(schemas, promote_options="permissive")
     names = schema.names
     meta = {k.encode(): v.encode() for k, v in metadata.items()}
     schema = schema.with_metadata(meta)
 
     def write(tmp):
-        with pq.ParquetWriter(tmp, schema) as writer:
+        with pq.ParquetWriter(tmp, schema, write_page_checksum=True) as writer:
             for p in parts:
-                t = pq.read_table(p)
+                t = _read_table(p, verify)
                 keys = list(zip(t["point"].to_pylist(), t["episode"].to_pylist(), strict=True))
                 new = {k for k in set(keys) if k not in seen}
                 keep = pa.array([k in new for k in keys])
@@ -473,31 +872,29 @@ def _merge_trace_parts(d: Path, metadata: dict[str, str]) -> None:
                 t = t.select(names)
                 writer.write_table(t.cast(schema.remove_metadata()).replace_schema_metadata(meta))
 
-    atomic_write(target, write)
+    _write_checked(target, write)
     for p in parts:
         if p != target:
             p.unlink()
+            _sidecar(p).unlink(missing_ok=True)
 
 
-def _read_parts(episodes_dir: Path, on_bad: str = "raise") -> pd.DataFrame:
-    """All part files of the Hive-partitioned dataset, with the ``planner`` column back.
+def _read_parts(episodes_dir: Path, verify: bool = True, on_bad=None) -> pd.DataFrame:
+    """All part files of the Hive-partitioned dataset, verified, with the ``planner`` column
+    back.
 
-    An unreadable part (a truncated file) raises :class:`OutputError` naming it, or with
-    ``on_bad = "quarantine"`` is renamed to ``*.corrupt`` so that its rows are recomputed.
+    A part that fails its checksum or cannot be parsed raises :class:`CorruptFile` naming
+    it, or, with ``on_bad(path, reason)`` given, is handed to it (set aside) and skipped.
     """
     frames = []
     for p in sorted(episodes_dir.glob("planner=*/part-*.parquet")):
         try:
-            df = pd.read_parquet(p)
-        except Exception as e:  # noqa: BLE001 - pyarrow raises several kinds
-            if on_bad == "quarantine":
-                p.rename(p.with_name(p.name + ".corrupt"))
-                log.warning("%s: unreadable (%s); set aside as %s.corrupt, its rows are "
-                            "recomputed", p, type(e).__name__, p.name)
-                continue
-            raise OutputError(f"{str(p)!r}: unreadable part file ({type(e).__name__}); "
-                              "`mcjax run ... --resume` sets it aside and recomputes its "
-                              "rows") from None
+            df = _read_table(p, verify).to_pandas()
+        except CorruptFile as e:
+            if on_bad is None:
+                raise
+            on_bad(p, e.reason)
+            continue
         df["planner"] = p.parent.name.split("=", 1)[1]
         frames.append(df)
     if not frames:
@@ -507,11 +904,18 @@ def _read_parts(episodes_dir: Path, on_bad: str = "raise") -> pd.DataFrame:
 
 def load(root: str | Path) -> pd.DataFrame:
     """A study's episode rows as one DataFrame (``mcjax.load``), sorted by point, planner,
-    episode, with those three columns first."""
+    episode, with those three columns first; every part verified against its checksum."""
     root = Path(root)
+    manifest = read_manifest(root)
     if not (root / "episodes").is_dir():
-        raise OutputError(f"{str(root)!r}: no episodes/ dataset (not an mcjax output directory)")
-    out = _read_parts(root / "episodes")
+        if manifest is not None:  # a run stopped before its first row
+            return pd.DataFrame(columns=KEY)
+        raise OutputError(f"{str(root)!r}: no episodes/ dataset and no {MANIFEST} (not an "
+                          "mcjax output directory)")
+    verify = _verifies(root, manifest)
+    if not verify:
+        _legacy_note(root)
+    out = _read_parts(root / "episodes", verify)
     if out.empty:
         return out
     cols = KEY + [c for c in out.columns if c not in KEY]
@@ -524,27 +928,40 @@ def load_traces(root: str | Path, planner: str | list[str] | None = None,
                 columns: list[str] | None = None) -> pd.DataFrame:
     """Per-step traces of a study run with ``--traces`` (``mcjax.load_traces``), one row
     per (point, planner, episode, k), filtered by planner / episodes / points with the
-    filters pushed down to pyarrow (only the matching row groups are read)."""
+    filters pushed down to pyarrow (only the matching row groups are read). Every file is
+    verified against its checksum first; a part that fails is named, never skipped."""
+    import pyarrow as pa
     import pyarrow.dataset as ds
 
-    d = Path(root) / "steps"
+    root = Path(root)
+    d = root / "steps"
     if not d.is_dir():
         raise OutputError(f"{str(root)!r}: no steps/ dataset (run the study with --traces)")
-    import pyarrow as pa
-
-    dataset = ds.dataset(d, format="parquet", partitioning="hive",
-                         exclude_invalid_files=True)
+    verify = _verifies(root, read_manifest(root))
+    if not verify:
+        _legacy_note(root)
+    files = sorted(d.glob("planner=*/part-*.parquet"))
+    wanted = None if planner is None else {planner} if isinstance(planner, str) else set(planner)
+    if wanted is not None:
+        files = [f for f in files if f.parent.name.split("=", 1)[1] in wanted]
+    schemas = []
+    for f in files:
+        if verify:
+            verify_file(f)
+        try:
+            schemas.append(ds.dataset(str(f), format="parquet").schema.remove_metadata())
+        except Exception as e:  # noqa: BLE001 - pyarrow raises several kinds
+            raise CorruptFile(f, f"unreadable part file ({type(e).__name__})") from None
+    if not files:
+        return pd.DataFrame()
     # the planners' files may differ in a column's type (all-null in one, bool in another):
     # read them with one permissively unified schema
-    parts = [f.physical_schema.remove_metadata() for f in dataset.get_fragments()]
-    if parts:
-        unified = pa.unify_schemas([*parts, pa.schema([("planner", pa.string())])],
-                                   promote_options="permissive")
-        dataset = ds.dataset(d, format="parquet", schema=unified,
-                             partitioning=ds.partitioning(pa.schema([("planner",
-                                                                      pa.string())]),
-                                                          flavor="hive"),
-                             exclude_invalid_files=True)
+    unified = pa.unify_schemas([*schemas, pa.schema([("planner", pa.string())])],
+                               promote_options="permissive")
+    dataset = ds.dataset([str(f) for f in files], format="parquet", schema=unified,
+                         partitioning=ds.partitioning(pa.schema([("planner", pa.string())]),
+                                                      flavor="hive"),
+                         partition_base_dir=str(d))
     flt = None
 
     def both(a, b):

@@ -129,7 +129,7 @@ def test_resume_after_sigkill_equals_uninterrupted_run(tmp_path):
     assert not list(out.rglob("*.tmp"))
 
 
-def test_dead_worker_is_retried_once_then_recorded(tmp_path):
+def test_dead_worker_is_retried_once_then_an_infrastructure_failure(tmp_path):
     from mcjax.config import Config, config_hash, to_dict
     from mcjax.traffic.phase import episode_slice, traffic_batch
 
@@ -143,13 +143,14 @@ def test_dead_worker_is_retried_once_then_recorded(tmp_path):
     got = []
     ex = ProcessExecutor(2)
     try:
-        ex.run(tasks, lambda r: got.append(r["row"]))
+        ex.run(tasks, got.append)
     finally:
         ex.close()
-    rows = {r["episode"]: r for r in got}
-    assert sorted(rows) == [0, 1, 2, 3]
-    assert rows[2]["failed"] and "died" in rows[2]["error"]
-    assert not rows[0]["failed"] and not rows[3]["failed"]
+    rows = {r["row"]["episode"]: r["row"] for r in got if "row" in r}
+    lost = [r for r in got if "infra" in r]
+    assert sorted(rows) == [0, 1, 3] and not any(r["failed"] for r in rows.values())
+    # the episode that kills its worker gets no row (not the planner's failure), a reason
+    assert len(lost) == 1 and lost[0]["task"]["episode"] == 2 and "died" in lost[0]["infra"]
 
 
 @pytest.mark.parametrize("content,needle", [
@@ -228,7 +229,7 @@ def test_csv_format_and_manifest(tmp_path):
 
 
 def test_a_kill_inside_compaction_loses_and_duplicates_nothing(tmp_path):
-    from mcjax.io import COMPACT_PART, OutputDir
+    from mcjax.io import COMPACT_PART, OutputDir, _write_parquet
 
     out = OutputDir(tmp_path / "o")
     out.check()
@@ -241,7 +242,7 @@ def test_a_kill_inside_compaction_loses_and_duplicates_nothing(tmp_path):
     d = out.episodes_dir / "planner=dmpc"
     parts = sorted(d.glob("part-*.parquet"))
     all_rows = pd.concat([pd.read_parquet(p) for p in parts], ignore_index=True)
-    all_rows.to_parquet(d / COMPACT_PART, index=False)
+    _write_parquet(all_rows, d / COMPACT_PART, {})  # as mcjax writes it: with its checksum
     df = load(tmp_path / "o")
     assert list(df["episode"]) == [0, 1, 2, 3]
     df = out.compact({})
@@ -262,14 +263,14 @@ def test_trace_parts_of_differing_schemas_merge_into_one_file(tmp_path):
     assert sorted(set(tr["episode"])) == [0, 1, 2] and len(tr) == 3 * 11
     assert not tr.duplicated(["point", "planner", "episode", "k"]).any()
     # and directly: a null column in the first part, bool in the second
-    from mcjax.io import _merge_trace_parts
+    from mcjax.io import _merge_trace_parts, _write_parquet
 
     d = tmp_path / "m" / "planner=x"
     d.mkdir(parents=True)
-    pd.DataFrame({"point": [0], "episode": [0], "k": [0], "flag": [None]}).to_parquet(
-        d / "part-0000000001.parquet")
-    pd.DataFrame({"point": [0], "episode": [1], "k": [0], "flag": [True],
-                  "extra": [1.5]}).to_parquet(d / "part-0000000002.parquet")
+    _write_parquet(pd.DataFrame({"point": [0], "episode": [0], "k": [0], "flag": [None]}),
+                   d / "part-0000000001.parquet", {})
+    _write_parquet(pd.DataFrame({"point": [0], "episode": [1], "k": [0], "flag": [True],
+                                 "extra": [1.5]}), d / "part-0000000002.parquet", {})
     _merge_trace_parts(d, {"m": "v"})
     (only,) = list(d.glob("*.parquet"))
     t = pq.read_table(only)
@@ -288,7 +289,7 @@ def test_the_manifest_records_what_a_resume_and_a_reader_need(tmp_path, monkeypa
 
     from mcjax.config import config_hash
     from mcjax.distribution import BUILTIN_FILE
-    from mcjax.io import OutputDir, file_sha256
+    from mcjax.io import OutputDir, OutputError, file_sha256
 
     shipped = resources.files("mcjax").joinpath("data", BUILTIN_FILE).read_bytes()
     user = tmp_path / "dist.csv"
@@ -305,11 +306,11 @@ def test_the_manifest_records_what_a_resume_and_a_reader_need(tmp_path, monkeypa
     assert m["inputs"][f"distribution {user}"] == hashlib.sha256(shipped).hexdigest()
     assert file_sha256(user) == hashlib.sha256(shipped).hexdigest()
 
-    def broken(self, metadata):
+    def broken(self, metadata, expected=None):
         raise OSError("disk full")
 
     monkeypatch.setattr(OutputDir, "compact", broken)
-    with pytest.raises(OSError):
+    with pytest.raises(OutputError, match="disk full"):  # one line, what to do
         run_study(sw, tmp_path / "x", executor="serial", quiet=True)
     m2 = json.loads((tmp_path / "x" / "manifest.json").read_text())
     assert m2["status"] == "interrupted" and "disk full" in m2["error"]
