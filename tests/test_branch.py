@@ -1,8 +1,9 @@
-"""IA-BMPC baseline (mcjax.branch, spec §7)."""
+"""IA-BMPC baseline (mcjax.planners.branch; docs/design.md §2.7, §3.6)."""
 
 import math
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from mcjax.config import Config, ConfigError
@@ -58,7 +59,7 @@ def vb_episode(vb_cfg, vb_traffic, vb_planner):
 
 
 def _sv_rollout(p, v, v_r, k_sv, dt, n):
-    """Independent loop of the SV tracking model a = -K (v - v_r) (spec §7.2)."""
+    """Independent loop of the SV tracking model a = -K (v - v_r) (docs/design.md §2.7.2)."""
     out = []
     for _ in range(n):
         a = -k_sv * (v - v_r)
@@ -308,6 +309,64 @@ def test_relaxation_follows_its_order(vb_cfg):
         np.testing.assert_array_equal(lvl2["ubx"][k], lvl0["ubx"][k])
 
 
+def _stop_x(cfg, x, v):
+    """Where the EV at x, v stops: constant speed over the shared steps, then braking at
+    ``branch.fallback_brake_mps2`` (docs/design.md §3.6, "a way out kept reachable")."""
+    br = cfg.branch
+    return x + v * br.shared_steps * cfg.scenario.dt_s + v * v / (2 * br.fallback_brake_mps2)
+
+
+@pytest.mark.parametrize("v", [20.0, 30.0, 38.0])
+def test_braking_branch_is_kept_exactly_while_the_ev_can_stop_before_the_lane_end(vb_planner,
+                                                                                  v):
+    """The lane-1 braking branch is offered while the EV, below the commit height, can still
+    stop before the lane end (the rule keeps a 1 m margin): offered at a stop 1.5 m short of
+    x_ter, withdrawn at a stop 0.5 m past it, and never above the commit height. Moving the
+    margin by more than ~1 m either way flips one of the two."""
+    cfg, x_ter = vb_planner.cfg, vb_planner.cfg.scenario.x_ter_m
+    commit = cfg.branch.fallback_commit_y_m
+    d = _stop_x(cfg, 0.0, v)
+    for stop, kept in ((x_ter - 1.5, True), (x_ter + 0.5, False), (x_ter - 60.0, True),
+                       (x_ter + 30.0, False)):
+        x = np.array([stop - d, 2.0, 0.0, v, 0.0])
+        assert _stop_x(cfg, x[0], v) == pytest.approx(stop, abs=1e-9)
+        assert vb_planner.fallback_available(x) is kept, (v, stop - x_ter)
+        x[1] = commit - 1e-6
+        assert vb_planner.fallback_available(x) is kept
+        x[1] = commit + 1e-6  # committed to the lane change: no way back
+        assert vb_planner.fallback_available(x) is False
+
+
+@pytest.mark.parametrize("v", [20.0, 30.0, 38.0])
+def test_braking_branch_offered_at_its_limit_is_feasible(vb_cfg, vb_planner, v):
+    """At the last state where the rule still offers it (the EV stops 1.5 m short of the
+    lane end at ``branch.fallback_brake_mps2``, within the comfort bound), the braking branch
+    is part of a level-0 solution with no comfort relaxation: the branch in lane 1 clear of
+    the lane-2 boxes and able to stop before x_ter (docs/design.md §3.6). An NLP that lets
+    the branch stop past x_ter fails the stop check; one that demands stopping earlier than
+    the rule assumes needs harder than comfortable braking (below ``nmpc.a_bounds_mps2[0]``,
+    down to ``branch.accel_emergency_mps2``)."""
+    pl = vb_planner
+    pl.reset()
+    x_ter = vb_cfg.scenario.x_ter_m
+    assert vb_cfg.branch.fallback_brake_mps2 <= -vb_cfg.nmpc.a_bounds_mps2[0]  # the premise
+    x = np.array([x_ter - 1.5 - _stop_x(vb_cfg, 0.0, v), 2.0, 0.0, v, 0.0])
+    assert pl.fallback_available(x)
+    sv_x = np.array([x[0] - 10.0, x[0] - 50.0])  # lane 2 behind the EV: the SVs allow both
+    plan = pl.plan(_obs(x, sv_x, np.array([30.0, 30.0])))
+    assert plan.nmpc.success and plan.info["fallback_branch"]
+    sol = pl.last
+    assert sol.level == 0 and sol.fallback_x is not None
+    assert plan.info["relax_comfort_mps2"] <= 1e-6 and plan.nmpc.fallback == ""
+    fx = sol.fallback_x
+    # comfortable braking suffices (relax_comfort_mps2 covers the mode branches only)
+    assert fx[4, 1:].min() >= vb_cfg.nmpc.a_bounds_mps2[0] - 1e-6
+    assert np.all(fx[1, 1:] <= vb_cfg.reachability.occupancy_y_m[0] - vb_cfg.nmpc.d_min_m + 1e-6)
+    stop = fx[0, -1] + fx[3, -1] ** 2 / (2 * vb_cfg.branch.fallback_brake_mps2)
+    assert stop <= x_ter + 1e-4
+    _check_branch_constraints(vb_cfg, x, sv_x, np.array([30.0, 30.0]), sol, plan.info)
+
+
 def test_failed_solve_never_raises_and_falls_back(vb_cfg, vb_traffic):
     cfg = vb_cfg.replace(**{"nmpc.max_iter": 1})  # every solve stops unconverged
     pl = build_planner(cfg, "ia-bmpc", 2)
@@ -406,6 +465,37 @@ def study100(request, tmp_path_factory):
                     "episodes": 100, "seed": 0, "base": base})
     df = run_study(sw, tmp_path_factory.mktemp("s") / "o", workers=2, quiet=True)
     return request.param, df
+
+
+FAST_EPISODES = (0, 1)
+
+
+@pytest.fixture(scope="module", params=["V-B", "default"])
+def ia_bmpc_fast(request, vb_cfg):
+    """ia-bmpc alone on the first episodes of study100's traffic (the same per-episode keys),
+    run in this process: the fast suite's share of the slow study."""
+    cfg = vb_cfg if request.param == "V-B" else Config()
+    batch = traffic_batch(cfg, FAST_EPISODES)
+    pl = build_planner(cfg, "ia-bmpc", cfg.scenario.n_svs)
+    rows = [run_episode(cfg, "ia-bmpc", episode_slice(batch, i), planner_obj=pl).metrics
+            for i in range(len(FAST_EPISODES))]
+    return request.param, pd.DataFrame(rows)
+
+
+def test_ia_bmpc_never_collides_nor_crosses_the_lane_end_fast(ia_bmpc_fast):
+    """The fast version of test_ia_bmpc_never_collides_nor_crosses_the_lane_end: the same
+    claims (docs/design.md §3.6) on 2 full-length episodes per scenario (measured: about
+    10 s of CPU for V-B, 17 s for the default scenario, whose episodes each rescue 4 steps;
+    the merge, the rescues and the lane end all fall in k = 9-30, and the late failure the
+    rescue level fixed was in lane 2, so the episodes keep their 51 steps). It can fail
+    (measured on these episodes): with the authors' lane end (``branch.road =
+    "super_ellipse"``) both default episodes cross it, and with every change of §3.6
+    switched back (``road``, ``shared_steps = 1``, ``fallback = false``,
+    ``accel_margin_mps2 = 0``, ``rescue_penalty = 0``) both V-B episodes do."""
+    _, b = ia_bmpc_fast
+    assert len(b) == len(FAST_EPISODES)
+    assert not b["collision_sv"].any() and not b["lane_end"].any()
+    assert b["success"].all()
 
 
 @pytest.mark.slow

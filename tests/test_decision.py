@@ -1,5 +1,6 @@
-"""Decision layer (Algorithm 1, Eq. 10, spec §4): the 1-D reference-speed QP against
-brute force and generic QP solvers, and the rules of ``decide``."""
+"""Decision layer (Algorithm 1, Eq. 9 of the paper, docs/design.md §2.4): the 1-D
+reference-speed QP against brute force and generic QP solvers, and the rules of
+``decide``."""
 
 from functools import partial
 
@@ -238,7 +239,7 @@ def test_horizon_objective_minimises_the_predicted_speed_error():
         assert ref.x == pytest.approx(v_min, abs=1e-5)  # Brent resolves x to ~sqrt(eps)
         v, bad = layer.solve_ref(s0, -INF, INF)[:2]
         assert not bad and v == pytest.approx(v_min, abs=1e-7)
-        # with a_x = 0 it is the current speed (spec §9 row 3: the objectives then agree)
+        # with a_x = 0 it is the current speed (docs/design.md §3.1 row 3: the objectives agree)
         flat = np.array([s0[0], s0[1], 0.0])
         assert layer.solve_ref(flat, -INF, INF)[0] == pytest.approx(s0[1], abs=1e-9)
         # with a bound: the projection of that minimiser onto [L, U]
@@ -457,11 +458,11 @@ def test_maneuver_cost_formula(integral):
 
 
 def test_the_authors_qp_layout_agrees_with_the_closed_form_where_feasible():
-    """qp_solver = "opti" (IPOPT on the authors' NLP, spec §5.1) on feasible instances: its
-    point is feasible to IPOPT's default constr_viol_tol (1e-4), never better than the closed
-    form's optimum, and within 1 cm of it in position units (IPOPT's interior point stops
-    short of active bounds; with the authors' 1e6 placeholders measured up to 4.6 mm over 400
-    instances, 2e-8 m at the median).
+    """qp_solver = "opti" (IPOPT on the authors' NLP, docs/design.md §3.3) on feasible
+    instances: its point is feasible to IPOPT's default constr_viol_tol (1e-4), never better
+    than the closed form's optimum, and within 1 cm of it in position units (IPOPT's interior
+    point stops short of active bounds; with the authors' 1e6 placeholders measured up to
+    4.6 mm over 400 instances, 2e-8 m at the median).
     Infeasible instances are flagged by both (their points then differ by design:
     tests/test_reference.py)."""
     cfg = Config()

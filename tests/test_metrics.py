@@ -1,4 +1,4 @@
-"""Episode metrics (spec §1.5, revised) on hand-built episodes, checked against the
+"""Episode metrics (docs/design.md §3.5) on hand-built episodes, checked against the
 definitions written out step by step here, and the metric registry."""
 
 import math
@@ -301,3 +301,24 @@ def test_approach_compares_positions_exactly():
     assert m["approach"] == "ahead" and m["merge_slot"] == 0
     m = compute_metrics(_log(SV_X[:, 0] - 0.5, _lane_change(0, 5)), CFG)
     assert m["approach"] == "between" and m["merge_slot"] == 1
+
+
+@pytest.mark.parametrize("n_svs", [2, 3])
+def test_approach_tie_with_the_last_sv_is_between(n_svs):
+    """An exact tie constructed by hand: when the EV arrives in lane 2 its centre is level
+    with the last SV's (the same float), with every other SV ahead. Level is not behind:
+    the last SV is not ahead of it (merge_slot = S - 1), so the approach is 'between', not
+    'after' (docs/design.md §3.5: 'after' every SV; the slot counts the SVs ahead). The
+    EV's centre coincides with an SV's, so this is also a collision; approach is defined
+    regardless."""
+    x = 880.0 + 30 * T  # exactly representable: the tie holds bit for bit at every step
+    sv_x = np.column_stack([x + 40.0 * (n_svs - 1 - s) for s in range(n_svs)])
+    y = _lane_change(0, 5)
+    first = int(np.flatnonzero(np.abs(y - 6.0) <= 0.75)[0])
+    assert sv_x[first, -1] == x[first] and np.all(sv_x[first, :-1] > x[first])
+    m = compute_metrics(_log(x, y, sv_x=sv_x), CFG)
+    assert m["merge_slot"] == n_svs - 1
+    assert m["approach"] == "between"
+    # the same log with the EV a nanometre behind the last SV: 'after' every SV
+    m = compute_metrics(_log(x - 1e-9, y, sv_x=sv_x), CFG)
+    assert m["approach"] == "after" and m["merge_slot"] == n_svs

@@ -1,5 +1,8 @@
-"""Motion-planning NMPC (Eq. 11, spec §5): solutions checked independently of CasADi on
-real closed-loop steps, warm vs cold start, and the failure paths."""
+"""Motion-planning NMPC (Eq. 11, docs/design.md §2.5, §3.4): solutions checked independently
+of CasADi on real closed-loop steps, warm vs cold start, IPOPT vs fatrop, and the failure
+paths."""
+
+import functools
 
 import numpy as np
 import pytest
@@ -8,7 +11,7 @@ from mcjax.config import Config
 from mcjax.dynamics import ev_step
 from mcjax.episode import run_episode
 from mcjax.planners import Observation, build_planner, get_spec
-from mcjax.planners.nmpc import NMPC, dual_collision, emergency_input
+from mcjax.planners.nmpc import NMPC, brake_plan, dual_collision, emergency_input
 from mcjax.traffic.phase import episode_slice, traffic_batch
 
 
@@ -44,17 +47,29 @@ def _cfg(solver, **kw):
     return CFG.replace(**{"nmpc.solver": solver, **{f"nmpc.{k}": v for k, v in kw.items()}})
 
 
-@pytest.fixture(scope="module")
-def traffic():
+@functools.cache
+def _traffic():
     return episode_slice(traffic_batch(CFG, [0]), 0)
 
 
+@pytest.fixture(scope="module")
+def traffic():
+    return _traffic()
+
+
 @pytest.fixture(scope="module", params=SOLVERS)
-def closed_loops(request, traffic):
+def closed_loops(request):
     """Per planner, the 51 steps of episode 0: (x_ev, occupancy f[S, N+1, 2], StepPlan),
     with the default (warm-started) NMPC and the given solver."""
-    cfg = _cfg(request.param)
-    out = {"solver": request.param}
+    return _closed_loops(request.param)
+
+
+@functools.cache
+def _closed_loops(solver):
+    """:func:`closed_loops`, computed once per solver (the solver comparison reads both)."""
+    traffic = _traffic()
+    cfg = _cfg(solver)
+    out = {"solver": solver}
     for name in PLANNERS:
         planner = build_planner(cfg, name, 2)
         planner.reset()
@@ -67,6 +82,39 @@ def closed_loops(request, traffic):
             x = ev_step(x, plan.u0, DT, LF, LR)
         out[name] = steps
     return out
+
+
+# mcjax/config.py, NMPCConfig.solver: fatrop gives "the same solutions as IPOPT
+# (trajectories within 1e-4 m over 30 episodes)". The tolerance is that claim. Measured on
+# episode 0 (51 steps): proposed 3.5e-6 m, rmpc 2.2e-5 m, dmpc 1.8e-4 m (see below).
+FATROP_IPOPT_TOL_M = 1e-4
+DMPC_SOLVERS_DIFFER = (
+    "measured: dmpc's IPOPT and fatrop closed loops of episode 0 agree to 6.5e-6 m up to "
+    "k = 40, then part (1.8e-4 m in x at k = 50, 2.1e-4 m at the final state), wider than "
+    "the 1e-4 m that mcjax/config.py claims: at k = 37-43, steps at the 2.5 m/s^2 bound "
+    "leave ~1e-4 m/s^2 differences in a, and at k = 42 the reference-speed QP answers "
+    "38.7676 vs 38.7743 m/s")
+
+
+@pytest.mark.parametrize("name", [
+    "proposed", "rmpc",
+    pytest.param("dmpc", marks=pytest.mark.xfail(reason=DMPC_SOLVERS_DIFFER, strict=True,
+                                                 raises=AssertionError))])
+def test_ipopt_and_fatrop_closed_loops_agree_as_claimed(name):
+    """The same planner on the same traffic with either solver: every EV position within
+    the claim of mcjax/config.py (1e-4 m), the same maneuvers, no failures."""
+    for solver in SOLVERS:  # a solver this CasADi build lacks is a visible skip
+        try:
+            NMPC(CFG.replace(**{"nmpc.solver": solver}), 1)
+        except (NotImplementedError, RuntimeError) as e:
+            pytest.skip(f"nmpc.solver = {solver!r} unavailable: {e}")
+    ipopt, fatrop = (_closed_loops(s)[name] for s in SOLVERS)
+    xi = np.array([x for x, _, _ in ipopt])
+    xf = np.array([x for x, _, _ in fatrop])
+    assert [p.info["maneuver"] for _, _, p in ipopt] == [p.info["maneuver"] for _, _, p in fatrop]
+    assert all(p.nmpc.success for _, _, p in ipopt + fatrop)
+    err = np.abs(xi[:, :2] - xf[:, :2]).max(axis=0)
+    assert np.all(err <= FATROP_IPOPT_TOL_M), err
 
 
 def _point_box_distance(px, py, x_lo, x_hi, y_lo, y_hi):
@@ -259,6 +307,55 @@ def test_nan_solution_falls_back_to_the_shifted_previous_plan(solver):
                                        ev_step(res.x_pred[:, k], res.u_pred[:, k], DT, LF, LR),
                                        atol=1e-12)
         x1 = ev_step(x1, res.u0, DT, LF, LR)
+
+
+class _FailingSolver:
+    """Stands in for an nlpsol object: records the arguments of every call and reports an
+    unconverged solve whose iterate is its initial guess (finite, so only ``success``
+    decides)."""
+
+    def __init__(self):
+        self.calls: list[dict] = []
+
+    def __call__(self, **kw):
+        self.calls.append({k: np.array(v, float) for k, v in kw.items()})
+        n_g = len(kw["lbg"])
+        return {"x": np.array(kw["x0"], float), "lam_x": np.zeros(len(kw["x0"])),
+                "lam_g": np.zeros(n_g)}
+
+    def stats(self):
+        return {"success": False, "return_status": "Maximum_Iterations_Exceeded",
+                "iter_count": 7}
+
+
+@pytest.mark.parametrize("warm", [False, True], ids=["first_step", "warm_started"])
+def test_retry_starts_from_the_braking_plan(warm):
+    """docs/design.md §3.4, step 2: after a failed solve the retry runs on the cold solver
+    from the braking plan (the emergency brake rolled out), not from the guess that just
+    failed: at an episode's first step that is the zero-input rollout, on later steps the
+    shifted previous solution. Both solvers are fakes that record what they are handed."""
+    nmpc = NMPC(CFG, 2)
+    x0 = X0
+    if warm:  # a real solve first, so the next guess is its shifted solution
+        first = nmpc.solve(X0, 6.0, 30.0, _boxes())
+        assert first.success
+        x0 = ev_step(X0, first.u0, DT, LF, LR)
+    nmpc.solver, nmpc._cold_solver = _FailingSolver(), _FailingSolver()
+    res = nmpc.solve(x0, 6.0, 30.0, _boxes())
+    assert not res.success and res.fallback == ("shift_previous" if warm else "emergency_brake")
+    assert len(nmpc.solver.calls) == 1 and len(nmpc._cold_solver.calls) == 1
+    failed, retry = nmpc.solver.calls[0]["x0"], nmpc._cold_solver.calls[0]["x0"]
+    lay = nmpc.layout
+    u_brake, x_brake = brake_plan(CFG, x0, NP)  # independently of the cycle's hook
+    np.testing.assert_array_equal(retry[lay["x"]], x_brake.T)
+    np.testing.assert_array_equal(retry[lay["u"]], u_brake.T)
+    np.testing.assert_array_equal(retry, nmpc._braking(x0, (6.0, 30.0, _boxes())))
+    assert np.abs(failed[lay["x"]] - x_brake.T).max() > 1.0  # the guesses differ visibly
+    # the rest of the retry's arguments are the failed solve's (same problem)
+    for key in ("p", "lbx", "ubx", "lbg", "ubg"):
+        np.testing.assert_array_equal(nmpc._cold_solver.calls[0][key],
+                                      nmpc.solver.calls[0][key])
+    assert res.iterations == 14  # both attempts counted
 
 
 class _RaisingSolver:

@@ -178,6 +178,35 @@ def test_table4_pools_the_per_step_times_exactly():
     assert f"{allx.mean():.2f} ± {allx.std():.2f}" in md and "| 2.00 |" in md
 
 
+def test_table4_decision_and_nmpc_columns_are_each_their_own():
+    """Table IV's decision and NMPC columns, each against the mean/std of its own raw step
+    times pooled by hand, in the frame and in the rendered table's column of that name. The
+    two parts are drawn from distributions an order of magnitude apart (decision ~0.2 ms,
+    NMPC ~5 ms, as in the paper's Table IV), so swapping them cannot go unnoticed."""
+    rng = np.random.default_rng(17)
+    dec = {e: rng.gamma(4.0, 0.05, n) for e, n in enumerate((40, 33, 51))}
+    mpc = {e: rng.gamma(3.0, 1.7, len(dec[e])) for e in dec}
+    rows = [{"point": 0, "planner": "proposed", "episode": e, "failed": False,
+             "steps": len(dec[e]), "nmpc_failures": 0,
+             "decision_ms_mean": dec[e].mean(), "decision_ms_std": dec[e].std(),
+             "nmpc_ms_mean": mpc[e].mean(), "nmpc_ms_std": mpc[e].std(),
+             "step_ms_mean": (dec[e] + mpc[e]).mean(), "step_ms_std": (dec[e] + mpc[e]).std()}
+            for e in dec]
+    t = table4(pd.DataFrame(rows)).iloc[0]
+    all_dec, all_mpc = np.concatenate(list(dec.values())), np.concatenate(list(mpc.values()))
+    assert all_mpc.mean() > 10 * all_dec.mean()  # the premise: the columns look different
+    assert t["decision_ms_mean"] == pytest.approx(all_dec.mean(), rel=1e-12)
+    assert t["decision_ms_std"] == pytest.approx(all_dec.std(), rel=1e-10)
+    assert t["nmpc_ms_mean"] == pytest.approx(all_mpc.mean(), rel=1e-12)
+    assert t["nmpc_ms_std"] == pytest.approx(all_mpc.std(), rel=1e-10)
+    assert t["step_ms_mean"] == pytest.approx((all_dec + all_mpc).mean(), rel=1e-12)
+    head, _, body = render(table4(pd.DataFrame(rows)), "markdown", "4").splitlines()
+    cells = dict(zip([c.strip() for c in head.strip("|").split("|")],
+                     [c.strip() for c in body.strip("|").split("|")], strict=True))
+    assert cells["decision ms"] == f"{all_dec.mean():.3f} ± {all_dec.std():.3f}"
+    assert cells["NMPC ms"] == f"{all_mpc.mean():.2f} ± {all_mpc.std():.2f}"
+
+
 def test_table4_iterations_and_episodes_without_per_step_spread():
     """The NMPC iteration mean per planner (one decimal in the table); an output without
     the per-episode std columns pools the episode means alone (within-episode spread 0)."""
