@@ -18,6 +18,8 @@ def test_ipopt_and_fatrop_give_the_same_closed_loop(planner):
         runs[solver] = run_episode(cfg, planner, traffic, trace=True)
     a, b = runs["ipopt"].trace, runs["fatrop"].trace
     cols = ["ev_x", "ev_y", "ev_phi", "ev_v", "ev_a"]
-    assert np.max(np.abs(a[cols].to_numpy() - b[cols].to_numpy())) < 1e-3
+    # the claim beside NMPCConfig.solver: the same trajectories to 1e-4 (measured 2.1e-5 m
+    # for rmpc over these 24 steps)
+    assert np.max(np.abs(a[cols].to_numpy() - b[cols].to_numpy())) < 1e-4
     assert runs["ipopt"].metrics["nmpc_failures"] == runs["fatrop"].metrics["nmpc_failures"] == 0
     assert list(a["maneuver"].dropna()) == list(b["maneuver"].dropna())
