@@ -1,0 +1,370 @@
+"""Failure probability from a fresh batch of a frozen proposal, with its interval and the
+diagnostics that say when the interval cannot be trusted.
+
+With z_i ~ q i.i.d. and y_i = w(z_i) 1_F(z_i) (failure: any mode's score >= its threshold):
+
+    p_hat = (1/n) sum_i y_i,      s^2 = (1/(n-1)) sum_i (y_i - p_hat)^2                 (E1)
+
+is unbiased, and E_q[w] = 1 (the mean of *all* weights, a check on the weights themselves).
+The 95 % interval corrects the normal one for the skewness of y (IS terms are right-skewed:
+most are small, a few large, so the normal interval misses mostly above). Hall's (1992,
+Ann. Statist. 20(2)) monotone cubic transformation of the studentised mean, with
+gamma = sample skewness of y and T = (p_hat - p) / s,
+
+    g(T) = T + gamma T^2 / 3 + gamma^2 T^3 / 27 + gamma / (6 n)
+         = ((1 + gamma T / 3)^3 - 1) / gamma + gamma / (6 n),   sqrt(n) g(T) ~ N(0, 1),  (E2)
+
+is inverted in closed form: [p_hat - s g^-1(z / sqrt(n)), p_hat - s g^-1(-z / sqrt(n))]. It
+reduces to the normal interval for gamma -> 0. The choice was measured, not assumed: see
+the coverage test in the validation suite (tests/test_rare_core.py), which also holds the
+normal and log-scale alternatives' coverages for comparison.
+
+Diagnostics (Vehtari et al. 2024 for k-hat; Owen 2013, Ch. 9 for ESS): failures seen
+(>= 50), ESS of the failure weights (sum y)^2 / sum y^2, the largest failure weight's share
+of sum y, k-hat of the failure weights' tail (< 0.7), every weight below the proposal's
+bound 1/alpha, the mean of all weights within 4 standard errors of 1 (the standard error
+bounded by sqrt((1/alpha - 1) / n), since Var_q(w) = E_p[w] - 1 <= 1/alpha - 1), and per
+mode the ESS of its failure weights (a mode with few is not estimated: the proposal may miss
+it). The gain over plain MC at equal n is p_hat (1 - p_hat) / s^2.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from functools import partial
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.stats import norm
+
+from mcjax.rare import proposal as _prop
+from mcjax.rare._evaluate import Evaluate, call, thresholds
+from mcjax.rare._x64 import x64
+from mcjax.rare.pareto import pareto_khat
+from mcjax.rare.proposal import MixtureProposal
+
+__all__ = ["Limits", "Estimate", "summarise", "estimate", "estimate_repeats", "run_until",
+           "common_random_numbers", "CRNResult", "interval"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class Limits:
+    """When a diagnostic makes an interval untrustworthy (each yields one warning line).
+
+    min_failures: failures seen; min_ess: ESS of the failure weights; max_share: the largest
+    failure weight's share of their sum; max_khat: Pareto k-hat of their tail; mean_weight_z:
+    |mean weight - 1| in standard errors; min_mode_ess: per mode (with K > 1 modes), the ESS
+    of that mode's failure weights (<= its failures seen).
+    """
+
+    min_failures: int = 50
+    min_ess: float = 25.0
+    max_share: float = 0.1
+    max_khat: float = 0.7
+    mean_weight_z: float = 4.0
+    min_mode_ess: float = 10.0
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """A failure-probability estimate (E1) with its 95 % interval (E2) and diagnostics.
+
+    p, lo, hi: estimate and interval; rel_half_width: (hi - lo) / (2 p); sd: per-episode
+    standard deviation s of y = w 1_F; skewness: of y; n: episodes; failures: episodes that
+    failed; failures_by_mode, ess_by_mode: per mode; ess: of the failure weights;
+    max_share: the largest failure weight / their sum; k_hat: Pareto k-hat of the failure
+    weights' tail;
+    mean_weight: mean of all weights (E_q[w] = 1); gain: p(1-p)/s^2, the factor by which plain
+    MC would need more episodes; warnings: one line per failed diagnostic.
+    """
+
+    p: float
+    lo: float
+    hi: float
+    rel_half_width: float
+    sd: float
+    skewness: float
+    n: int
+    failures: int
+    failures_by_mode: tuple[int, ...]
+    ess_by_mode: tuple[float, ...]
+    ess: float
+    max_share: float
+    k_hat: float
+    mean_weight: float
+    mean_weight_se: float
+    gain: float
+    warnings: tuple[str, ...]
+
+    @property
+    def trusted(self) -> bool:
+        return not self.warnings
+
+    def to_dict(self) -> dict[str, Any]:
+        out = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        out["failures_by_mode"] = list(self.failures_by_mode)
+        out["ess_by_mode"] = list(self.ess_by_mode)
+        out["warnings"] = list(self.warnings)
+        return out
+
+
+# --------------------------------------------------------------------------- core statistics
+
+
+def _cubic_inverse(y, gamma):
+    """g^-1 of (E2) without the gamma/(6n) shift: solves ((1 + gamma x/3)^3 - 1)/gamma = y."""
+    if abs(gamma) < 1e-8:
+        return y
+    return 3.0 / gamma * (np.cbrt(1.0 + gamma * y) - 1.0)
+
+
+def interval(p: float, sd: float, skew: float, n: int, level: float = 0.95,
+             kind: str = "hall") -> tuple[float, float]:
+    """The interval of a mean p with per-sample sd and skewness from n samples.
+
+    kind: "hall" (E2, the default everywhere), "normal" (p +- z sd/sqrt(n)) or "log"
+    (p exp(+- z cv) with cv = sd / (p sqrt(n)), the delta method on log p).
+    """
+    z = float(norm.ppf(0.5 + level / 2))
+    if n < 2 or not math.isfinite(sd):
+        return math.nan, math.nan
+    se = sd / math.sqrt(n)
+    if sd == 0:
+        return p, p
+    if kind == "normal":
+        return p - z * se, p + z * se
+    if kind == "log":
+        if p <= 0:
+            return 0.0, math.inf
+        cv = se / p
+        return p * math.exp(-z * cv), p * math.exp(z * cv)
+    if kind != "hall":
+        raise ValueError(f"interval: kind must be 'hall', 'normal' or 'log', got {kind!r}")
+    g = skew if math.isfinite(skew) else 0.0
+    shift = g / (6.0 * n)
+    t_hi = _cubic_inverse(z / math.sqrt(n) - shift, g)
+    t_lo = _cubic_inverse(-z / math.sqrt(n) - shift, g)
+    return p - sd * t_hi, p - sd * t_lo
+
+
+@jax.jit
+def _moments(log_w, fail):
+    """Sums for (E1) of one batch: log_w f[n], fail bool[n] (vmappable)."""
+    n = log_w.shape[0]
+    w = jnp.exp(log_w)
+    y = jnp.where(fail, w, 0.0)
+    p = jnp.mean(y)
+    dev = y - p
+    var = jnp.sum(dev * dev) / (n - 1)
+    m2 = jnp.mean(dev * dev)
+    skew = jnp.where(m2 > 0, jnp.mean(dev ** 3) / jnp.maximum(m2, 1e-300) ** 1.5, 0.0)
+    ysum = jnp.sum(y)
+    ess = jnp.where(ysum > 0, ysum * ysum / jnp.sum(y * y), 0.0)
+    share = jnp.where(ysum > 0, jnp.max(y) / ysum, jnp.nan)
+    wm = jnp.mean(w)
+    wse = jnp.std(w) / jnp.sqrt(n)
+    return dict(p=p, var=var, skew=skew, ess=ess, share=share, wm=wm, wse=wse,
+                failures=jnp.sum(fail))
+
+
+def _finish(mo: Mapping[str, Any], log_w: np.ndarray, fail: np.ndarray,
+            fail_modes: np.ndarray, limits: Limits, level: float,
+            max_weight: float | None) -> Estimate:
+    n = int(log_w.shape[0])
+    p, var, skew = float(mo["p"]), float(mo["var"]), float(mo["skew"])
+    sd = math.sqrt(max(var, 0.0))
+    lo, hi = interval(p, sd, skew, n, level)
+    lo = max(lo, 0.0)
+    rel = (hi - lo) / (2 * p) if p > 0 else math.inf
+    k_hat = pareto_khat(log_w[fail]) if fail.any() else math.nan
+    gain = p * (1 - p) / var if var > 0 else math.nan
+    nf = int(mo["failures"])
+    by_mode = tuple(int(v) for v in fail_modes.sum(axis=0))
+    w = np.exp(log_w - np.max(log_w))
+    ess_mode = []
+    for k in range(fail_modes.shape[1]):
+        wk = w[fail_modes[:, k]]
+        ess_mode.append(float(wk.sum() ** 2 / np.sum(wk * wk)) if wk.size else 0.0)
+    wm, wse = float(mo["wm"]), float(mo["wse"])
+    ess, share = float(mo["ess"]), float(mo["share"])
+    warns = []
+    if nf < limits.min_failures:
+        warns.append(f"failures seen: {nf} < {limits.min_failures}: too few for the interval")
+    if nf and ess < limits.min_ess:
+        warns.append(f"ESS of the failure weights: {ess:.1f} < {limits.min_ess:g}")
+    if nf and share > limits.max_share:
+        warns.append(f"largest failure weight's share: {share:.3f} > {limits.max_share:g}: one "
+                     "episode dominates (a missed failure mode?)")
+    if math.isfinite(k_hat) and k_hat > limits.max_khat:
+        warns.append(f"Pareto k-hat of the failure weights: {k_hat:.2f} > {limits.max_khat:g}: "
+                     "heavy weight tail, the interval is unreliable")
+    if max_weight is not None:
+        top = float(np.exp(np.max(log_w)))
+        if top > max_weight * (1 + 1e-9):
+            warns.append(f"largest weight: {top:.4g} > the proposal's bound 1/alpha = "
+                         f"{max_weight:.4g}: the weights are not this proposal's")
+        # correct weights have Var_q(w) = E_p[w] - 1 <= 1/alpha - 1: a bound on the standard
+        # error that wrong, heavy-tailed weights cannot inflate
+        wse = math.sqrt(max(max_weight - 1.0, 0.0) / n)
+    if wse > 0 and abs(wm - 1.0) > limits.mean_weight_z * wse:
+        warns.append(f"mean weight: {wm:.4g}, {abs(wm - 1) / wse:.1f} standard errors from 1: "
+                     "the weights are wrong")
+    if len(by_mode) > 1:
+        for k, (c, e) in enumerate(zip(by_mode, ess_mode, strict=True)):
+            if e < limits.min_mode_ess:
+                warns.append(f"mode {k}: ESS {e:.1f} < {limits.min_mode_ess:g} ({c} failures "
+                             "seen): its probability is not estimated (the proposal may miss "
+                             "this mode)")
+    return Estimate(p=p, lo=lo, hi=hi, rel_half_width=rel, sd=sd, skewness=skew, n=n,
+                    failures=nf, failures_by_mode=by_mode, ess_by_mode=tuple(ess_mode),
+                    ess=ess, max_share=share,
+                    k_hat=k_hat, mean_weight=wm, mean_weight_se=wse, gain=gain,
+                    warnings=tuple(warns))
+
+
+def _fail_modes(scores, threshold) -> np.ndarray:
+    s = np.asarray(scores, np.float64)
+    s = s[:, None] if s.ndim == 1 else s
+    return s >= thresholds(threshold, s.shape[1])[None, :]
+
+
+def summarise(log_w, scores, threshold: float | Sequence[float], *,
+              max_weight: float | None = None, limits: Limits | None = None,
+              level: float = 0.95) -> Estimate:
+    """The estimate (E1), interval (E2) and diagnostics of one batch.
+
+    log_w: f[n] (from the frozen proposal); scores: f[n] or f[n, K]; failure of mode k is
+    ``scores[:, k] >= threshold[k]``, of the episode: any mode. max_weight: the proposal's
+    bound 1/alpha (checked; it also bounds the mean weight's standard error).
+    """
+    log_w = np.asarray(log_w, np.float64).reshape(-1)
+    fm = _fail_modes(scores, threshold)
+    if fm.shape[0] != log_w.shape[0]:
+        raise ValueError(f"summarise: scores have {fm.shape[0]} rows, log_w {log_w.shape[0]}")
+    if log_w.shape[0] < 2:
+        raise ValueError(f"summarise: need n >= 2 episodes, got {log_w.shape[0]}")
+    fail = fm.any(axis=1)
+    with x64():
+        mo = _moments(jnp.asarray(log_w), jnp.asarray(fail))
+    return _finish(mo, log_w, fail, fm, limits or Limits(), level, max_weight)
+
+
+def estimate(key, proposal: MixtureProposal, evaluate: Evaluate, n: int,
+             threshold: float | Sequence[float], *, limits: Limits | None = None) -> Estimate:
+    """Draw a fresh batch of n from the frozen ``proposal``, evaluate, summarise."""
+    z, lw = proposal.sample(key, n)
+    return summarise(lw, call(evaluate, z), threshold, max_weight=proposal.max_weight,
+                     limits=limits)
+
+
+@partial(jax.jit, static_argnums=1)
+def _sample_stack(keys, n, means, log_mix, alpha):
+    """n draws of each of R proposals (lax.map: see mcjax.rare.ce._sample_many)."""
+    return jax.lax.map(lambda a: _prop.sample(a[0], n, a[1], a[2], alpha),
+                       (keys, means, log_mix))
+
+
+def estimate_repeats(keys, proposals: Sequence[MixtureProposal], evaluate: Evaluate, n: int,
+                     threshold: float | Sequence[float], *,
+                     limits: Limits | None = None) -> list[Estimate]:
+    """One fresh-batch estimate per (key, proposal) pair in lockstep (validation studies):
+    one ``evaluate`` call on the stacked z f[R * n, d]. Proposals must share basis, alpha and
+    component count (as the repeats of one CE configuration do)."""
+    if len(proposals) != len(keys):
+        raise ValueError(f"estimate_repeats: {len(keys)} keys for {len(proposals)} proposals")
+    p0 = proposals[0]
+    with x64():
+        means = jnp.asarray(np.stack([p.means() for p in proposals]))
+        log_mix = jnp.asarray(np.log(np.stack([np.array(p.mix) for p in proposals])))
+        z, _, lw = _sample_stack(jnp.asarray(keys), n, means, log_mix,
+                                 jnp.asarray(p0.alpha, jnp.float64))
+        R, d = len(proposals), p0.d
+        s = call(evaluate, np.asarray(z).reshape(R * n, d))
+        s = s.reshape(R, n, -1)
+        lw_np = np.asarray(lw)
+        fm = np.stack([_fail_modes(s[r], threshold) for r in range(R)])
+        mo = jax.vmap(_moments)(lw, jnp.asarray(fm.any(axis=2)))
+        mo = {k: np.asarray(v) for k, v in mo.items()}
+    lim = limits or Limits()
+    return [_finish({k: v[r] for k, v in mo.items()}, lw_np[r], fm[r].any(axis=1), fm[r], lim,
+                    0.95, proposals[r].max_weight) for r in range(R)]
+
+
+def run_until(key, proposal: MixtureProposal, evaluate: Evaluate,
+              threshold: float | Sequence[float], *, rel_error: float = 0.1,
+              budget: int = 100_000, batch: int = 1000,
+              limits: Limits | None = None) -> Estimate:
+    """Fresh batches of ``batch`` episodes until the relative half-width is <= ``rel_error``
+    with at least ``limits.min_failures`` failures seen, or ``budget`` episodes are spent.
+
+    Batch b uses ``fold_in(key, b)``. Stopping on the observed half-width is a data-dependent
+    rule; at the batch sizes used here (hundreds of failures per look) its effect on the
+    coverage is within the validation's tolerance (measured in the test suite).
+    """
+    if not 0 < rel_error < 1:
+        raise ValueError(f"run_until: rel_error must be in (0, 1), got {rel_error!r}")
+    if not isinstance(batch, int) or batch < 2 or budget < batch:
+        raise ValueError(f"run_until: need an int batch >= 2 and budget >= batch, got "
+                         f"batch={batch!r}, budget={budget!r}")
+    lim = limits or Limits()
+    lws, scs = [], []
+    used, b = 0, 0
+    while True:
+        z, lw = proposal.sample(jax.random.fold_in(key, b), batch)
+        lws.append(lw)
+        scs.append(call(evaluate, z))
+        used += batch
+        b += 1
+        est = summarise(np.concatenate(lws), np.concatenate(scs), threshold,
+                        max_weight=proposal.max_weight, limits=lim)
+        if (est.rel_half_width <= rel_error and est.failures >= lim.min_failures) \
+                or used + batch > budget:
+            return est
+
+
+@dataclass(frozen=True)
+class CRNResult:
+    """Per-planner estimates on common random numbers, and each planner's difference to the
+    first one (p_name - p_first: Estimate fields p, lo, hi of the paired terms
+    w (1_F,name - 1_F,first); its diagnostics are not meaningful for a signed quantity)."""
+
+    estimates: Mapping[str, Estimate]
+    differences: Mapping[str, tuple[float, float, float]]
+
+
+def common_random_numbers(key, proposal: MixtureProposal,
+                          evaluators: Mapping[str, Callable[[np.ndarray], np.ndarray]], n: int,
+                          threshold: float | Sequence[float], *,
+                          limits: Limits | None = None) -> CRNResult:
+    """The same z and log-weights for several planners (``evaluators``: name -> callback).
+
+    Differences between planners are estimated from paired terms, whose variance is far
+    below the sum of the two estimates' variances when the planners fail on similar inputs.
+    """
+    if not evaluators:
+        raise ValueError("common_random_numbers: evaluators must not be empty")
+    z, lw = proposal.sample(key, n)
+    w = np.exp(lw)
+    ests, fails = {}, {}
+    for name, ev in evaluators.items():
+        s = call(ev, z)
+        ests[name] = summarise(lw, s, threshold, max_weight=proposal.max_weight,
+                               limits=limits)
+        fails[name] = _fail_modes(s, threshold).any(axis=1)
+    first = next(iter(evaluators))
+    diffs = {}
+    for name in evaluators:
+        if name == first:
+            continue
+        y = w * (fails[name].astype(float) - fails[first].astype(float))
+        m, sd = float(np.mean(y)), float(np.std(y, ddof=1))
+        dev = y - m
+        m2 = float(np.mean(dev * dev))
+        skew = float(np.mean(dev ** 3) / m2 ** 1.5) if m2 > 0 else 0.0
+        lo, hi = interval(m, sd, skew, n)
+        diffs[name] = (m, lo, hi)
+    return CRNResult(estimates=ests, differences=diffs)
