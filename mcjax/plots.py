@@ -1,5 +1,11 @@
 """Episode pictures in the style of the paper's Fig. 3-6 (and Fig. 7-8 for IA-BMPC), drawn
-from a per-step trace DataFrame only."""
+from a per-step trace DataFrame only.
+
+Figures are :class:`matplotlib.figure.Figure` objects on an Agg canvas, made without pyplot:
+no backend is switched and no global figure state is touched, so importing or calling this
+module leaves the program's matplotlib setup (``matplotlib.get_backend()``) as it was. A
+returned figure is not registered with pyplot (nothing to close; it is freed with its last
+reference) and displays in Jupyter as any figure does."""
 
 from __future__ import annotations
 
@@ -10,7 +16,18 @@ import pandas as pd
 
 from mcjax.config import Config
 
-__all__ = ["plot_episode", "save_figure"]
+__all__ = ["plot_episode", "save_figure", "new_figure"]
+
+
+def new_figure(**kwargs):
+    """A :class:`matplotlib.figure.Figure` with its own Agg canvas (no pyplot, no backend
+    switch); ``kwargs`` go to ``Figure`` (e.g. ``figsize``)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(**kwargs)
+    FigureCanvasAgg(fig)
+    return fig
 
 
 def save_figure(fig, path: str | Path) -> None:
@@ -35,9 +52,6 @@ def plot_episode(trace: pd.DataFrame, cfg: Config, title: str = "", occupancy=No
     Returns the matplotlib figure.
     """
     import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from matplotlib.patches import Rectangle
 
     sc, veh = cfg.scenario, cfg.vehicle
@@ -47,7 +61,7 @@ def plot_episode(trace: pd.DataFrame, cfg: Config, title: str = "", occupancy=No
         n_sv += 1
     branch = "sv0_P_opt" in trace.columns
     nrows = 7 if branch else 5
-    fig = plt.figure(figsize=(11, 2.0 * nrows + 1))
+    fig = new_figure(figsize=(11, 2.0 * nrows + 1))
     gs = fig.add_gridspec(nrows, 1, height_ratios=[2.2] + [1] * (nrows - 1))
     ax = fig.add_subplot(gs[0])
     x_all = np.concatenate([trace["ev_x"].to_numpy()] +
@@ -59,7 +73,7 @@ def plot_episode(trace: pd.DataFrame, cfg: Config, title: str = "", occupancy=No
     ax.plot([sc.x_ter_m, sc.x_ter_m], [0, w], "k", lw=2.5)
     ax.fill_between([sc.x_ter_m, max(hi, sc.x_ter_m + 5)], 0, w, color="0.85")
     snaps = np.linspace(0, len(trace) - 1, n_snapshots).round().astype(int)
-    cmap = plt.get_cmap("viridis")
+    cmap = matplotlib.colormaps["viridis"]
     # the EV red, SV 0 and 1 as in the paper's figures, further SVs from a qualitative map
     palette = ["tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown", "tab:pink",
                "tab:olive", "tab:cyan"]

@@ -13,19 +13,16 @@ __all__ = ["summary_figure"]
 def summary_figure(df: pd.DataFrame, path: str | Path) -> None:
     """Distributions of min d_sv{s} (every SV) and max |a| per planner, success rates in the
     title."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from mcjax.plots import save_figure
+    # a pyplot-free figure on its own Agg canvas: the program's backend is left alone
+    from mcjax.plots import new_figure, save_figure
     from mcjax.stats import metrics3, with_outcome_columns
 
     df = with_outcome_columns(df)
     planners = list(dict.fromkeys(df["planner"]))
     metrics = [(m, f"min d(EV, SV{m.rsplit('sv', 1)[1]}) [m]" if m.startswith("min_d_sv")
                 else "max |a| [m/s²]") for m in metrics3(df)]
-    fig, axes = plt.subplots(1, len(metrics), figsize=(4 * len(metrics), 3.6), squeeze=False)
+    fig = new_figure(figsize=(4 * len(metrics), 3.6))
+    axes = fig.subplots(1, len(metrics), squeeze=False)
     axes = axes[0]
     for ax, (m, label) in zip(axes, metrics, strict=True):
         data = []
@@ -40,4 +37,3 @@ def summary_figure(df: pd.DataFrame, path: str | Path) -> None:
     fig.suptitle(f"success rate — {rates}  ({len(df)} episodes)", fontsize=10)
     fig.tight_layout()
     save_figure(fig, path)
-    plt.close(fig)

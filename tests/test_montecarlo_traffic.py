@@ -1,4 +1,4 @@
-"""The batched traffic phase (mcjax.montecarlo): keys, batching, chunking, jit, replay."""
+"""The batched traffic phase (mcjax.traffic.phase): keys, batching, chunking, jit, replay."""
 
 import functools
 
@@ -8,19 +8,18 @@ import pytest
 from mcjax.config import Config
 from mcjax.distribution import builtin_distribution
 from mcjax.traffic._jax import jax, jnp
-from mcjax.traffic.models import make_params
 from mcjax.traffic.phase import (
     POLICIES,
     EpisodeTraffic,
     TrafficSpec,
     _batch,  # the jitted batch, to inspect its first pass
     episode_traffic,
+    phase_params,
     traffic_batch,
     traffic_for_episodes,
     traffic_from_record,
 )
 from mcjax.traffic.reachability import occupancy
-from mcjax.traffic.sampling import init_params
 
 DIST = builtin_distribution()
 K = 20  # scenario.steps, shortened for speed
@@ -41,7 +40,7 @@ def key_of(cfg, i):
 def single(cfg, i, policies=POLICIES, full=False):
     """Episode i alone: the unbatched single-episode function, jitted, as numpy."""
     spec = TrafficSpec.from_config(cfg, policies)
-    out = EPISODE(key_of(cfg, i), make_params(cfg, DIST), init_params(cfg)[1], spec, full)
+    out = EPISODE(key_of(cfg, i), phase_params(cfg, DIST), spec, full)
     return jax.tree_util.tree_map(np.asarray, out)
 
 
@@ -129,11 +128,10 @@ def test_jit_equals_eager_for_one_episode():
     cfg = Config().replace(**{"scenario.steps": 2, "scenario.horizon": 4, "nmpc.horizon": 4})
     pol = ("estimated",)
     spec = TrafficSpec.from_config(cfg, pol)
-    params = make_params(cfg, DIST)
+    params = phase_params(cfg, DIST)
     jitted = single(cfg, 3, pol)
     with jax.disable_jit():
-        eager = jax.tree_util.tree_map(np.asarray, episode_traffic(
-            key_of(cfg, 3), params, init_params(cfg)[1], spec))
+        eager = jax.tree_util.tree_map(np.asarray, episode_traffic(key_of(cfg, 3), params, spec))
     # XLA:CPU contracts a * b + c into FMAs in jitted code (e.g. v0 + m c in the O(N)
     # reachability path), so positions agree to the last bit or two, not bit for bit
     assert_same(jitted, eager, exact=False)
@@ -257,8 +255,7 @@ def test_needs_full_episodes_are_recomputed():
     out = traffic_batch(MIXED, idx, policies=pol, dist=DIST)
     # the first, O(N) pass of the batch (the same compiled call traffic_batch made)
     spec = TrafficSpec.from_config(MIXED, pol)
-    first = _batch(MIXED.run.seed, jnp.asarray(idx), make_params(MIXED, DIST),
-                   init_params(MIXED)[1], spec)
+    first = _batch(MIXED.run.seed, jnp.asarray(idx), phase_params(MIXED, DIST), spec)
     fast = [row(jax.tree_util.tree_map(np.asarray, first), i) for i in idx]
     flagged = np.array([bool(f.needs_full) for f in fast])
     assert 0 < flagged.sum() < len(idx)  # a mixed batch

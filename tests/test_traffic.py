@@ -17,6 +17,7 @@ from mcjax.traffic.models import (
     rollout,
     sampler_window,
     sv_accelerations,
+    sv_models,
     sv_step,
 )
 
@@ -31,6 +32,7 @@ def _cfg(n):
 PARAMS3 = make_params(_cfg(3), DIST)
 PARAMS = {n: make_params(_cfg(n), DIST) for n in (2, 3)}  # the paper's models, 2 or 3 SVs
 NAMES = {n: model_names(_cfg(n)) for n in (2, 3)}
+MODELS = {n: sv_models(_cfg(n)) for n in (2, 3)}  # the objects the stepping functions take
 LEAD_RANGE = (0.9006, 1.0490)  # the leader's window in m/s^2 (spec §2)
 KEYS = jax.vmap(jax.random.PRNGKey)(jnp.arange(64))
 
@@ -39,15 +41,15 @@ def state(x, v):
     return SVState(jnp.asarray(x, jnp.float64), jnp.asarray(v, jnp.float64))
 
 
-@functools.partial(jax.jit, static_argnames=("names", "method"))
-def _accs(s, keys, params, names, method):
-    return jax.vmap(lambda k: sv_accelerations(s, k, params, names, method))(keys)
+@functools.partial(jax.jit, static_argnames=("models", "method"))
+def _accs(s, keys, params, models, method):
+    return jax.vmap(lambda k: sv_accelerations(s, k, params, models, method))(keys)
 
 
 def accs(x, v, method="nearest"):
     """Accelerations f[keys, S] of the same state under every key of KEYS."""
     n = len(x)
-    return np.asarray(_accs(state(x, v), KEYS, PARAMS[n], NAMES[n], method))
+    return np.asarray(_accs(state(x, v), KEYS, PARAMS[n], MODELS[n], method))
 
 
 # A reference follower state far behind its leader, below the cap: the rule is false, so its
@@ -165,10 +167,10 @@ def test_three_svs_each_follower_watches_the_sv_ahead_of_it():
 
 # Jitted entry points. T = 0.25 makes every product in Eq. 2 exact, so the update matches
 # numpy bit for bit even where XLA fuses a multiply-add into an FMA.
-STEP = jax.jit(jax.vmap(lambda s, k, p: sv_step(s, k, p, NAMES[3]), in_axes=(0, 0, None)))
-ACC = jax.jit(jax.vmap(lambda s, k, p: sv_accelerations(s, k, p, NAMES[3]),
+STEP = jax.jit(jax.vmap(lambda s, k, p: sv_step(s, k, p, MODELS[3]), in_axes=(0, 0, None)))
+ACC = jax.jit(jax.vmap(lambda s, k, p: sv_accelerations(s, k, p, MODELS[3]),
                        in_axes=(0, 0, None)))
-ROLLOUT = jax.jit(rollout, static_argnames=("steps", "names", "method"))
+ROLLOUT = jax.jit(rollout, static_argnames=("steps", "models", "method"))
 
 
 def test_step_is_eq2_exactly_and_speeds_are_not_clipped():
@@ -191,7 +193,7 @@ def test_rollout_shapes_and_consistency():
     n_svs, steps = 3, 30
     x0 = 812.5 - 40.0 * np.arange(n_svs)
     init = state(x0, np.full(n_svs, 30.0))
-    states, acc = ROLLOUT(init, jax.random.PRNGKey(7), PARAMS3, steps, NAMES[3])
+    states, acc = ROLLOUT(init, jax.random.PRNGKey(7), PARAMS3, steps, MODELS[3])
     xs, vs, acc = np.asarray(states.x), np.asarray(states.v), np.asarray(acc)
     assert xs.shape == vs.shape == (steps + 1, n_svs) and acc.shape == (steps, n_svs)
     assert xs.dtype == np.float64
@@ -209,7 +211,7 @@ def test_rollout_shapes_and_consistency():
 
 def test_rollout_nominal_schedule_leader_first_samples_at_step_6():
     states, acc = ROLLOUT(state([812.5, 772.5], [30.0, 30.0]), jax.random.PRNGKey(0), PARAMS[2],
-                          20, NAMES[2])
+                          20, MODELS[2])
     acc = np.asarray(acc)
     np.testing.assert_array_equal(acc[:6, 0], 0.0)  # x_k = 812.5 + 7.5 k < 851 for k < 6
     assert np.all(acc[6:, 0] >= LEAD_RANGE[0])

@@ -15,11 +15,13 @@ from typing import Any, Protocol
 import numpy as np
 
 from mcjax.config import Config
+from mcjax.traffic.policies import POLICIES
 
 __all__ = ["Observation", "StepPlan", "Planner", "PlannerSpec", "OCCUPANCY_POLICIES"]
 
-# the occupancies the traffic side can compute for a planner (mcjax.traffic.phase.POLICIES)
-OCCUPANCY_POLICIES = ("estimated", "zero", "worst_case")
+# the occupancies the traffic side can compute for a planner: the names of the one list,
+# mcjax.traffic.policies.BUILTIN (a module without JAX)
+OCCUPANCY_POLICIES = POLICIES
 # a planner's name is a path component of the dataset (episodes/planner=NAME/): no '/',
 # no '..', not hidden
 NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")

@@ -34,11 +34,13 @@ def uniform_extremes(key: jax.Array, n: int, shape: tuple[int, ...]) -> tuple[ja
 
 
 def initial_bounds(key: jax.Array, windows: jax.Array, xi: jax.Array, cdf: jax.Array,
-                   initial: str, initial_values: tuple[float, ...], initial_size: int,
+                   initial: str, initial_values, initial_size: int,
                    method: str = "nearest") -> jax.Array:
     """Bounds of I_0 per SV, f[S, 2] = (min, max).
 
-    windows: f[S, 2] CDF window of each SV's sampler.
+    windows: f[S, 2] CDF window of each SV's sampler; initial_values: f[V] the values of
+    the ``default`` I_0 (numbers, traced in the traffic phase: only their min and max
+    matter); ``initial`` and ``initial_size`` select code and shapes (static).
     """
     n_svs = windows.shape[0]
     if initial == "default":

@@ -26,6 +26,11 @@ Built in:
 Each step applies one sample per SV (the authors draw a 20-step horizon and apply its first
 element only). State update (Eq. 2): x+ = x + T v + T^2/2 a, v+ = v + T a.
 
+The stepping functions (:func:`sv_accelerations`, :func:`sv_step`, :func:`rollout`) take the
+SVs' :class:`SVModel` objects (static: a model selects code), resolved from the config's
+names once by :func:`sv_models`, outside traced code; their numbers travel in
+:class:`TrafficParams` (traced: a new value does not recompile).
+
 A third-party model registers itself with :func:`register_sv_model` (or through the
 ``mcjax.sv_models`` entry-point group) and reads its own parameters from
 ``traffic.model_params``.
@@ -42,12 +47,12 @@ import numpy as np
 from mcjax.config import Config
 from mcjax.distribution import Distribution, cdf_window
 from mcjax.plugins import BUILTIN_SV_MODELS, load_entry_points, note_sv_model
-from mcjax.traffic._jax import jax, jnp
+from mcjax.traffic._jax import jax, jnp, x64
 from mcjax.traffic.sampling import inverse_cdf
 
 __all__ = ["SVModel", "SVState", "StepContext", "TrafficParams", "register_sv_model",
            "sv_model", "model_names", "make_params", "sv_accelerations", "sv_step", "rollout",
-           "sampler_window"]
+           "sampler_window", "sv_models"]
 
 
 class SVState(NamedTuple):
@@ -67,10 +72,13 @@ class StepContext(NamedTuple):
     dt: jax.Array  # T [s]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SVModel:
     """An SV behaviour model: ``params(cfg, dist) -> pytree``, the CDF window of its sampler
-    ``window(cfg, dist) -> (p_lo, p_hi)``, and the pure ``accel(params, ctx) -> f[S]``."""
+    ``window(cfg, dist) -> (p_lo, p_hi)``, and the pure ``accel(params, ctx) -> f[S]``.
+
+    Compared and hashed by identity (``eq=False``): a model is the value it was registered
+    as, a static argument of the jitted traffic phase whatever its fields hold."""
 
     name: str
     params: Callable[[Config, Distribution], Any]
@@ -103,6 +111,11 @@ def model_names(cfg: Config) -> tuple[str, ...]:
     """The model of each SV: ``traffic.models``, or the paper's (a leader, then followers)."""
     n = cfg.scenario.n_svs
     return cfg.traffic.models or ("highd_leader",) + ("highd_follower",) * (n - 1)
+
+
+def sv_models(cfg: Config) -> tuple[SVModel, ...]:
+    """The :class:`SVModel` of each SV (:func:`model_names` resolved in the registry)."""
+    return tuple(sv_model(n) for n in model_names(cfg))
 
 
 # ----------------------------------------------------------------------------- built-ins
@@ -193,18 +206,30 @@ class TrafficParams(NamedTuple):
     cdf: jax.Array  # f[G]
     dt: jax.Array  # T [s]
     windows: jax.Array  # f[S, 2] CDF window of each SV's sampler
-    models: tuple  # per distinct model (in ``TrafficSpec.models`` order): its params
+    # per distinct model (in order of first appearance in ``sv_models(cfg)``): its params
+    models: tuple
+
+
+def _distinct(models: tuple[SVModel, ...]) -> tuple[SVModel, ...]:
+    return tuple(dict.fromkeys(models))
 
 
 def make_params(cfg: Config, dist: Distribution) -> TrafficParams:
-    names = model_names(cfg)
-    distinct = tuple(dict.fromkeys(names))
-    models = [sv_model(n) for n in distinct]
-    windows = np.array([sv_model(n).window(cfg, dist) for n in names], float)
-    return TrafficParams(
-        xi=_f(dist.xi), cdf=_f(dist.cdf), dt=_f(cfg.scenario.dt_s), windows=_f(windows),
-        models=tuple(m.params(cfg, dist) for m in models),
-    )
+    """The SV side's numbers (float64 whatever the caller's ``jax_enable_x64``)."""
+    models = sv_models(cfg)
+    windows = np.array([m.window(cfg, dist) for m in models], float)
+    with x64():
+        return TrafficParams(
+            xi=_f(dist.xi), cdf=_f(dist.cdf), dt=_f(cfg.scenario.dt_s), windows=_f(windows),
+            models=tuple(m.params(cfg, dist) for m in _distinct(models)),
+        )
+
+
+def _check_models(models) -> None:
+    for m in models:
+        if not isinstance(m, SVModel):
+            raise TypeError(f"SV model {m!r}: an SVModel is required (resolve names with "
+                            "sv_models(cfg) or sv_model(name), outside traced code)")
 
 
 def sampler_window(params: TrafficParams, n_svs: int) -> jax.Array:
@@ -213,8 +238,9 @@ def sampler_window(params: TrafficParams, n_svs: int) -> jax.Array:
 
 
 def sv_accelerations(state: SVState, key: jax.Array, params: TrafficParams,
-                     names: tuple[str, ...], method: str = "nearest") -> jax.Array:
-    """The accelerations f[S] the SVs apply at this step; ``names``: each SV's model."""
+                     models: tuple[SVModel, ...], method: str = "nearest") -> jax.Array:
+    """The accelerations f[S] the SVs apply at this step; ``models``: each SV's model."""
+    _check_models(models)
     n = state.x.shape[0]
     win = params.windows
     u = jax.random.uniform(key, (n,), dtype=jnp.float64)
@@ -225,25 +251,24 @@ def sv_accelerations(state: SVState, key: jax.Array, params: TrafficParams,
         x_ahead=jnp.where(first, jnp.inf, jnp.roll(state.x, 1)),
         v_ahead=jnp.where(first, state.v, jnp.roll(state.v, 1)),
         has_ahead=~first, sample=sample, dt=params.dt)
-    distinct = tuple(dict.fromkeys(names))
     a = jnp.zeros(n)
-    for m, p in zip(distinct, params.models, strict=True):
-        mask = np.array([name == m for name in names])
-        a = jnp.where(mask, sv_model(m).accel(p, ctx), a)
+    for m, p in zip(_distinct(models), params.models, strict=True):
+        mask = np.array([mm is m for mm in models])
+        a = jnp.where(mask, m.accel(p, ctx), a)
     return a
 
 
-def sv_step(state: SVState, key: jax.Array, params: TrafficParams, names: tuple[str, ...],
-            method: str = "nearest") -> tuple[SVState, jax.Array]:
+def sv_step(state: SVState, key: jax.Array, params: TrafficParams,
+            models: tuple[SVModel, ...], method: str = "nearest") -> tuple[SVState, jax.Array]:
     """One step of every SV: ``(state, key) -> (state, applied_acc f[S])`` (Eq. 2)."""
-    a = sv_accelerations(state, key, params, names, method)
+    a = sv_accelerations(state, key, params, models, method)
     dt = params.dt
     nxt = SVState(x=state.x + dt * state.v + 0.5 * dt * dt * a, v=state.v + dt * a)
     return nxt, a
 
 
 def rollout(init: SVState, key: jax.Array, params: TrafficParams, steps: int,
-            names: tuple[str, ...], method: str = "nearest") -> tuple[SVState, jax.Array]:
+            models: tuple[SVModel, ...], method: str = "nearest") -> tuple[SVState, jax.Array]:
     """``steps`` SV steps with ``lax.scan``.
 
     Returns states (x, v each f[steps+1, S], row k = state at step k) and the applied
@@ -252,7 +277,7 @@ def rollout(init: SVState, key: jax.Array, params: TrafficParams, steps: int,
     keys = jax.random.split(key, steps)
 
     def body(s, k):
-        nxt, a = sv_step(s, k, params, names, method)
+        nxt, a = sv_step(s, k, params, models, method)
         return nxt, (nxt, a)
 
     _, (states, acc) = jax.lax.scan(body, init, keys)

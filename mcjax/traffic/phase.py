@@ -19,9 +19,21 @@ that batches add; K = scenario.steps, S = SVs, N = scenario.horizon):
   ``reachability.occupancy_y_m``;
 - ``occupancy_empty[policy]``: bool[K, S, N+1] where the exact reachable set was empty.
 
-Policies (:data:`POLICIES`): ``estimated`` (Û_k, proposed planner), ``zero`` ({0}, DMPC:
-constant velocity on the fine grid whatever the reachability method, spec §3.4) and
-``worst_case`` ([-w, w] with w = ``reachability.worst_case_acc_mps2``, RMPC).
+Policies (:data:`POLICIES`, the names of :data:`mcjax.traffic.policies.BUILTIN`):
+``estimated`` (Û_k, proposed planner), ``zero`` ({0}, DMPC: constant velocity on the fine
+grid whatever the reachability method, spec §3.4) and ``worst_case`` ([-w, w] with
+w = ``reachability.worst_case_acc_mps2``, RMPC). Each is an
+:class:`~mcjax.traffic.policies.OccupancyPolicy` object; names are resolved to objects once,
+in :meth:`TrafficSpec.from_config`.
+
+Static and traced: the jitted batch takes :class:`TrafficSpec` as a static argument, which
+holds only what shapes arrays or selects code (numbers of SVs, steps and horizon, method
+names, the SV model and policy objects, |I_0|, the draw kinds, dtype, lean), and every
+number as the parameter pytree :class:`PhaseParams` (traced). A grid over scenario numbers
+(initial states, bounds, windows, w, ...) therefore compiles once per distinct shape.
+
+Float64 is scoped to these entry points (``jax.enable_x64`` around their JAX work; see
+:mod:`mcjax.traffic._jax`): the caller's ``jax_enable_x64`` is left as it was.
 """
 
 from __future__ import annotations
@@ -33,24 +45,30 @@ from typing import NamedTuple
 
 import numpy as np
 
+from mcjax.cache import use_jax_cache_if_cli
 from mcjax.config import MAX_EPISODES, Config, ConfigError
 from mcjax.distribution import Distribution, load_distribution
-from mcjax.traffic._jax import jax, jnp, setup
+from mcjax.traffic._jax import jax, jnp, x64
 from mcjax.traffic.bounds import initial_bounds, running_bounds
 from mcjax.traffic.models import (
+    SVModel,
     SVState,
     TrafficParams,
     make_params,
-    model_names,
     rollout,
     sampler_window,
+    sv_models,
 )
+from mcjax.traffic.policies import BUILTIN, POLICIES, OccupancyPolicy, resolve_policies
 from mcjax.traffic.reachability import occupancy
-from mcjax.traffic.sampling import InitParams, InitSpec, init_params, initial_states
+from mcjax.traffic.sampling import InitParams, InitSpec, init_params, init_spec, initial_states
 
 __all__ = [
     "POLICIES",
     "TrafficSpec",
+    "ScenarioParams",
+    "PhaseParams",
+    "phase_params",
     "EpisodeTraffic",
     "episode_traffic",
     "derive_traffic",
@@ -59,52 +77,70 @@ __all__ = [
     "traffic_from_record",
 ]
 
-POLICIES = ("estimated", "zero", "worst_case")
-
 
 @dataclasses.dataclass(frozen=True)
 class TrafficSpec:
-    """Static (hashable) part of the traffic phase, from the config."""
+    """Static (hashable) part of the traffic phase, from the config: what shapes arrays or
+    selects code. Every number is in :class:`PhaseParams`."""
 
-    x0: tuple[float, ...]
-    v0: tuple[float, ...]
+    n_svs: int
     steps: int
     horizon: int
-    dt: float
-    v_adm: float
-    half_extent: float
     sampling: str
     reach_method: str
     coarse_steps: int
-    worst_case: float
     initial: str
-    initial_values: tuple[float, ...]
     initial_size: int
-    models: tuple[str, ...]
+    models: tuple[SVModel, ...]  # each SV's model
     init: InitSpec
-    policies: tuple[str, ...] = POLICIES
+    policies: tuple[OccupancyPolicy, ...] = BUILTIN
     # a study's tasks: no empty-set flags, occupancies stored as ``run.occupancy_dtype``
     lean: bool = False
     occupancy_dtype: str = "float64"
 
     @classmethod
-    def from_config(cls, cfg: Config, policies: Sequence[str] = POLICIES,
+    def from_config(cls, cfg: Config, policies: Sequence[str | OccupancyPolicy] = POLICIES,
                     lean: bool = False) -> TrafficSpec:
-        for p in policies:
-            if p not in POLICIES:
-                raise ValueError(f"policy {p!r}: unknown (known: {list(POLICIES)})")
+        """The spec of ``cfg``; policy and SV model names resolved to their objects here."""
         s = cfg.scenario
         return cls(
-            x0=s.sv_x0_m, v0=s.sv_v0_mps, steps=s.steps, horizon=s.horizon, dt=s.dt_s,
-            v_adm=cfg.traffic.v_adm_mps, half_extent=cfg.vehicle.length_m,
+            n_svs=s.n_svs, steps=s.steps, horizon=s.horizon,
             sampling=cfg.distribution.sampling, reach_method=cfg.reachability.method,
             coarse_steps=cfg.reachability.coarse_steps,
-            worst_case=cfg.reachability.worst_case_acc_mps2,
-            initial=cfg.estimation.initial, initial_values=cfg.estimation.initial_values,
-            initial_size=cfg.estimation.initial_size, models=model_names(cfg),
-            init=init_params(cfg)[0], policies=tuple(policies), lean=lean,
-            occupancy_dtype=cfg.run.occupancy_dtype,
+            initial=cfg.estimation.initial, initial_size=cfg.estimation.initial_size,
+            models=sv_models(cfg), init=init_spec(cfg), policies=resolve_policies(policies),
+            lean=lean, occupancy_dtype=cfg.run.occupancy_dtype,
         )
+
+
+class ScenarioParams(NamedTuple):
+    """The numbers of the bounds and occupancies (f64 arrays, traced)."""
+
+    initial_set: jax.Array  # f[2] min, max of estimation.initial_values (the default I_0)
+    v_adm: jax.Array  # traffic.v_adm_mps: the speed bound of X (Eq. 8b) [m/s]
+    half_extent: jax.Array  # vehicle.length_m: l_veh of the occupancy box (Eq. 9) [m]
+    worst_case: jax.Array  # reachability.worst_case_acc_mps2: RMPC's w [m/s^2]
+
+
+class PhaseParams(NamedTuple):
+    """Every number of the traffic phase, a pytree of arrays (traced: a new value never
+    recompiles): the SV models' and sampler's (``traffic``, with T), the initial states'
+    (``init``) and the bounds' and occupancies' (``scenario``)."""
+
+    traffic: TrafficParams
+    init: InitParams
+    scenario: ScenarioParams
+
+
+def phase_params(cfg: Config, dist: Distribution) -> PhaseParams:
+    """The numbers of ``cfg`` (float64 whatever the caller's ``jax_enable_x64``)."""
+    vals = cfg.estimation.initial_values
+    with x64():
+        f = functools.partial(jnp.asarray, dtype=jnp.float64)
+        sp = ScenarioParams(initial_set=f([min(vals), max(vals)]),
+                            v_adm=f(cfg.traffic.v_adm_mps), half_extent=f(cfg.vehicle.length_m),
+                            worst_case=f(cfg.reachability.worst_case_acc_mps2))
+        return PhaseParams(make_params(cfg, dist), init_params(cfg)[1], sp)
 
 
 class EpisodeTraffic(NamedTuple):
@@ -120,17 +156,7 @@ class EpisodeTraffic(NamedTuple):
     needs_full: jax.Array  # bool[]: the O(N^2) reachability sweep was required
 
 
-def _policy_bounds(policy: str, acc_bounds, spec: TrafficSpec):
-    if policy == "estimated":
-        return acc_bounds[..., 0], acc_bounds[..., 1]
-    if policy == "zero":
-        z = jnp.zeros(acc_bounds.shape[:-1])
-        return z, z
-    w = spec.worst_case
-    return jnp.full(acc_bounds.shape[:-1], -w), jnp.full(acc_bounds.shape[:-1], w)
-
-
-def derive_traffic(sv_x, sv_v, sv_a, init_bounds, spec: TrafficSpec,
+def derive_traffic(sv_x, sv_v, sv_a, init_bounds, params: PhaseParams, spec: TrafficSpec,
                    full: bool = False, ev_init=None, init_draws=1, init_ok=True
                    ) -> EpisodeTraffic:
     """Bounds and occupancies of one episode from its SV trajectories.
@@ -139,43 +165,48 @@ def derive_traffic(sv_x, sv_v, sv_a, init_bounds, spec: TrafficSpec,
     """
     acc_bounds = running_bounds(init_bounds, sv_a)
     px, vx = sv_x[:-1], sv_v[:-1]  # the states the planner sees at k = 0..K-1
+    sp = params.scenario
     occ, empty, needs = {}, {}, jnp.asarray(False)
     for policy in spec.policies:
-        lo, hi = _policy_bounds(policy, acc_bounds, spec)
-        method = "exact" if policy == "zero" else spec.reach_method
-        fn = functools.partial(occupancy, dt=spec.dt, n=spec.horizon, v_max=spec.v_adm,
-                               half_extent=spec.half_extent, method=method,
+        lo, hi = policy.acc_set(acc_bounds, sp)
+        fn = functools.partial(occupancy, dt=params.traffic.dt, n=spec.horizon, v_max=sp.v_adm,
+                               half_extent=sp.half_extent,
+                               method=policy.reach_method(spec.reach_method),
                                coarse_steps=spec.coarse_steps, full=full)
         box, e, nf = jax.vmap(jax.vmap(fn))(px, vx, lo, hi)  # over steps, then SVs
         if spec.lean:  # what the workers read, no more (the output is memory bound)
-            occ[policy] = box.astype(spec.occupancy_dtype)
+            occ[policy.name] = box.astype(spec.occupancy_dtype)
         else:
-            occ[policy], empty[policy] = box, e
+            occ[policy.name], empty[policy.name] = box, e
         needs = needs | jnp.any(nf)
     ev0 = jnp.asarray(ev_init, jnp.float64) if ev_init is not None else jnp.zeros(5)
     return EpisodeTraffic(ev0, jnp.asarray(init_draws), jnp.asarray(init_ok), sv_x, sv_v, sv_a,
                           acc_bounds, occ, empty, needs)
 
 
-def episode_traffic(key, params: TrafficParams, ip: InitParams, spec: TrafficSpec,
+def _initial_bounds(key, params: PhaseParams, spec: TrafficSpec):
+    p = params.traffic
+    return initial_bounds(key, sampler_window(p, spec.n_svs), p.xi, p.cdf, spec.initial,
+                          params.scenario.initial_set, spec.initial_size, spec.sampling)
+
+
+def episode_traffic(key, params: PhaseParams, spec: TrafficSpec,
                     full: bool = False) -> EpisodeTraffic:
     """Sample one episode's initial states and SV traffic, and derive its bounds and
     occupancies."""
-    ev0, x0, v0, draws, ok = initial_states(jax.random.fold_in(key, 2), spec.init, ip)
-    states, acc = rollout(SVState(x0, v0), jax.random.fold_in(key, 0), params, spec.steps,
-                          spec.models, spec.sampling)
-    windows = sampler_window(params, len(spec.x0))
-    b0 = initial_bounds(jax.random.fold_in(key, 1), windows, params.xi, params.cdf,
-                        spec.initial, spec.initial_values, spec.initial_size, spec.sampling)
-    return derive_traffic(states.x, states.v, acc, b0, spec, full, ev0, draws, ok)
+    ev0, x0, v0, draws, ok = initial_states(jax.random.fold_in(key, 2), spec.init, params.init)
+    states, acc = rollout(SVState(x0, v0), jax.random.fold_in(key, 0), params.traffic,
+                          spec.steps, spec.models, spec.sampling)
+    b0 = _initial_bounds(jax.random.fold_in(key, 1), params, spec)
+    return derive_traffic(states.x, states.v, acc, b0, params, spec, full, ev0, draws, ok)
 
 
 @functools.partial(jax.jit, static_argnames=("spec", "full"))
-def _batch(seed, indices, params: TrafficParams, ip: InitParams, spec: TrafficSpec,
+def _batch(seed, indices, params: PhaseParams, spec: TrafficSpec,
            full: bool = False) -> EpisodeTraffic:
     master = jax.random.PRNGKey(seed)
     keys = jax.vmap(lambda i: jax.random.fold_in(master, i))(indices)
-    return jax.vmap(lambda k: episode_traffic(k, params, ip, spec, full))(keys)
+    return jax.vmap(lambda k: episode_traffic(k, params, spec, full))(keys)
 
 
 def _to_numpy(a) -> np.ndarray:
@@ -221,8 +252,8 @@ def check_indices(indices) -> np.ndarray:
 
 
 def traffic_batch(cfg: Config, indices: Sequence[int] | np.ndarray,
-                  policies: Sequence[str] = POLICIES, dist: Distribution | None = None,
-                  lean: bool = False) -> EpisodeTraffic:
+                  policies: Sequence[str | OccupancyPolicy] = POLICIES,
+                  dist: Distribution | None = None, lean: bool = False) -> EpisodeTraffic:
     """Traffic of the given episode indices in one vmapped, jitted call (leading axis E),
     as numpy arrays. ``lean``: only what a study's workers read (no empty-set flags,
     occupancies in ``run.occupancy_dtype``).
@@ -230,40 +261,41 @@ def traffic_batch(cfg: Config, indices: Sequence[int] | np.ndarray,
     Episodes that need the O(N^2) reachability sweep (``needs_full``, see
     :mod:`mcjax.traffic.reachability`) are recomputed with it, in a second call on those alone.
     """
-    setup()
     dist = dist or load_distribution(cfg.distribution)
     spec = TrafficSpec.from_config(cfg, policies, lean)
-    params = make_params(cfg, dist)
-    ip = init_params(cfg)[1]
     idx = check_indices(indices)
-    out = jax.tree_util.tree_map(_to_numpy, _batch(cfg.run.seed, _sharded(idx), params, ip,
-                                                   spec))
-    if out.sv_x.shape[0] != idx.size:  # padded for the devices
-        out = jax.tree_util.tree_map(lambda a: a[: idx.size], out)
-    redo = np.flatnonzero(out.needs_full)
-    if redo.size:
-        out = jax.tree_util.tree_map(np.array, out)  # writable copies
-        fix = _batch(cfg.run.seed, jnp.asarray(idx[redo]), params, ip, spec, True)
-        fix = jax.tree_util.tree_map(_to_numpy, fix)
+    use_jax_cache_if_cli()
+    with x64():
+        params = phase_params(cfg, dist)
+        out = jax.tree_util.tree_map(_to_numpy, _batch(cfg.run.seed, _sharded(idx), params,
+                                                       spec))
+        if out.sv_x.shape[0] != idx.size:  # padded for the devices
+            out = jax.tree_util.tree_map(lambda a: a[: idx.size], out)
+        redo = np.flatnonzero(out.needs_full)
+        if redo.size:
+            out = jax.tree_util.tree_map(np.array, out)  # writable copies
+            fix = _batch(cfg.run.seed, jnp.asarray(idx[redo]), params, spec, True)
+            fix = jax.tree_util.tree_map(_to_numpy, fix)
 
-        def put(a, b):
-            a[redo] = b
-            return a
+            def put(a, b):
+                a[redo] = b
+                return a
 
-        out = jax.tree_util.tree_map(put, out, fix)
-        out.needs_full[redo] = True  # recomputed with the full sweep, which they needed
+            out = jax.tree_util.tree_map(put, out, fix)
+            out.needs_full[redo] = True  # recomputed with the full sweep, which they needed
     return out
 
 
-def traffic_for_episodes(cfg: Config, indices: Sequence[int], policies: Sequence[str] = POLICIES,
+def traffic_for_episodes(cfg: Config, indices: Sequence[int],
+                         policies: Sequence[str | OccupancyPolicy] = POLICIES,
                          chunk_size: int | None = None, dist: Distribution | None = None,
                          lean: bool = False):
     """Yield ``(chunk_indices, EpisodeTraffic)`` chunk by chunk, memory bounded by the chunk.
 
     Every chunk but possibly the last has the same size, so one compilation serves them; the
-    last chunk is padded to that size and trimmed.
+    last chunk is padded to that size and trimmed. (No JAX setting is held between chunks:
+    each chunk is one :func:`traffic_batch`.)
     """
-    setup()
     dist = dist or load_distribution(cfg.distribution)
     size = chunk_size or cfg.run.chunk_size
     idx = check_indices(list(indices))
@@ -281,22 +313,22 @@ def episode_slice(batch: EpisodeTraffic, i: int) -> EpisodeTraffic:
     return jax.tree_util.tree_map(lambda a: a[i], batch)
 
 
-def traffic_from_record(cfg: Config, sv_x, sv_v, sv_a, policies: Sequence[str] = POLICIES,
+def traffic_from_record(cfg: Config, sv_x, sv_v, sv_a,
+                        policies: Sequence[str | OccupancyPolicy] = POLICIES,
                         dist: Distribution | None = None) -> EpisodeTraffic:
     """Traffic of one recorded episode (replay): bounds and occupancies from given SV
     trajectories f[K+1, S] and accelerations f[K, S]. A sampled I_0 uses episode
     ``run.seed``'s key, like episode 0 of a study with that seed."""
-    setup()
     dist = dist or load_distribution(cfg.distribution)
     spec = TrafficSpec.from_config(cfg, policies)
-    params = make_params(cfg, dist)
-    key = jax.random.fold_in(jax.random.PRNGKey(cfg.run.seed), 0)
-    windows = sampler_window(params, len(spec.x0))
-    b0 = initial_bounds(jax.random.fold_in(key, 1), windows, params.xi, params.cdf,
-                        spec.initial, spec.initial_values, spec.initial_size, spec.sampling)
-    args = [jnp.asarray(np.asarray(a, np.float64)) for a in (sv_x, sv_v, sv_a)]
-    ev0 = cfg.scenario.ev_init
-    out = derive_traffic(*args, b0, spec, False, ev0)
-    if bool(out.needs_full):
-        out = derive_traffic(*args, b0, spec, True, ev0)
-    return jax.tree_util.tree_map(np.asarray, out)
+    use_jax_cache_if_cli()
+    with x64():
+        params = phase_params(cfg, dist)
+        key = jax.random.fold_in(jax.random.PRNGKey(cfg.run.seed), 0)
+        b0 = _initial_bounds(jax.random.fold_in(key, 1), params, spec)
+        args = [jnp.asarray(np.asarray(a, np.float64)) for a in (sv_x, sv_v, sv_a)]
+        ev0 = cfg.scenario.ev_init
+        out = derive_traffic(*args, b0, params, spec, False, ev0)
+        if bool(out.needs_full):
+            out = derive_traffic(*args, b0, params, spec, True, ev0)
+        return jax.tree_util.tree_map(np.asarray, out)

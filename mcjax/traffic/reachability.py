@@ -187,11 +187,14 @@ def occupancy_box(interval, half_extent: float, midpoint_on_inversion: bool = Fa
     return jnp.stack([lo - half_extent, hi + half_extent], axis=-1)
 
 
-def occupancy(p0, v0, a_lo, a_hi, *, dt: float, n: int, v_max, half_extent: float,
+def occupancy(p0, v0, a_lo, a_hi, *, dt, n: int, v_max, half_extent,
               method: str = "exact", coarse_steps: int = 4, full: bool = False):
     """Occupancy box of one SV over the horizon, f[n+1, 2], with (empty, needs_full).
 
     ``exact``: Eq. 8 on the fine grid. ``coarse_spline``: the authors' coarse grid + spline.
+    Numbers (p0, v0, a_lo, a_hi, dt, v_max, half_extent) may be traced scalars, as the
+    traffic phase passes them; ``n``, ``method``, ``coarse_steps`` and ``full`` shape arrays
+    or select code and must be static.
     """
     if method == "exact":
         iv, empty, needs = reach_interval(p0, v0, a_lo, a_hi, dt, n, v_max, 1, full)

@@ -17,9 +17,9 @@ import numpy as np
 
 from mcjax.config import Config, Draw
 from mcjax.distribution import inverse_cdf, read_values
-from mcjax.traffic._jax import jax, jnp
+from mcjax.traffic._jax import jax, jnp, x64
 
-__all__ = ["inverse_cdf", "InitParams", "InitSpec", "init_params", "initial_states"]
+__all__ = ["inverse_cdf", "InitParams", "InitSpec", "init_spec", "init_params", "initial_states"]
 
 _KINDS = ("fixed", "uniform", "normal", "empirical")
 
@@ -55,7 +55,19 @@ def _draws(cfg: Config) -> tuple[Draw, Draw, Draw, Draw]:
     return r.ev_x_m, r.ev_v_mps, r.sv_x_m, r.sv_v_mps
 
 
+def init_spec(cfg: Config) -> InitSpec:
+    """The static part: the draw kinds and ``scenario.random.max_draws`` (a shape)."""
+    return InitSpec(tuple(d.dist for d in _draws(cfg)), cfg.scenario.random.max_draws)
+
+
 def init_params(cfg: Config) -> tuple[InitSpec, InitParams]:
+    """(static spec, numbers): the numbers float64 whatever the caller's
+    ``jax_enable_x64``."""
+    with x64():
+        return init_spec(cfg), _init_numbers(cfg)
+
+
+def _init_numbers(cfg: Config) -> InitParams:
     sc, veh, r = cfg.scenario, cfg.vehicle, cfg.scenario.random
     names = ("ev_x_m", "ev_v_mps", "sv_x_m", "sv_v_mps")
     draws = _draws(cfg)
@@ -64,8 +76,7 @@ def init_params(cfg: Config) -> tuple[InitSpec, InitParams]:
     width = max(len(v) for v in emp)
     values = np.stack([np.resize(v, width) for v in emp])
     f = jnp.float64
-    spec = InitSpec(tuple(d.dist for d in draws), r.max_draws)
-    params = InitParams(
+    return InitParams(
         ev0=jnp.asarray(sc.ev_init, f), sv_x0=jnp.asarray(sc.sv_x0_m, f),
         sv_v0=jnp.asarray(sc.sv_v0_mps, f),
         draw=jnp.asarray([[d.lo, d.hi, d.mean, d.std] for d in draws], f),
@@ -76,7 +87,6 @@ def init_params(cfg: Config) -> tuple[InitSpec, InitParams]:
         ev_front_max=jnp.asarray(sc.x_ter_m - 0.5 * veh.length_m, f),
         length=jnp.asarray(veh.length_m, f), width=jnp.asarray(veh.width_m, f),
         sv_y=jnp.asarray(sc.lane_center_m(1), f))
-    return spec, params
 
 
 def _offset(kind: str, key, row, values, n_values, shape):
