@@ -116,12 +116,13 @@ def main() -> None:
     w(f"- episodes per planner: {', '.join(f'{v} {n}' for v, n in eps.items())}; "
       f"master seed {man0['master_seed']}; mcjax {man0.get('mcjax')} "
       f"(commit {str(man0.get('git_commit'))[:10]}), {man0.get('platform')}.\n")
-    w("- variants (spec §9): `code` is the default (the authors' modelling choices on mcjax's "
-      "fast solvers), `reference` adds the authors' exact solver calls (spec §5.1: Opti "
+    w("- variants (docs/design.md §3.1): `code` is the default (the authors' modelling "
+      "choices on mcjax's fast solvers), `reference` adds the authors' exact solver calls "
+      "(docs/design.md §3.3: Opti "
       "layout, IPOPT cold, the returned iterate applied on failure), `paper` is the paper's "
       "text as written.\n")
     w("- min d_sv{s}: the bumper gap over the steps at which EV and SV overlap laterally "
-      "(spec §1.5, revised); mean ± std over the successful and unsuccessful episodes where "
+      "(docs/design.md §3.5); mean ± std over the successful and unsuccessful episodes where "
       "it is defined, with a 95 % bootstrap interval of the mean. Success: Wilson 95 % "
       "interval.\n\n")
     w("## Table III\n\n")
@@ -178,7 +179,8 @@ def main() -> None:
         w(f"- `{v}`: {len(bad)} of {len(g)} episodes fail ({100 * len(bad) / len(g):.1f} %): "
           + ", ".join(f"{int((bad['failure_cause'] == c).sum())} {c}" for c in FAILURE_CAUSES)
           + f"; {via} of them cross the lane end after a step whose NMPC failed.\n")
-    w("\nThe authors' implementation fails in 4 of 40 seeds (spec §5.1), the paper reports "
+    w("\nThe authors' implementation fails in 4 of 40 seeds (docs/design.md §3.3), the paper "
+      "reports "
       f"{100 * (1 - paper.loc['dmpc', 'success_rate']):.0f} %.\n")
     text = buf.getvalue()
     out = Path(a.out)

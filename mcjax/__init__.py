@@ -1,16 +1,75 @@
 """mcjax: Monte-Carlo evaluation of uncertainty-aware forced-merging planners.
 
-``mcjax.load(DIR)`` reads a study's episode rows as a pandas DataFrame,
-``mcjax.load_traces(DIR, planner=..., episodes=...)`` its per-step traces. Importing mcjax does
-not import JAX (process-pool workers never need it).
+The Python API, for notebooks and scripts (the command line does the same)::
+
+    import mcjax
+
+    df = mcjax.run("sweeps/demo.toml", "results/demo", overwrite=True, workers=2)
+    df = mcjax.run({"planners": ["dmpc"], "episodes": 20,
+                    "grid": {"scenario.sv_x0_m": [[800.0, 770.0], [810.0, 770.0]]}},
+                   "results/mine")
+    df = mcjax.load("results/demo")                  # the episode rows of a finished run
+    tr = mcjax.load_traces("results/demo", planner="dmpc", episodes=[0, 1])  # with traces
+    man = mcjax.manifest("results/demo")             # its provenance
+
+An SV model registered in the calling process (a notebook cell, a ``main()``) is used as
+it is on every executor: the traffic runs in this process, and workers rebuild the resolved
+config without consulting any registry. Planners and metrics run in the workers, so on the
+process pool and on Dask they come from an importable module: the sweep's ``modules``,
+``metrics = ["module:function"]`` or an installed package's entry point (``executor =
+"serial"`` runs everything in this process). Importing mcjax does not import JAX
+(process-pool workers never need it) and changes no process-wide setting.
 """
 
+from __future__ import annotations
+
 __version__ = "0.1.0"
-__all__ = ["load", "load_traces"]
+__all__ = ["run", "load", "load_traces", "load_sweep", "manifest"]
+
+
+def run(sweep, out_dir, *, episodes: int | None = None, overrides: dict | None = None,
+        executor: str = "process", workers: int | None = None, scheduler: str | None = None,
+        dask_local: int | None = None, dask_batch: int = 4, resume: bool = False,
+        overwrite: bool = False, traces: bool = False, fmt: str = "parquet",
+        quiet: bool = True):
+    """Run a sweep into ``out_dir`` and return its episode rows as a DataFrame.
+
+    ``sweep``: a sweep file's path, the data of one (a dict, as in a sweep file) or a
+    :class:`mcjax.sweep.Sweep`; ``episodes`` and dotted ``overrides`` apply on top (like
+    ``--episodes`` and ``--set``). The options are those of ``mcjax run``; errors are
+    :class:`mcjax.config.ConfigError` (bad input) or :class:`mcjax.io.OutputError`."""
+    from pathlib import Path
+
+    from mcjax.config import apply_overrides
+    from mcjax.study import run_study
+    from mcjax.sweep import Sweep, from_data
+    from mcjax.sweep import load_sweep as _load_sweep
+
+    if isinstance(sweep, (str, Path)):
+        sw = _load_sweep(sweep, episodes, overrides)
+    elif isinstance(sweep, dict):
+        raw = dict(sweep)
+        if episodes is not None:
+            raw["episodes"] = episodes
+        if overrides:
+            raw["base"] = apply_overrides(raw.get("base", {}), overrides)
+        sw = from_data(raw, raw.get("name", "sweep"))
+    elif isinstance(sweep, Sweep):
+        if episodes is not None or overrides:
+            raise TypeError("run: episodes/overrides apply to a sweep file or its data, "
+                            "not to a Sweep object")
+        sw = sweep
+    else:
+        raise TypeError(f"run: sweep must be a path, a dict or a Sweep, not "
+                        f"{type(sweep).__name__}")
+    return run_study(sw, out_dir, executor=executor, workers=workers, scheduler=scheduler,
+                     dask_local=dask_local, dask_batch=dask_batch, resume=resume,
+                     overwrite=overwrite, traces=traces, fmt=fmt, quiet=quiet)
 
 
 def load(out_dir):
-    """A study's episode rows (one per point, planner, episode) as a DataFrame."""
+    """A study's episode rows (one per point, planner, episode) as a DataFrame, every part
+    verified against its checksum."""
     from mcjax.io import load as _load
 
     return _load(out_dir)
@@ -22,3 +81,20 @@ def load_traces(out_dir, planner=None, episodes=None, points=None, columns=None)
     from mcjax.io import load_traces as _load_traces
 
     return _load_traces(out_dir, planner, episodes, points, columns)
+
+
+def load_sweep(path, episodes=None, overrides=None):
+    """A sweep file, validated (every point's config built, its plugins resolved)."""
+    from mcjax.sweep import load_sweep as _load_sweep
+
+    return _load_sweep(path, episodes, overrides)
+
+
+def manifest(out_dir) -> dict:
+    """A run's manifest (provenance, status, counts); an OutputError if there is none."""
+    from mcjax.io import OutputError, read_manifest
+
+    m = read_manifest(out_dir)
+    if m is None:
+        raise OutputError(f"{str(out_dir)!r}: no manifest.json (not an mcjax output)")
+    return m

@@ -30,7 +30,7 @@ def _np_reach(p0, v0, a_lo, a_hi, dt, n, v_max, clip_from):
 
 def _np_occupancy(cfg: Config, p0, v0, a_lo, a_hi, policy: str) -> np.ndarray:
     """Occupancy box f[N+1, 2] of one SV: fine grid (exact) or the authors' coarse grid with
-    a quadratic spline (spec §3.1-3.3); ``zero`` (DMPC) is always the fine grid."""
+    a quadratic spline (docs/design.md §2.3.2-2.3.3); ``zero`` (DMPC) is always the fine grid."""
     from mcjax.traffic.reachability import spline_matrix
 
     sc, r = cfg.scenario, cfg.reachability

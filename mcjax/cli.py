@@ -22,7 +22,7 @@ if __name__ == "__main__":  # python -m mcjax.cli: as the console script (mcjax.
 import click  # noqa: E402
 
 from mcjax.config import MAX_EPISODES, MAX_SEED, ConfigError, load_config, parse_override, to_toml
-from mcjax.executors import Terminated, install_signal_handlers
+from mcjax.stop import Terminated, install_signal_handlers
 
 
 def _overrides(sets: tuple[str, ...]) -> dict:
@@ -31,6 +31,19 @@ def _overrides(sets: tuple[str, ...]) -> dict:
         k, v = parse_override(s)
         out[k] = v
     return out
+
+
+def _resolve(cfg, planners: tuple[str, ...] = ()):
+    """``cfg`` with its plugin tables checked against their declarations and completed
+    (as a sweep does when it loads): the given planners', and any other registered
+    planner's or metric's that the config names."""
+    from mcjax.metrics import registered_metrics
+    from mcjax.planners import planner_names
+    from mcjax.plugins import resolve_plugins
+
+    named = [p for p in planner_names() if p in cfg.plugins and p not in planners]
+    metrics = [m for m in registered_metrics() if m in cfg.plugins]
+    return resolve_plugins(cfg, (*planners, *named), metrics)
 
 
 def _fail(msg: str) -> None:
@@ -93,7 +106,7 @@ set_option = click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of TOML.")
 def config_cmd(path, sets, as_json):
     """Print the fully resolved configuration of PATH (a config or sweep file)."""
-    cfg = load_config(path, _overrides(sets))
+    cfg = _resolve(load_config(path, _overrides(sets)))
     if as_json:
         from mcjax.config import to_dict
 
@@ -112,7 +125,7 @@ def traffic_cmd(path, episodes, sets):
 
     from mcjax.traffic.phase import traffic_batch
 
-    cfg = load_config(path, _overrides(sets))
+    cfg = _resolve(load_config(path, _overrides(sets)))
     b = traffic_batch(cfg, np.arange(episodes))
     k = cfg.scenario.steps
     click.echo(f"traffic: {episodes} episodes x {k} steps, {cfg.scenario.n_svs} SVs, "
@@ -183,6 +196,7 @@ def episode_cmd(config_path, planner, seed, index, replay, sets, trace_out, plot
         spec = get_spec(planner)
     except KeyError as e:
         raise ConfigError(str(e.args[0])) from None
+    cfg = _resolve(cfg, (planner,))
     for opt, path in (("--trace-out", trace_out), ("--plot", plot_path)):
         if path:  # before any work: an unwritable target fails now, not after the episode
             _check_suffix(opt, path)
@@ -248,8 +262,9 @@ def run_cmd(sweep_path, out_dir, episodes, executor, workers, scheduler, dask_lo
     if scheduler or dask_local:
         executor = "dask"
     sw = load_sweep(sweep_path, episodes, _overrides(sets))
-    df = run_study(sw, out_dir, executor, workers, scheduler, dask_local, resume, overwrite,
-                   traces, fmt, quiet, dask_batch=dask_batch)
+    df = run_study(sw, out_dir, executor=executor, workers=workers, scheduler=scheduler,
+                   dask_local=dask_local, dask_batch=dask_batch, resume=resume,
+                   overwrite=overwrite, traces=traces, fmt=fmt, quiet=quiet)
     click.echo(render(table3(df), "markdown", "3"))
     summary_figure(df, Path(out_dir) / "summary.png")
     click.echo(f"wrote {out_dir}/episodes/ ({len(df)} rows), manifest.json, summary.png")

@@ -1,11 +1,11 @@
 """Configuration: frozen, nested dataclasses, loaded from TOML and validated.
 
 One source of truth per parameter. Defaults are the paper's Table I/II values except where
-the reference spec's §9 table says the authors' implementation differs: the defaults are the
+docs/design.md §3.1 says the authors' implementation differs: the defaults are the
 ``code`` variant (the authors' modelling choices, which produced the paper's tables, solved
 by mcjax's own fast solvers). The ``variant`` preset switches every row at once (see
 :data:`VARIANT_PRESETS`): ``code`` (default), ``reference`` (``code`` plus the authors' exact
-solver calls, spec §5.1) and ``paper`` (the paper's text as written).
+solver calls, docs/design.md §3.3) and ``paper`` (the paper's text as written).
 
 Every validation error is a :class:`ConfigError` whose message names the dotted key and the
 offending value, e.g. ``decision.d_min_m = -1.0: must be >= 0``.
@@ -20,6 +20,7 @@ import math
 import tomllib
 import types
 import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
@@ -27,6 +28,7 @@ from typing import Any, Literal, get_args, get_origin
 __all__ = [
     "ConfigError",
     "Config",
+    "Tables",
     "ScenarioConfig",
     "RandomInitConfig",
     "Draw",
@@ -58,6 +60,65 @@ class ConfigError(ValueError):
 
 def _fail(key: str, value: Any, why: str) -> typing.NoReturn:
     raise ConfigError(f"{key} = {value!r}: {why}")
+
+
+_SCALARS = (bool, int, float, str)
+
+
+class Tables(Mapping):
+    """Immutable, hashable parameter tables of plugins: name -> {parameter: value}, values
+    TOML scalars or lists of them (lists kept as tuples). What each plugin declares (names,
+    types, defaults) is checked when a sweep or command line resolves the config
+    (:func:`mcjax.plugins.resolve_plugins`); here only the shape, so that a worker rebuilds a
+    config without any registry."""
+
+    __slots__ = ("_items",)
+
+    def __init__(self, data: Mapping | None = None, key: str = "plugin tables"):
+        items = []
+        for name, table in sorted((data or {}).items()):
+            _check(isinstance(name, str) and name, key, name, "must be a name")
+            _check(isinstance(table, Mapping), f"{key}.{name}", table,
+                   "must be a table of parameter = value")
+            row = []
+            for k, v in sorted(table.items()):
+                where = f"{key}.{name}.{k}" if key != "plugin tables" else f"{name}.{k}"
+                row.append((k, _table_value(where, v)))
+            items.append((name, tuple(row)))
+        self._items = tuple(items)
+
+    def __getitem__(self, name: str) -> Mapping[str, Any]:
+        for n, row in self._items:
+            if n == name:
+                return dict(row)
+        raise KeyError(name)
+
+    def __iter__(self):
+        return (n for n, _ in self._items)
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __hash__(self) -> int:
+        return hash(self._items)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Tables) and self._items == other._items
+
+    def __repr__(self) -> str:
+        return f"Tables({self.to_data()!r})"
+
+    def to_data(self) -> dict[str, dict[str, Any]]:
+        return {n: {k: list(v) if isinstance(v, tuple) else v for k, v in row}
+                for n, row in self._items}
+
+
+def _table_value(key: str, v: Any) -> Any:
+    if isinstance(v, (list, tuple)):
+        return tuple(_table_value(key, x) for x in v)
+    _check(isinstance(v, _SCALARS), key, v, "must be a number, a boolean, a string or a list")
+    _check(not isinstance(v, float) or math.isfinite(v), key, v, "must be finite")
+    return v
 
 
 def _check(cond: bool, key: str, value: Any, why: str) -> None:
@@ -135,10 +196,10 @@ class RandomInitConfig:
 
 @dataclass(frozen=True)
 class ScenarioConfig:
-    """Road, horizon and initial states (paper Table I/II, spec §1)."""
+    """Road, horizon and initial states (paper Table I/II, docs/design.md §1.6)."""
 
     dt_s: float = 0.25  # sampling time T of every model
-    steps: int = 51  # planner calls per episode, k = 0..steps-1 (spec §1.3: 51)
+    steps: int = 51  # planner calls per episode, k = 0..steps-1 (docs/design.md §1.7: 51)
     horizon: int = 20  # N: decision / occupancy horizon
     x_ter_m: float = 1000.0  # end of lane 1 (p_x,ter)
     lane_width_m: float = 4.0
@@ -213,30 +274,30 @@ class IDMConfig:
 
 @dataclass(frozen=True)
 class TrafficConfig:
-    """SV behaviour models (spec §2): a leader that suddenly accelerates, followers that keep
-    a time gap."""
+    """SV behaviour models (docs/design.md §1.4): a leader that suddenly accelerates,
+    followers that keep a time gap."""
 
     v_adm_mps: float = 50.0  # admissible SV speed (state set X^s)
     speed_cap_mps: float = 40.0  # v_adm - 10: at or above it an SV stops accelerating
     lead_trigger_x_m: float = 851.0  # the leader samples its window once x >= this
     # Acceleration window of the leader's sudden acceleration; mapped to the CDF window of
-    # the grid points nearest to these accelerations (spec §2).
+    # the grid points nearest to these accelerations (docs/design.md §1.4).
     lead_acc_window_mps2: tuple[float, float] = (0.9, 1.05)
     follower_time_gap_s: float = 1.2  # at or below it a follower brakes or holds
     # the behaviour model of each SV (mcjax.traffic.models): highd_leader, highd_follower,
     # idm or a registered one; empty = the paper's (SV 0 highd_leader, the rest followers)
     models: tuple[str, ...] = ()
     idm: IDMConfig = field(default_factory=lambda: IDMConfig())
-    # parameters of third-party SV models, name -> value (e.g. {"mymodel.k" = 0.5})
-    model_params: tuple[tuple[str, float], ...] = ()
+    # the parameter tables of SV models, model name -> {parameter: value}, e.g.
+    # traffic.model_params.cruise.a = 0.3 (each model declares its own, with defaults; the
+    # names in ``models`` are checked when the config is resolved, never here: a worker
+    # rebuilds a config without the registry)
+    model_params: Tables = field(default_factory=Tables)
 
     def __post_init__(self) -> None:
-        from mcjax.plugins import sv_model_names
-
-        known = sv_model_names()
-        for m in self.models:
-            _check(m in known, "traffic.models", list(self.models),
-                   f"{m!r} unknown (known: {', '.join(known)})")
+        if not isinstance(self.model_params, Tables):
+            object.__setattr__(self, "model_params",
+                               Tables(self.model_params, "traffic.model_params"))
         _positive("traffic.v_adm_mps", self.v_adm_mps)
         _positive("traffic.speed_cap_mps", self.speed_cap_mps)
         _finite("traffic.lead_trigger_x_m", self.lead_trigger_x_m)
@@ -248,7 +309,7 @@ class TrafficConfig:
 
 @dataclass(frozen=True)
 class DistributionConfig:
-    """The SVs' empirical acceleration distribution (spec §8)."""
+    """The SVs' empirical acceleration distribution (docs/design.md §1.5)."""
 
     path: str = ""  # "" = the built-in highD-derived table shipped with mcjax
     format: Literal["cdf", "samples"] = "cdf"  # CSV of xi,cdf or of raw samples
@@ -274,10 +335,10 @@ class EstimationConfig:
 
 @dataclass(frozen=True)
 class ReachabilityConfig:
-    """Forward reachable sets and occupancies (Eq. 8-9, spec §3)."""
+    """Forward reachable sets and occupancies (Eq. 8-9, docs/design.md §2.3)."""
 
     # exact: Eq. 8 on the fine grid (paper); coarse_spline: the authors' 4 coarse steps of
-    # 1.25 s and a quadratic spline (code, spec §3.1-3.2)
+    # 1.25 s and a quadratic spline (code, docs/design.md §2.3.2)
     method: Literal["exact", "coarse_spline"] = "coarse_spline"
     coarse_steps: int = 4  # coarse_spline: N_coarse steps of dt*N/N_coarse
     # RMPC's U: the authors' ±7 (paper: ±mu g = ±6.958, mu = 0.71, g = 9.8)
@@ -316,7 +377,8 @@ class DecisionConfig:
     cost_integral: Literal["sum", "trapezoid"] = "trapezoid"
     cost_eps: float = 1e-4  # keeps 1/sqrt(J) finite
     # "closed_form" (the exact 1-D solution), "opti" (CasADi Opti + IPOPT in the authors'
-    # layout, spec §5.1: the last iterate on infeasible steps) or any qpsolvers solver name
+    # layout, docs/design.md §3.3: the last iterate on infeasible steps) or any qpsolvers
+    # solver name
     qp_solver: str = "closed_form"
     unavailable_speed_mps: float = -10.0  # sentinel reference speed of an unavailable maneuver
 
@@ -344,7 +406,7 @@ class DecisionConfig:
 
 @dataclass(frozen=True)
 class NMPCConfig:
-    """Motion-planning NMPC (Eq. 11, spec §5)."""
+    """Motion-planning NMPC (Eq. 11, docs/design.md §2.5)."""
 
     horizon: int = 10  # N_p
     q: tuple[float, float, float, float] = (100.0, 0.001, 1.0, 1.0)  # Q1 d^2, Q2 eta^2, Q3 y, v
@@ -355,11 +417,13 @@ class NMPCConfig:
     lane_margin_m: float = 1.0  # lower y bound = lane edge + margin
     lane2_lock_m: float = 0.75  # |y - 6| <= this: the EV may no longer return to lane 1
     d_min_m: float = 0.1  # clearance of the dual collision constraints
-    # fatrop (shipped with casadi) by measurement: the same solutions as IPOPT (trajectories
-    # within 1e-4 m over 30 episodes) in about half the time; IPOPT for variant = "reference".
+    # fatrop (shipped with casadi): the same solutions as IPOPT to 1e-4 m for the proposed
+    # planner and RMPC (tests/test_solvers.py, tests/test_nmpc.py; DMPC's closed loops part
+    # after an acceleration-bound step, see the strict xfail there) in about half the time
+    # (`mcjax bench step`); IPOPT for variant = "reference".
     solver: Literal["ipopt", "fatrop"] = "fatrop"
     # "stagewise": mcjax's layout [x_0, u_0, x_1, ...], bounds as variable bounds (fatrop's
-    # structure); "opti": the authors' exact NLP (spec §5.1: casadi.Opti, every bound a
+    # structure); "opti": the authors' exact NLP (docs/design.md §3.3: casadi.Opti, every bound a
     # constraint row), which decides where IPOPT stops on an infeasible step
     layout: Literal["stagewise", "opti"] = "stagewise"
     # compile the NLP's functions with the system C compiler (cached on disk; the same
@@ -394,7 +458,7 @@ class NMPCConfig:
 
 @dataclass(frozen=True)
 class BranchConfig:
-    """IA-BMPC baseline (spec §7)."""
+    """IA-BMPC baseline (docs/design.md §2.7)."""
 
     k_sv: float = 1.0  # SV tracking gain: a = -K_SV (v - v_r)
     v_r_max_mps: float = 55.0
@@ -456,12 +520,12 @@ class BranchConfig:
 
 @dataclass(frozen=True)
 class MetricsConfig:
-    """Outcome definitions (spec §1.5)."""
+    """Outcome definitions (docs/design.md §3.5)."""
 
     lane2_tol_m: float = 0.75  # "in lane 2": |y - centre of lane 2| <= this
     rotated_ev_box: bool = False  # collision test with the EV box rotated by phi
     # min_d_sv{s}: the bumper gap over the steps where EV and SV overlap laterally
-    # (|dy| < w_veh, spec §1.5 revised) or only once the EV is in lane 2 (the first reading)
+    # (|dy| < w_veh, docs/design.md §3.5) or only once the EV is in lane 2 (the first reading)
     gap: Literal["overlap", "lane2"] = "overlap"
 
     def __post_init__(self) -> None:
@@ -506,9 +570,14 @@ class Config:
     branch: BranchConfig = field(default_factory=BranchConfig)
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     run: RunConfig = field(default_factory=RunConfig)
+    # the parameter tables of planners and metrics, each a top-level table named after its
+    # plugin (``[slow_merge] margin = 2``, ``--set slow_merge.margin=2``)
+    plugins: Tables = field(default_factory=Tables)
     apply_preset: dataclasses.InitVar[bool] = True
 
     def __post_init__(self, apply_preset: bool) -> None:
+        if not isinstance(self.plugins, Tables):
+            object.__setattr__(self, "plugins", Tables(self.plugins))
         _check(self.variant in VARIANT_PRESETS, "variant", self.variant,
                f"must be one of {list(VARIANT_PRESETS)}")
         if apply_preset and VARIANT_PRESETS[self.variant]:
@@ -572,12 +641,12 @@ def _cross_check(cfg: Config) -> None:
                cfg.reachability.coarse_steps, f"must be <= scenario.horizon = {sc.horizon}")
 
 
-# The spec's §9 table (revised): what each variant sets on top of the dataclass defaults,
+# docs/design.md §3.1: what each variant sets on top of the dataclass defaults,
 # which are the ``code`` variant (the authors' modelling choices on mcjax's solvers).
 VARIANT_PRESETS: dict[str, dict[str, Any]] = {
     "code": {},
-    # ``code`` plus the authors' solver calls step for step (spec §5.1): the Opti layout of
-    # the NMPC and of the reference-speed QP, IPOPT cold from zeros, the returned iterate
+    # ``code`` plus the authors' solver calls step for step (docs/design.md §3.3): the Opti
+    # layout of the NMPC and of the reference-speed QP, IPOPT cold from zeros, the returned iterate
     # applied on failure (status recorded), the next state = column 1 of the prediction
     "reference": {
         "nmpc.layout": "opti",
@@ -621,9 +690,10 @@ def _coerce(key: str, tp: Any, value: Any) -> Any:
             except ConfigError:
                 continue
         _fail(key, value, f"has the wrong type (expected {tp})")
+    if tp is Tables:
+        _check(isinstance(value, Mapping), key, value, "must be a table of tables")
+        return Tables(value, key)
     if origin is tuple:
-        if isinstance(value, dict) and get_args(tp)[:1] == (tuple[str, float],):
-            value = sorted(value.items())  # a table of name -> value
         _check(isinstance(value, (list, tuple)), key, value, "must be a list")
         args = get_args(tp)
         if len(args) == 2 and args[1] is Ellipsis:
@@ -679,14 +749,10 @@ def _set_dotted(data: dict, key: str, value: Any) -> None:
     node[parts[-1]] = value
 
 
-# fields whose value is itself a table of name -> value (not nested config sections)
-_TABLE_FIELDS = {"traffic.model_params"}
-
-
 def _flatten(data: dict, prefix: str = "") -> dict[str, Any]:
     out: dict[str, Any] = {}
     for k, v in data.items():
-        if isinstance(v, dict) and f"{prefix}{k}" not in _TABLE_FIELDS:
+        if isinstance(v, dict):
             out.update(_flatten(v, f"{prefix}{k}."))
         else:
             out[f"{prefix}{k}"] = v
@@ -708,7 +774,13 @@ def from_dict(data: dict[str, Any]) -> Config:
         _set_dotted(merged, k, list(v) if isinstance(v, tuple) else v)
     for k, v in _flatten(data).items():
         _set_dotted(merged, k, v)
-    return _build(Config, merged, "", apply_preset=False)
+    # a top-level table that is no config section is a plugin's parameter table
+    sections = {f.name for f in dataclasses.fields(Config)} - {"plugins"}
+    plugins = {k: merged.pop(k) for k in list(merged)
+               if k not in sections and isinstance(merged[k], dict)}
+    _check("plugins" not in merged, "plugins", merged.get("plugins"),
+           "unknown key (a plugin's parameters are a table named after it)")
+    return _build(Config, merged, "", apply_preset=False, plugins=Tables(plugins))
 
 
 def parse_override(text: str) -> tuple[str, Any]:
@@ -750,11 +822,16 @@ def to_dict(cfg: Any) -> dict[str, Any]:
     def conv(x: Any) -> Any:
         if dataclasses.is_dataclass(x):
             return {f.name: conv(getattr(x, f.name)) for f in dataclasses.fields(x)}
+        if isinstance(x, Tables):
+            return x.to_data()
         if isinstance(x, tuple):
             return [conv(v) for v in x]
         return x
 
-    return conv(cfg)
+    out = conv(cfg)
+    if isinstance(cfg, Config):  # plugin tables are top-level tables named after the plugin
+        out.update(out.pop("plugins"))
+    return out
 
 
 def to_toml(cfg: Config) -> str:

@@ -1,4 +1,5 @@
-"""The SVs' empirical acceleration distribution and inverse-CDF sampling (spec §2, §8).
+"""The SVs' empirical acceleration distribution and inverse-CDF sampling (docs/design.md
+§1.4, §1.5).
 
 A distribution is a grid ``xi`` of accelerations [m/s^2] with the CDF at each point. The
 built-in one is the highD-derived table shipped in ``mcjax/data``. Sampling maps a uniform
@@ -197,7 +198,7 @@ def load_distribution(cfg: DistributionConfig) -> Distribution:
 
 
 def nearest_index(cdf, u):
-    """Index j = argmin_j |cdf_j - u|, the first index on ties (spec §2), in O(log G).
+    """Index j = argmin_j |cdf_j - u|, the first index on ties (docs/design.md §1.4), in O(log G).
 
     Works on numpy and JAX arrays alike (``cdf`` f[G], ``u`` any shape).
     """
@@ -223,7 +224,7 @@ def _namespace(*arrays):
 def cdf_window(dist: Distribution, acc_lo: float, acc_hi: float) -> tuple[float, float]:
     """The CDF window [p_lo, p_hi] of the grid points nearest to two accelerations.
 
-    This is how the leader's sudden-acceleration window is specified (spec §2): with the
+    This is how the leader's sudden-acceleration window is specified (docs/design.md §1.4): with the
     built-in table, (0.9, 1.05) m/s^2 -> (0.985100, 0.993712).
     """
     if not (math.isfinite(acc_lo) and math.isfinite(acc_hi)) or acc_lo > acc_hi:
@@ -236,8 +237,8 @@ def cdf_window(dist: Distribution, acc_lo: float, acc_hi: float) -> tuple[float,
 def inverse_cdf(xi, cdf, u, method: str = "nearest"):
     """Map uniforms ``u`` (any shape) to accelerations [m/s^2] (JAX or numpy arrays).
 
-    ``nearest`` returns grid values (spec §2); ``interp`` the continuous inverse. Both are
-    non-decreasing in ``u``, which :func:`mcjax.traffic.bounds.initial_bounds` relies on.
+    ``nearest`` returns grid values (docs/design.md §1.4); ``interp`` the continuous inverse.
+    Both are non-decreasing in ``u``, which :func:`mcjax.traffic.bounds.initial_bounds` relies on.
     """
     if method == "nearest":
         return xi[nearest_index(cdf, u)]

@@ -1,11 +1,11 @@
 """One closed-loop episode -> metrics (+ optional per-step trace), and replay files.
 
-The loop (spec §1.3): at each step k = 0..K-1 the planner sees the SV states at k and its
+The loop (docs/design.md §1.7): at each step k = 0..K-1 the planner sees the SV states at k and its
 occupancies, plans, and the EV advances by f(x_k, u_0) (``nmpc.advance = "integrate"``) or to
 column 1 of the NMPC prediction (``"prediction"``, the authors' choice). SVs follow their
 recorded/sampled trajectories (they do not react to the EV).
 
-Metrics come from :mod:`mcjax.metrics` (the registry; spec §1.5): ``success`` and
+Metrics come from :mod:`mcjax.metrics` (the registry; docs/design.md §3.5): ``success`` and
 ``failure_cause``, ``approach``, ``merge_time_s``, ``min_d_sv{s}`` and the other gaps,
 ``max_abs_acc``, solver counts and wall times. The trace has one row per step k = 0..K (the
 last row is the final state) with the EV and SV states, the planner's per-step outputs and
@@ -24,9 +24,9 @@ import pandas as pd
 
 from mcjax.config import Config, ConfigError
 from mcjax.dynamics import ev_step
-from mcjax.executors import check_stop
 from mcjax.metrics import EpisodeLog, compute_metrics
 from mcjax.planners import Observation, build_planner, get_spec
+from mcjax.stop import check_stop
 
 __all__ = ["EpisodeResult", "run_episode", "read_replay", "ReplayError", "EpisodeTimeout",
            "episode_log", "STEP_COLUMNS"]
@@ -48,11 +48,28 @@ class EpisodeTimeout(RuntimeError):
 REPLAY_RANGES = {"t": (0.0, 1e5), "x": (-1e5, 1e5), "v": (-100.0, 150.0), "a": (-30.0, 30.0)}
 
 
-@dataclass
+@dataclass(frozen=True)
 class EpisodeResult:
+    """One closed-loop episode's outcome: its metric columns, and its per-step trace and
+    log when asked for."""
+
     metrics: dict
     trace: pd.DataFrame | None = None
     log: EpisodeLog | None = None
+
+
+@dataclass(frozen=True)
+class _NoSolver:
+    """The solver statistics of a step whose planner reports none (``StepPlan.nmpc`` None)."""
+
+    success: bool = True
+    status: str = "none"
+    iterations: int = 0
+    fallback: bool = False
+    wall_s: float = 0.0
+
+
+_NO_SOLVER = _NoSolver()
 
 
 def run_episode(cfg: Config, planner: str, traffic, planner_obj=None,
@@ -89,7 +106,7 @@ def run_episode(cfg: Config, planner: str, traffic, planner_obj=None,
         plan = obj.plan(Observation(k, ev[k], sv_x[k], sv_v[k], sv_y[k],
                                     occ[k] if occ is not None else None,
                                     bounds[k] if bounds is not None else None))
-        res = plan.nmpc
+        res = plan.nmpc if plan.nmpc is not None else _NO_SOLVER
         if cfg.nmpc.advance == "prediction":
             ev[k + 1] = plan.x_pred[:, 1]
         else:

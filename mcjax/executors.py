@@ -17,6 +17,7 @@ stops them) and die with the main process (Linux ``PR_SET_PDEATHSIG``).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import multiprocessing as mp
 import os
 import signal
@@ -28,42 +29,13 @@ from collections import OrderedDict
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, CancelledError, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from types import SimpleNamespace
 
+from mcjax.contracts import Task, TaskResult, WorkerSetup
 from mcjax.io import worker_fingerprint
+from mcjax.stop import check_stop
 
 __all__ = ["run_task", "failure_row", "SerialExecutor", "ProcessExecutor", "DaskExecutor",
            "ExecutorError", "make_executor"]
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM: stops a run like Ctrl-C does."""
-
-
-_STOP: dict[str, int | None] = {"signal": None}
-
-
-def install_signal_handlers() -> None:
-    """For the command line: Ctrl-C and SIGTERM request a clean stop, acted upon at the next
-    safe point (:func:`check_stop`: between tasks and episode steps, while waiting for
-    workers). Raising from the handler itself is not safe: it may land inside an import of
-    JAX (a crash) or a garbage-collector callback (silently ignored). A second signal exits
-    at once (pool workers die with the process)."""
-
-    def handler(signum, frame):  # noqa: ARG001
-        if _STOP["signal"] is not None:
-            os._exit(128 + signum)
-        _STOP["signal"] = signum
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
-
-
-def check_stop() -> None:
-    """Raise KeyboardInterrupt (Ctrl-C) or :class:`Terminated` (SIGTERM) if one was asked."""
-    s = _STOP["signal"]
-    if s is not None:
-        raise Terminated() if s == signal.SIGTERM else KeyboardInterrupt()
-
 
 POLL_S = 0.25  # how often a waiting main process looks for a stop request
 
@@ -90,16 +62,28 @@ _CONFIGS = _LRU(256)
 _CACHE = _LRU(24)
 
 
-def _config(key: str, data: dict):
+def _config(key: str, data):
     from mcjax.config import from_dict
 
     return _CONFIGS.get_or(key, lambda: from_dict(data))
 
 
+class PluginFailure(RuntimeError):
+    """A planner's constructor (or a sweep's module) failed in a worker: the run stops."""
+
+
 def _planner(cfg_key: str, cfg, planner: str, n_svs: int):
     from mcjax.planners import build_planner
 
-    return _CACHE.get_or((cfg_key, planner, n_svs), lambda: build_planner(cfg, planner, n_svs))
+    def build():
+        try:
+            return build_planner(cfg, planner, n_svs)
+        except Exception as e:  # noqa: BLE001 - a plugin's constructor may raise anything
+            msg = " ".join(str(e).split())[:300]
+            raise PluginFailure(f"planner {planner!r}: its constructor raised "
+                                f"{type(e).__name__}: {msg}") from None
+
+    return _CACHE.get_or((cfg_key, planner, n_svs), build)
 
 
 TIMEOUT_GRACE_S = 30.0  # a stuck solver call may overrun the episode limit by this much
@@ -107,18 +91,18 @@ _WATCHDOG_DIR: str | None = None  # pool workers: where a timed-out task leaves 
 
 
 def _die_with_parent(parent_pid: int) -> None:
-    """Linux: deliver SIGKILL to this worker when the process that started it dies; and, as
-    that only covers a death after this call, exit now if it has already died.
+    """Linux: SIGKILL this worker when the process that started it dies, and exit now if it
+    already has (``PR_SET_PDEATHSIG`` only covers a death after the call).
 
-    A spawned worker runs this only from its initializer: before it comes Python's start-up,
-    spawn's re-import of the main module (``mcjax.cli``: click, the config) and the unpickling
-    of the pool's worker function, some 0.15 s on an idle machine and seconds on a loaded
-    one; arming the signal at import time instead would put it in every process spawned from
-    mcjax (Dask's too) and still leave Python's start-up uncovered. If the main process dies
-    in that gap (SIGKILL during start-up), this worker is reparented (to init or a
-    subreaper) and ``os.getppid()`` no longer names the main process: it exits at once
-    instead of waiting for tasks forever on a queue it holds both ends of. A death after the
-    ``prctl`` call is the kernel's to signal; so either way the worker goes."""
+    Called first thing in the pool's initializer: before it, a spawned worker runs Python's
+    start-up, spawn's re-import of the main module (``mcjax.cli``: click, the config) and
+    the unpickling of the pool's worker loop, about 0.15 s idle and seconds on a loaded
+    machine. Arming the signal earlier would mean arming it at import time, in every process
+    spawned from mcjax (Dask's too), and Python's start-up would still be uncovered; so the
+    gap is closed by the check instead: a worker whose main process died in it has been
+    reparented (to init or a subreaper), ``os.getppid()`` no longer names that process and
+    it exits, rather than building its solvers and then waiting forever on a task queue it
+    holds both ends of. A death after the call is the kernel's to signal."""
     with contextlib.suppress(Exception):
         import ctypes
 
@@ -127,25 +111,43 @@ def _die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
 
-def init_worker(prebuild: list[tuple[str, dict, str, int]], watchdog_dir: str | None = None,
+def init_worker(setup: WorkerSetup | None = None, watchdog_dir: str | None = None,
                 parent_pid: int | None = None) -> None:
-    """Build the CasADi solvers of the given (config key, config, planner, SVs) once. In a
-    pool worker (``watchdog_dir`` set): die with the main process (``parent_pid``, first,
-    before the slow solver builds) and ignore Ctrl-C."""
+    """Import the sweep's modules and build the first point's planners once. In a pool
+    worker (``watchdog_dir`` set): die with the main process (``parent_pid``, first, before
+    the slow solver builds) and ignore Ctrl-C.
+
+    Never raises: a failure here would break the pool and look like a dying worker; it is
+    left for the first task, which fails the same way and stops the run in one line."""
     global _WATCHDOG_DIR
     if watchdog_dir is not None:
         _die_with_parent(os.getppid() if parent_pid is None else parent_pid)
         _WATCHDOG_DIR = watchdog_dir
         signal.signal(signal.SIGINT, signal.SIG_IGN)
-    for key, data, planner, n_svs in prebuild:
-        _planner(key, _config(key, data), planner, n_svs)
+    setup = setup or WorkerSetup()
+    with contextlib.suppress(Exception):
+        _prepare(setup.modules, setup.import_paths, setup.user_metrics)
+        for key, data, planner, n_svs in setup.planners:
+            _planner(key, _config(key, data), planner, n_svs)
 
 
-def _marker(task: dict) -> str:
-    return f"timeout-{task['point']}-{task['planner']}-{task['episode']}"
+def _prepare(modules: tuple[str, ...], import_paths: tuple[str, ...],
+             user_metrics: tuple[str, ...] = ()) -> None:
+    """The sweep's modules and user metrics, imported in this process (once: Python caches
+    imports)."""
+    from mcjax.metrics import resolve_metric
+    from mcjax.plugins import import_modules
+
+    import_modules(modules, import_paths)
+    for spec in user_metrics:
+        resolve_metric(spec)
 
 
-def _watchdog(task: dict, limit_s: float):
+def _marker(task: Task) -> str:
+    return f"timeout-{task.point}-{task.planner}-{task.episode}"
+
+
+def _watchdog(task: Task, limit_s: float):
     """In a pool worker: a timer that, if the task overruns its limit by the grace period,
     leaves a marker naming the task and kills this process."""
     if _WATCHDOG_DIR is None or limit_s <= 0:
@@ -164,70 +166,69 @@ def _watchdog(task: dict, limit_s: float):
     return t
 
 
-def failure_row(task: dict, reason: str) -> dict:
-    return {"point": task["point"], "planner": task["planner"], "episode": task["episode"],
+def failure_row(task: Task, reason: str) -> dict:
+    """The row of an episode that failed (its planner's failure, or its initial state)."""
+    return {"point": task.point, "planner": task.planner, "episode": task.episode,
             "failed": True, "error": reason[-500:]}
 
 
-def run_task(task: dict) -> dict:
-    """Run one episode task; never raises. Returns {"row": ..., "trace": DataFrame | None,
-    "worker": the fingerprint of the code and versions that computed it}."""
-    res = _run_task(task)
-    res["worker"] = worker_fingerprint()
-    return res
+def run_task(task: Task) -> TaskResult:
+    """Run one episode task; never raises. The result carries the fingerprint of the code
+    and versions that computed it."""
+    return dataclasses.replace(_run_task(task), worker=worker_fingerprint())
 
 
-def _run_task(task: dict) -> dict:
-    if task.get("die"):  # fault-injection hook for tests: the worker process dies
+def _run_task(task: Task) -> TaskResult:
+    from mcjax.config import ConfigError
+
+    if task.die:  # fault-injection hook for tests: the worker process dies
         os.kill(os.getpid(), signal.SIGKILL)
     timer = None
     try:
         from mcjax.episode import EpisodeTimeout, run_episode
-        from mcjax.metrics import MetricError, add_import_paths, resolve_metric
+        from mcjax.metrics import MetricError
 
-        cfg = _config(task["cfg_key"], task["cfg"])
-        add_import_paths(task.get("import_paths", ()))  # the sweep file's folder
-        for spec in task.get("metrics", ()):
-            resolve_metric(spec)  # a user metric, imported in this worker
-        tr = task["traffic"]
-        if not tr.get("init_ok", True):
-            return {"row": failure_row(task, "initial_state: no physically possible initial "
-                                             f"state in {tr['init_draws']} draws "
-                                             "(scenario.random)"), "trace": None}
-        n_svs = tr["sv_x"].shape[1]
-        obj = _planner(task["cfg_key"], cfg, task["planner"], n_svs)
+        cfg = _config(task.cfg_key, task.cfg)
+        try:
+            _prepare(task.modules, task.import_paths, task.user_metrics)
+        except ConfigError as e:
+            return TaskResult.of(task, fatal=f"in a worker: {e}")
+        tr = task.traffic
+        if not bool(tr.init_ok):
+            return TaskResult.of(task, row=failure_row(
+                task, "initial_state: no physically possible initial state in "
+                      f"{int(tr.init_draws)} draws (scenario.random)"))
+        try:
+            obj = _planner(task.cfg_key, cfg, task.planner, tr.sv_x.shape[1])
+        except PluginFailure as e:
+            return TaskResult.of(task, fatal=str(e))
         timer = _watchdog(task, cfg.run.episode_timeout_s)
-        if task.get("hang_s"):  # fault-injection hook for tests: a call that never returns
-            time.sleep(task["hang_s"])
-        res = run_episode(cfg, task["planner"], SimpleNamespace(**tr), obj,
-                          trace=task.get("trace", False))
-        row = {"point": task["point"], "planner": task["planner"], "episode": task["episode"],
-               "failed": False, "error": "", "init_draws": int(tr.get("init_draws", 1))}
+        if task.hang_s:  # fault-injection hook for tests: a call that never returns
+            time.sleep(task.hang_s)
+        res = run_episode(cfg, task.planner, tr, obj, trace=task.trace, metrics=task.metrics)
+        row = {"point": task.point, "planner": task.planner, "episode": task.episode,
+               "failed": False, "error": "", "init_draws": int(tr.init_draws)}
         row.update(res.metrics)
-        return {"row": row, "trace": res.trace}
+        return TaskResult.of(task, row=row, trace=res.trace)
     except EpisodeTimeout as e:
-        return {"row": failure_row(task, f"episode_timeout: {e}"), "trace": None}
-    except MetricError as e:  # a broken row contract: "metric: " lets the main process abort
-        return {"row": failure_row(task, f"metric: {str(e)[:480]}"), "trace": None}
+        return TaskResult.of(task, row=failure_row(task, f"episode_timeout: {e}"))
+    except MetricError as e:  # a broken row contract: the run stops, nothing is mixed
+        return TaskResult.of(task, fatal=f"metric: {str(e)[:480]}")
     except Exception as e:  # noqa: BLE001 - one episode's crash is that episode's failure
         msg = f"{type(e).__name__}: {e} | {traceback.format_exc(limit=3)}"
-        return {"row": failure_row(task, msg), "trace": None}
+        return TaskResult.of(task, row=failure_row(task, msg))
     finally:
         if timer is not None:
             timer.cancel()
 
 
-def _key(task: dict) -> dict:
-    return {k: task[k] for k in ("point", "planner", "episode")}
-
-
-def infra_result(task: dict, reason: str) -> dict:
+def infra_result(task: Task, reason: str) -> TaskResult:
     """An episode that got no result through no fault of its planner (a worker died, a
     cluster lost it): no row; ``--resume`` computes it."""
-    return {"task": _key(task), "infra": reason[-300:]}
+    return TaskResult.of(task, infra=reason[-300:], worker=worker_fingerprint())
 
 
-def run_tasks(tasks: list[dict]) -> list[dict]:
+def run_tasks(tasks: list[Task]) -> list[TaskResult]:
     """Several tasks in one call (a Dask task): their results, in order."""
     return [run_task(t) for t in tasks]
 
@@ -236,10 +237,10 @@ class SerialExecutor:
     name = "serial"
     workers = 1
 
-    def __init__(self, prebuild=()):
-        init_worker(list(prebuild))
+    def __init__(self, setup: WorkerSetup | None = None):
+        init_worker(setup)
 
-    def run(self, tasks: Iterable[dict], on_result: Callable[[dict], None]) -> None:
+    def run(self, tasks: Iterable[Task], on_result: Callable[[TaskResult], None]) -> None:
         for t in tasks:
             check_stop()
             on_result(run_task(t))
@@ -254,9 +255,9 @@ class ProcessExecutor:
 
     name = "process"
 
-    def __init__(self, workers: int, prebuild=(), max_retries: int = 1):
+    def __init__(self, workers: int, setup: WorkerSetup | None = None, max_retries: int = 1):
         self.workers = workers
-        self.prebuild = list(prebuild)
+        self.setup = setup or WorkerSetup()
         self.max_retries = max_retries
         self._markers = tempfile.TemporaryDirectory(prefix="mcjax-watchdog-")
         self._pool = self._new_pool()
@@ -264,18 +265,18 @@ class ProcessExecutor:
     def _new_pool(self) -> ProcessPoolExecutor:
         return ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
                                    initializer=init_worker,
-                                   initargs=(self.prebuild, self._markers.name, os.getpid()))
+                                   initargs=(self.setup, self._markers.name, os.getpid()))
 
-    def _timed_out(self, t: dict) -> bool:
+    def _timed_out(self, t: Task) -> bool:
         """The task's watchdog killed its worker (it left a marker)."""
         return os.path.exists(os.path.join(self._markers.name, _marker(t)))
 
-    def run(self, tasks: Iterable[dict], on_result: Callable[[dict], None]) -> None:
+    def run(self, tasks: Iterable[Task], on_result: Callable[[TaskResult], None]) -> None:
         """Run all tasks; when a worker dies, the tasks that were in flight are rerun one at a
         time, so the one that kills its worker is identified: it is retried once more alone
         and then recorded as failed, the others complete normally."""
-        pending: Iterator[dict] = iter(tasks)
-        suspects: list[dict] = []
+        pending: Iterator[Task] = iter(tasks)
+        suspects: list[Task] = []
         inflight: dict = {}
         window = 2 * self.workers
         deaths: dict[tuple, int] = {}
@@ -312,13 +313,12 @@ class ProcessExecutor:
             self._pool = self._new_pool()
             for t in [t for t in lost if self._timed_out(t)]:  # not retried: it would hang again
                 lost.remove(t)
-                on_result({"row": failure_row(t, "episode_timeout: a solver call exceeded "
-                                                 "run.episode_timeout_s + "
-                                                 f"{TIMEOUT_GRACE_S:g} s; worker ended"),
-                           "trace": None, "worker": worker_fingerprint()})
+                on_result(TaskResult.of(t, row=failure_row(
+                    t, f"episode_timeout: a solver call exceeded run.episode_timeout_s + "
+                       f"{TIMEOUT_GRACE_S:g} s; worker ended"), worker=worker_fingerprint()))
             if len(lost) == 1 and solo:  # died alone: this task kills its worker
                 t = lost[0]
-                k = (t["point"], t["planner"], t["episode"])
+                k = t.key
                 deaths[k] = deaths.get(k, 0) + 1
                 if deaths[k] > self.max_retries:
                     on_result(infra_result(t, "its worker process died (retried "
@@ -355,7 +355,7 @@ class DaskExecutor:
     name = "dask"
 
     def __init__(self, scheduler: str | None = None, local_workers: int | None = None,
-                 prebuild=(), batch: int = 4):
+                 setup: WorkerSetup | None = None, batch: int = 4):
         from dask.distributed import Client, LocalCluster
 
         self.batch = max(1, batch)
@@ -375,11 +375,11 @@ class DaskExecutor:
         self.workers = len(addrs) or (local_workers or 1)
         # each worker builds its planners as its first task, while phase 1 starts here (as
         # the process pool's initializer does); a blocking client.run would serialise them
-        self._warm = [self._client.submit(init_worker, list(prebuild), workers=[a],
+        self._warm = [self._client.submit(init_worker, setup, workers=[a],
                                           allow_other_workers=False, pure=False)
-                      for a in addrs] if prebuild else []
+                      for a in addrs] if setup else []
 
-    def run(self, tasks: Iterable[dict], on_result: Callable[[dict], None]) -> None:
+    def run(self, tasks: Iterable[Task], on_result: Callable[[TaskResult], None]) -> None:
         try:
             self._run(tasks, on_result)
         except (CancelledError, OSError) as e:
@@ -390,7 +390,7 @@ class DaskExecutor:
                                 "written so far are kept; `mcjax run ... --resume` continues "
                                 "once it is back") from None
 
-    def _run(self, tasks: Iterable[dict], on_result: Callable[[dict], None]) -> None:
+    def _run(self, tasks: Iterable[Task], on_result: Callable[[TaskResult], None]) -> None:
         """Tasks go to the cluster ``batch`` at a time (one Dask task runs several episodes:
         the scheduler's per-task cost is paid once per batch); results are the same."""
         from dask.distributed import wait as dask_wait
@@ -447,15 +447,16 @@ CONNECT_TIMEOUT_S = 5.0
 
 
 def make_executor(kind: str, workers: int | None = None, scheduler: str | None = None,
-                  dask_local: int | None = None, prebuild=(), dask_batch: int = 4):
+                  dask_local: int | None = None, setup: WorkerSetup | None = None,
+                  dask_batch: int = 4):
     import os
 
     if kind == "serial":
-        return SerialExecutor(prebuild)
+        return SerialExecutor(setup)
     if kind == "process":
         n = workers or os.cpu_count() or 1
-        return ProcessExecutor(max(1, n), prebuild)
+        return ProcessExecutor(max(1, n), setup)
     if kind == "dask":
-        return DaskExecutor(scheduler, dask_local or workers, prebuild, dask_batch)
+        return DaskExecutor(scheduler, dask_local or workers, setup, dask_batch)
     raise ValueError(f"--executor {kind!r}: unknown (serial, process, dask)")
 

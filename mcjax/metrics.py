@@ -19,7 +19,7 @@ time by :func:`compute_metrics` (:class:`MetricError`). The same code computes t
 running episode and of a saved trace (:meth:`EpisodeLog.from_trace`), so any metric can be
 recomputed from a trace.
 
-Outcome definitions (spec §1.5, revised), with y_2 the lane-2 centre, l/w the vehicle length
+Outcome definitions (docs/design.md §3.5), with y_2 the lane-2 centre, l/w the vehicle length
 and width and x_ter the end of lane 1:
 
 - ``success``: (a) the final state is in lane 2, |y - y_2| <= ``metrics.lane2_tol_m``;
@@ -60,6 +60,7 @@ __all__ = [
     "EpisodeLog",
     "MetricError",
     "register_metric",
+    "metric_params",
     "registered_metrics",
     "resolve_metric",
     "compute_metrics",
@@ -90,18 +91,43 @@ class MetricError(ValueError):
     message names the metric and the column."""
 
 
-def register_metric(name: str, fn: MetricFn | None = None):
+_PARAMS: dict[str, Mapping[str, Any]] = {}  # declared parameter tables, by metric name
+
+
+def register_metric(name: str, fn: MetricFn | None = None,
+                    params: Mapping[str, Any] | None = None):
     """Register ``fn`` under ``name`` (usable as a decorator). Re-registering a name
-    replaces it (a module reloaded in a worker), except a built-in's: that is refused."""
+    replaces it (a module reloaded in a worker), except a built-in's: that is refused.
+
+    ``params`` (or a ``params`` attribute of ``fn``) declares the metric's parameter table,
+    name -> default or :class:`mcjax.plugins.Param`; its values come from the config's
+    top-level table named after the metric (``[max_abs_steer] scale = 2``) and are read by
+    :func:`metric_params`."""
 
     def deco(f: MetricFn) -> MetricFn:
         if name in BUILTIN and _REGISTRY[name] is not f:
             raise ValueError(f"register_metric: {name!r} is a built-in metric (choose another "
                              "name)")
         _REGISTRY[name] = f
+        decl = params if params is not None else getattr(f, "params", None)
+        if decl:
+            _PARAMS[name] = dict(decl)
+        else:
+            _PARAMS.pop(name, None)
         return f
 
     return deco(fn) if fn is not None else deco
+
+
+def metric_params(cfg: Config, name: str) -> dict[str, Any]:
+    """A metric's parameters: its table in ``cfg`` over its declared defaults."""
+    from mcjax.plugins import table_defaults
+
+    return {**table_defaults(_PARAMS.get(name, {})), **cfg.plugins.get(name, {})}
+
+
+def declared_params(name: str) -> dict[str, Any]:
+    return dict(_PARAMS.get(name, {}))
 
 
 def registered_metrics() -> list[str]:
@@ -242,8 +268,8 @@ def step_geometry(log: EpisodeLog, cfg: Config) -> dict[str, np.ndarray]:
 
 
 def lane_end_violation(x: np.ndarray, y: np.ndarray, x_ter: float, y_border: float) -> bool:
-    """Spec §1.5 (c): a step with x >= x_ter and y < y_border, or a crossing of x_ter between
-    two steps where the linearly interpolated y is below y_border."""
+    """docs/design.md §3.5 (c): a step with x >= x_ter and y < y_border, or a crossing of
+    x_ter between two steps where the linearly interpolated y is below y_border."""
     if np.any((x >= x_ter) & (y < y_border)):
         return True
     cross = np.flatnonzero(np.sign(x[:-1] - x_ter) != np.sign(x[1:] - x_ter))
@@ -260,7 +286,7 @@ def _first(mask: np.ndarray) -> int:
 
 @register_metric("outcome")
 def outcome(log: EpisodeLog, cfg: Config) -> dict[str, Any]:
-    """success, failure_cause, collision_sv, lane_end, collision (spec §1.5 (a)-(c))."""
+    """success, failure_cause, collision_sv, lane_end, collision (docs/design.md §3.5 (a)-(c))."""
     g = log.geometry(cfg)
     sc = cfg.scenario
     hit = bool(g["overlap"].any())
@@ -474,6 +500,10 @@ def compute_metrics(log: EpisodeLog, cfg: Config, names: tuple[str, ...] | None 
     out: dict[str, Any] = {}
     owner: dict[str, str] = {}
     for name in names if names is not None else tuple(_REGISTRY):
+        if name not in _REGISTRY:
+            raise MetricError(f"metric {name!r}: not registered in this process (a metric "
+                              "registered only in a notebook or script does not reach the "
+                              "workers: name it as 'module:function' in the sweep's metrics)")
         cols = _columns(name, _REGISTRY[name](log, cfg), log.n_svs)
         for col in cols:
             if not isinstance(col, str):

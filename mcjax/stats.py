@@ -14,9 +14,9 @@ import math
 import numpy as np
 import pandas as pd
 
-__all__ = ["wilson", "bootstrap_mean_ci", "table3", "table4", "paired", "render"]
+from mcjax.metrics import FAILURE_CAUSES  # one definition, with the metric that sets them
 
-FAILURE_CAUSES = ("collision_sv", "lane_end", "not_in_lane2")
+__all__ = ["wilson", "bootstrap_mean_ci", "table3", "table4", "paired", "render"]
 
 
 def sv_columns(df: pd.DataFrame, prefix: str = "min_d") -> list[str]:

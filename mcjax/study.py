@@ -1,29 +1,39 @@
-"""Run a sweep end to end: phase 1 (vmapped traffic per chunk, in this process) feeds
-phase 2 (one task per (point, planner, episode) on an executor); rows stream to the output
+"""Run a sweep end to end (docs/design.md §4.2-4.4): phase 1 (vmapped traffic per chunk, in
+this process) feeds phase 2 (one :class:`mcjax.contracts.Task` per (point, planner,
+episode) on an executor); :class:`mcjax.contracts.TaskResult` rows stream to the output
 directory as they arrive.
 
-Order of work, so that a run that cannot succeed touches nothing: every point's config and
-input file is validated (when the sweep is loaded), the output directory's preconditions
-are checked (:meth:`mcjax.io.OutputDir.check`), a resume is compared with the run it
-continues (sweep, input files by content hash, mcjax's code), the output is locked, the
-executor is started (a Dask scheduler must answer within a few seconds); only then is the
-first manifest written. An interrupted run keeps the rows it wrote (``--resume``
-continues it); an interrupted overwrite leaves the old output as it was.
+The steps, so that a run that cannot succeed touches nothing:
+
+1. :func:`plan_study`: every point's config and input file validated (when the sweep was
+   loaded), plugins resolved, the output directory's preconditions checked
+   (:meth:`mcjax.io.OutputDir.check`), a resume compared with the run it continues (sweep,
+   inputs and plugins by content hash, output options, dependency versions);
+2. :func:`run_study` locks the output and starts the executor (a Dask scheduler must answer
+   within a few seconds); only then is the first manifest written;
+3. the tasks run; :class:`_Collector` buffers rows and writes them in parts;
+4. completion: the parts are compacted, and the run is complete only when every expected
+   row is there (:class:`IncompleteRun` otherwise).
+
+An interrupted run keeps the rows it wrote (``--resume`` continues it); an interrupted
+overwrite leaves the old output as it was.
 """
 
 from __future__ import annotations
 
 import contextlib
 import hashlib
-import inspect
 import json
 import logging
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 from mcjax.config import config_hash, to_dict
+from mcjax.contracts import EpisodeTraffic, Task, TaskKey, TaskResult, WorkerSetup
 from mcjax.io import (
     FORMAT,
     OutputDir,
@@ -36,9 +46,10 @@ from mcjax.io import (
     worker_fingerprint,
 )
 from mcjax.planners import get_spec
-from mcjax.sweep import Sweep, input_files
+from mcjax.sweep import Sweep, SweepPoint, input_files
 
-__all__ = ["run_study", "input_hashes", "IncompleteRun", "UserCodeError"]
+__all__ = ["run_study", "plan_study", "StudyPlan", "input_hashes", "IncompleteRun",
+           "UserCodeError"]
 
 log = logging.getLogger("mcjax")
 
@@ -49,11 +60,14 @@ def _now() -> str:
 
 def input_hashes(sweep: Sweep, points) -> dict[str, str]:
     """sha256 of everything outside the sweep file that shapes the results: each
-    distribution file (the shipped one too), each user metric's module and mcjax's code."""
+    distribution file (the shipped one too), mcjax's code, and the code of every plugin the
+    sweep uses that is not mcjax's (planners, user metrics, SV models, modules), named with
+    its distribution and version where it has one."""
     from importlib import resources
 
     from mcjax.distribution import BUILTIN_FILE
-    from mcjax.metrics import resolve_metric
+    from mcjax.plugins import plugin_provenance
+    from mcjax.traffic.models import model_names
 
     out: dict[str, str] = {"mcjax code": code_fingerprint()}
     for pt in points:
@@ -62,21 +76,23 @@ def input_hashes(sweep: Sweep, points) -> dict[str, str]:
             out["distribution (built in)"] = hashlib.sha256(ref.read_bytes()).hexdigest()
         for key, path in input_files(pt.config).items():
             out[f"{key} {path}"] = file_sha256(path)
-    for spec in sweep.metrics:
-        from mcjax import metrics
-
-        fn = metrics._REGISTRY[resolve_metric(spec)]
-        src = inspect.getsourcefile(fn)
-        out[f"metric {spec}"] = file_sha256(src) if src else "unknown"
+    models = sorted({m for pt in points for m in model_names(pt.config)})
+    for label, info in plugin_provenance(sweep.planners, sweep.metric_names, models,
+                                         sweep.modules).items():
+        where = (f"{info['distribution']} {info['version']}, " if info["distribution"] else "")
+        out[f"{label} ({where}module {info['module']})"] = info["sha256"]
     return out
 
 
-def _tasks(sweep: Sweep, points, done: set, traces: bool, chunk: int | None) -> Iterator[dict]:
+def _tasks(sweep: Sweep, points: list[SweepPoint], done: set[TaskKey], traces: bool,
+           chunk: int | None = None) -> Iterator[Task]:
     """One task per (point, planner, episode) not yet done; the traffic of each chunk of
     episodes comes from one vmapped call, shared by every planner (common random numbers)."""
-    from mcjax.executors import check_stop
+    from mcjax.metrics import BUILTIN
+    from mcjax.stop import check_stop
     from mcjax.traffic.phase import POLICIES, traffic_for_episodes
 
+    metrics = tuple(dict.fromkeys([*BUILTIN, *sweep.metric_names]))
     for pt in points:
         cfg = pt.config
         key = config_hash(cfg)
@@ -90,20 +106,21 @@ def _tasks(sweep: Sweep, points, done: set, traces: bool, chunk: int | None) -> 
         for idx, batch in traffic_for_episodes(cfg, todo, policies, chunk, lean=True):
             check_stop()
             for j, e in enumerate(idx):
-                shared = {"sv_x": batch.sv_x[j], "sv_v": batch.sv_v[j], "sv_a": batch.sv_a[j],
-                          "acc_bounds": batch.acc_bounds[j], "ev_init": batch.ev_init[j],
-                          "init_draws": int(batch.init_draws[j]),
-                          "init_ok": bool(batch.init_ok[j])}
                 for planner in sweep.planners:
                     if (pt.index, planner, int(e)) in done:
                         continue
                     pol = get_spec(planner).occupancy
-                    occ = {pol: batch.occupancy[pol][j]} if pol else {}
-                    yield {"point": pt.index, "planner": planner, "episode": int(e),
-                           "cfg_key": key, "cfg": data, "trace": traces,
-                           "metrics": list(sweep.metrics),
-                           "import_paths": list(sweep.import_paths),
-                           "traffic": {**shared, "occupancy": occ}}
+                    traffic = EpisodeTraffic(
+                        ev_init=batch.ev_init[j], init_draws=int(batch.init_draws[j]),
+                        init_ok=bool(batch.init_ok[j]), sv_x=batch.sv_x[j],
+                        sv_v=batch.sv_v[j], sv_a=batch.sv_a[j],
+                        acc_bounds=batch.acc_bounds[j],
+                        occupancy={pol: batch.occupancy[pol][j]} if pol else {},
+                        occupancy_empty={}, needs_full=bool(batch.needs_full[j]))
+                    yield Task(point=pt.index, planner=planner, episode=int(e), cfg_key=key,
+                               cfg=data, traffic=traffic, trace=traces, metrics=metrics,
+                               user_metrics=sweep.metrics, modules=sweep.modules,
+                               import_paths=sweep.import_paths)
 
 
 def _check_resume(old: dict | None, sweep: Sweep, inputs: dict[str, str], options: dict,
@@ -136,14 +153,41 @@ def _check_resume(old: dict | None, sweep: Sweep, inputs: dict[str, str], option
                               "--overwrite)")
 
 
-def _expected(sweep: Sweep, points) -> set[tuple[int, str, int]]:
-    return {(p.index, pl, e) for p in points for pl in sweep.planners
-            for e in range(sweep.episodes)}
+@dataclass(frozen=True, kw_only=True)
+class StudyPlan:
+    """Everything a run is decided by, computed before anything is touched."""
+
+    sweep: Sweep
+    points: list[SweepPoint]
+    inputs: dict[str, str]  # content hashes of every input (see :func:`input_hashes`)
+    options: dict[str, Any]  # output options a resume must match
+    expected: frozenset[TaskKey]
+    out: OutputDir
+    previous: dict | None  # the manifest of the run a resume continues
+    setup: WorkerSetup
 
 
-class UserCodeError(OutputError):
-    """A user's metric (or other plugin code) broke a rule of the dataset (e.g. returned a
-    column that collides with a key or a built-in): the run stops, nothing is mixed."""
+def plan_study(sweep: Sweep, out_dir: str | Path, *, resume: bool = False,
+               overwrite: bool = False, traces: bool = False, fmt: str = "parquet"
+               ) -> StudyPlan:
+    """Step 1 of a run: check everything, touch nothing."""
+    points = sweep.points()
+    inputs = input_hashes(sweep, points)
+    options = {"traces": bool(traces), "format": fmt}
+    out = OutputDir(out_dir, resume=resume, overwrite=overwrite)
+    previous = out.check()
+    _check_resume(previous, sweep, inputs, options, out.label)
+    # workers build the first point's planners while phase 1 starts; the others lazily, on
+    # their first task (a sweep of many points need not wait for all of them)
+    first = points[0]
+    setup = WorkerSetup(
+        planners=tuple((config_hash(first.config), to_dict(first.config), planner,
+                        first.config.scenario.n_svs) for planner in sweep.planners),
+        modules=sweep.modules, import_paths=sweep.import_paths, user_metrics=sweep.metrics)
+    expected = frozenset((p.index, pl, e) for p in points for pl in sweep.planners
+                         for e in range(sweep.episodes))
+    return StudyPlan(sweep=sweep, points=points, inputs=inputs, options=options,
+                     expected=expected, out=out, previous=previous, setup=setup)
 
 
 class IncompleteRun(OutputError):
@@ -151,11 +195,94 @@ class IncompleteRun(OutputError):
     computes the rest."""
 
 
-def run_study(sweep: Sweep, out_dir: str | Path, executor: str = "process",
+class UserCodeError(OutputError):
+    """A plugin broke the run (a planner's constructor raised, a module does not import in
+    a worker, a metric returned a column that collides with a key or a built-in): the run
+    stops, nothing is mixed."""
+
+
+def _unguarded_main() -> bool:
+    """The main module is a user's script (spawned workers import it first: without a
+    ``__main__`` guard, each of them starts the run again and dies)."""
+    import sys
+
+    main = sys.modules.get("__main__")
+    f = getattr(main, "__file__", None)
+    return bool(f) and not str(f).endswith(("mcjax/cli.py", "bin/mcjax", "pytest"))
+
+
+class _Collector:
+    """Receives the task results of a run (step 3): rows and traces are buffered and written
+    in parts; infrastructure failures are counted, never written as rows; results of a
+    worker running other code are refused; a fatal result stops the run."""
+
+    def __init__(self, plan: StudyPlan, done: set[TaskKey], meta: dict[str, str],
+                 quiet: bool, flush_rows: int, flush_s: float):
+        from tqdm import tqdm
+
+        self.plan, self.out, self.meta = plan, plan.out, meta
+        self.flush_rows, self.flush_s = flush_rows, flush_s
+        self.quiet = quiet
+        self.mine = worker_fingerprint()
+        self.params_of = {p.index: p.params for p in plan.points}
+        self.rows: list[dict] = []
+        self.traces: list = []
+        self.infra: list[str] = []
+        self.wrote = False
+        self.failures = 0
+        self.last_flush = time.monotonic()
+        self.remaining = {p.index: 0 for p in plan.points}
+        for k in plan.expected - done:
+            self.remaining[k[0]] += 1
+        self.bar = tqdm(total=len(plan.expected), initial=len(done), disable=quiet, unit="ep",
+                        dynamic_ncols=True, desc=plan.sweep.name)
+
+    def flush(self) -> None:
+        if self.rows or self.traces:
+            self.out.write_rows(self.rows, self.meta, self.traces)
+            self.wrote = True
+        self.rows.clear()
+        self.traces.clear()
+        self.last_flush = time.monotonic()
+
+    def __call__(self, res: TaskResult) -> None:
+        from mcjax.stop import check_stop
+
+        check_stop()
+        where = f"{res.planner} episode {res.episode} (point {res.point})"
+        if res.fatal is not None:
+            raise UserCodeError(f"{res.fatal} ({where})")
+        infra = res.infra
+        if infra is None and res.worker != self.mine:
+            infra = (f"a worker running other mcjax code or dependency versions (fingerprint "
+                     f"{res.worker[:12] or 'none'}…, this process {self.mine[:12]}…)")
+        self.bar.update(1)
+        if infra is not None:
+            self.infra.append(f"{where}: {infra}")
+            return
+        row = {**self.params_of[res.point], **res.row}
+        self.rows.append(row)
+        self.failures += bool(row.get("failed"))
+        if res.trace is not None:
+            tr = res.trace
+            tr.insert(0, "episode", res.episode)
+            tr.insert(0, "planner", res.planner)
+            tr.insert(0, "point", res.point)
+            self.traces.append(tr)
+        self.bar.set_postfix(failures=self.failures, refresh=False)
+        self.remaining[res.point] -= 1
+        if self.remaining[res.point] == 0 and not self.quiet:
+            params = ", ".join(f"{k}={v}" for k, v in self.params_of[res.point].items())
+            self.bar.write(f"point {res.point}{f' ({params})' if params else ''}: done")
+        if len(self.rows) >= self.flush_rows or time.monotonic() - self.last_flush > self.flush_s:
+            self.flush()
+
+
+def run_study(sweep: Sweep, out_dir: str | Path, *, executor: str = "process",
               workers: int | None = None, scheduler: str | None = None,
-              dask_local: int | None = None, resume: bool = False, overwrite: bool = False,
-              traces: bool = False, fmt: str = "parquet", quiet: bool = False,
-              flush_rows: int = 50, flush_s: float = 10.0, dask_batch: int = 4):
+              dask_local: int | None = None, dask_batch: int = 4, resume: bool = False,
+              overwrite: bool = False, traces: bool = False, fmt: str = "parquet",
+              quiet: bool = False, flush_rows: int = 50, flush_s: float = 10.0):
     """Run ``sweep`` into ``out_dir``; returns the final episode DataFrame. ``dask_batch``:
     episodes per Dask task.
 
@@ -164,130 +291,68 @@ def run_study(sweep: Sweep, out_dir: str | Path, executor: str = "process",
     A worker that died or ran other code is an infrastructure failure: its episodes get no
     row (never a planner failure), the run ends as ``incomplete`` with an
     :class:`IncompleteRun` error, and ``--resume`` computes them."""
-    from tqdm import tqdm
+    from mcjax.executors import make_executor
 
-    from mcjax.executors import check_stop, make_executor
-
-    points = sweep.points()
-    inputs = input_hashes(sweep, points)
-    options = {"traces": bool(traces), "format": fmt}
-    out = OutputDir(out_dir, resume=resume, overwrite=overwrite)
-    old = out.check()
-    _check_resume(old, sweep, inputs, options, out.label)
-    expected = _expected(sweep, points)
-    total = len(expected)
-    mine = worker_fingerprint()
-    # workers build the first point's planners while phase 1 starts; the others lazily, on
-    # their first task (a sweep of many points need not wait for all of them)
-    first = points[0]
-    prebuild = [(config_hash(first.config), to_dict(first.config), planner,
-                 first.config.scenario.n_svs) for planner in sweep.planners]
+    plan = plan_study(sweep, out_dir, resume=resume, overwrite=overwrite, traces=traces,
+                      fmt=fmt)
+    out, old, total = plan.out, plan.previous, len(plan.expected)
     out.open()
-    wrote = False
     ex = None
     manifest: dict = {}
+    col: _Collector | None = None
     try:
-        done = out.done_keys(expected, traces) if resume else set()
-        ex = make_executor(executor, workers, scheduler, dask_local, prebuild, dask_batch)
+        done = out.done_keys(set(plan.expected), traces) if resume else set()
+        ex = make_executor(executor, workers, scheduler, dask_local, plan.setup, dask_batch)
         manifest = {
             "format": FORMAT,
             "sweep": sweep.to_dict(),
             "points": [{"point": p.index, "params": p.params,
                         "config_hash": config_hash(p.config), "config": to_dict(p.config)}
-                       for p in points],
+                       for p in plan.points],
             "master_seed": sweep.seed, "executor": executor, "workers": ex.workers,
-            "inputs": inputs, "options": options, "worker_fingerprint": mine,
+            "inputs": plan.inputs, "options": plan.options,
+            "worker_fingerprint": worker_fingerprint(),
             "started": (old or {}).get("started", _now()),
             "resumed": [*((old or {}).get("resumed") or [])] + ([_now()] if resume else []),
             "status": "running", "counts": {"total": total, "done_before": len(done)},
             **provenance(),
         }
         out.write_manifest(manifest)
-        wrote = bool(done)
         meta = {"mcjax.provenance": json.dumps(
             {k: manifest[k] for k in ("sweep", "master_seed", "inputs", "mcjax", "git_commit",
                                       "python", "jax", "casadi", "numpy", "host")},
             default=str)}
-        params_of = {p.index: p.params for p in points}
-        buf: list[dict] = []
-        tbuf: list = []
-        infra: list[str] = []  # episodes that got no row: why
-        last_flush = time.monotonic()
-        failures = 0
-        remaining = {p.index: sum((p.index, pl, e) not in done for pl in sweep.planners
-                                  for e in range(sweep.episodes)) for p in points}
-        bar = tqdm(total=total, initial=len(done), disable=quiet, unit="ep",
-                   dynamic_ncols=True, desc=sweep.name)
-
-        def flush() -> None:
-            nonlocal last_flush, wrote
-            if buf or tbuf:
-                out.write_rows(buf, meta, tbuf)
-                wrote = True
-            buf.clear()
-            tbuf.clear()
-            last_flush = time.monotonic()
-
-        def on_result(res: dict) -> None:
-            nonlocal failures
-            check_stop()
-            task = res.get("task") or res["row"]
-            if res.get("infra") is None and res.get("worker") != mine:
-                res = {"task": task, "infra": "a worker running other mcjax code or "
-                       f"dependency versions (fingerprint {str(res['worker'])[:12]}…, this "
-                       f"process {mine[:12]}…)"}
-            if res.get("infra") is not None:
-                infra.append(f"{task['planner']} episode {task['episode']} (point "
-                             f"{task['point']}): {res['infra']}")
-                bar.update(1)
-                return
-            row = {**params_of[res["row"]["point"]], **res["row"]}
-            if str(row.get("error", "")).startswith("metric: "):
-                raise UserCodeError(f"{row['error'].splitlines()[0][8:].split(' | ')[0]} "
-                                    f"(in {row['planner']} episode {row['episode']})")
-            buf.append(row)
-            failures += bool(row.get("failed"))
-            if res.get("trace") is not None:
-                tr = res["trace"]
-                tr.insert(0, "episode", row["episode"])
-                tr.insert(0, "planner", row["planner"])
-                tr.insert(0, "point", row["point"])
-                tbuf.append(tr)
-            bar.update(1)
-            bar.set_postfix(failures=failures, refresh=False)
-            remaining[row["point"]] -= 1
-            if remaining[row["point"]] == 0 and not quiet:
-                params = ", ".join(f"{k}={v}" for k, v in params_of[row["point"]].items())
-                bar.write(f"point {row['point']}{f' ({params})' if params else ''}: done")
-            if len(buf) >= flush_rows or time.monotonic() - last_flush > flush_s:
-                flush()
-
+        col = _Collector(plan, done, meta, quiet, flush_rows, flush_s)
+        col.wrote = bool(done)
         t0 = time.perf_counter()
         try:
-            ex.run(_tasks(sweep, points, done, traces, None), on_result)
+            ex.run(_tasks(sweep, plan.points, done, traces), col)
         finally:
-            flush()
-            bar.close()
+            col.flush()
+            col.bar.close()
         wall = time.perf_counter() - t0
-        df = out.compact(meta, expected)
+        df = out.compact(meta, set(plan.expected))
         if fmt == "csv":
             out.write_csv(df)
-        got = row_keys(df) if len(df) else set()
-        missing = expected - got
+        missing = plan.expected - (row_keys(df) if len(df) else set())
         counts = {"total": total, "done_before": len(done), "rows": int(len(df)),
                   "failed": int(df["failed"].sum()) if len(df) else 0,
                   "missing": len(missing)}
         if missing:
             manifest.update({"status": "incomplete", "stopped": _now(), "counts": counts,
-                             "infrastructure_failures": infra[:200]})
+                             "infrastructure_failures": col.infra[:200]})
             out.write_manifest(manifest)
-            why = infra[0] if infra else "rows missing after the run"
+            why = col.infra[0] if col.infra else "rows missing after the run"
+            if (len(missing) == total and executor == "process" and _unguarded_main()
+                    and all("died" in i for i in col.infra)):
+                why += ("; in a script, call mcjax under `if __name__ == \"__main__\":` (the "
+                        "process pool's workers start by importing the main module)")
             then = ("the old output is left as it was; run the --overwrite again"
                     if out.work != out.root else "nothing was kept; run it again"
-                    if not wrote else "`mcjax run ... --resume` computes them")
+                    if not col.wrote else "`mcjax run ... --resume` computes them")
             raise IncompleteRun(f"--out {out.label}: {len(missing)} of {total} episodes have "
-                                f"no row ({why}{'; ...' if len(infra) > 1 else ''}); they are "
-                                f"not counted as planner failures; {then}")
+                                f"no row ({why}{'; ...' if len(col.infra) > 1 else ''}); they "
+                                f"are not counted as planner failures; {then}")
         manifest.update({"status": "complete", "finished": _now(), "wall_s": round(wall, 2),
                          "counts": counts})
         out.write_manifest(manifest)
@@ -298,6 +363,7 @@ def run_study(sweep: Sweep, out_dir: str | Path, executor: str = "process",
             with contextlib.suppress(Exception):
                 ex.close(kill=True)
             ex = None
+        wrote = col.wrote if col is not None else False
         err = e
         if isinstance(e, OSError):  # a full disk, a vanished folder: one line, what to do
             then = ("the old output is left as it was" if out.work != out.root else

@@ -29,6 +29,7 @@ be a column of the rows (a key, bookkeeping, swept-parameter or built-in metric 
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 from dataclasses import dataclass, field
@@ -45,11 +46,12 @@ from mcjax.config import (
     to_dict,
 )
 from mcjax.planners import planner_names
+from mcjax.plugins import import_modules, plugin_keys, resolve_plugins, sv_model_names
 
 __all__ = ["Sweep", "SweepPoint", "load_sweep", "input_files"]
 
 _KEYS = {"name", "description", "planners", "episodes", "seed", "base", "grid", "zip",
-         "metrics"}
+         "metrics", "modules"}
 
 
 @dataclass(frozen=True)
@@ -76,6 +78,11 @@ class Sweep:
     # resume compares those by content hash (mcjax.study.input_hashes); a sweep moved to
     # another folder resumes its run
     import_paths: tuple[str, ...] = ()
+    # modules imported in every process before anything else (they register SV models,
+    # metrics or planners defined beside the sweep)
+    modules: tuple[str, ...] = ()
+    # the registry names of ``metrics`` (resolved when the sweep loads)
+    metric_names: tuple[str, ...] = ()
 
     def points(self) -> list[SweepPoint]:
         """All sweep points (grid x zip), each with its validated config."""
@@ -88,14 +95,15 @@ class Sweep:
                 params = dict(zip(g_keys, combo, strict=True))
                 params.update({k: self.zip[k][zi] for k in z_keys})
                 data = apply_overrides(self.base, params)
-                out.append(SweepPoint(len(out), _hashable(params), from_dict(data)))
+                cfg = resolve_plugins(from_dict(data), self.planners, self.metric_names)
+                out.append(SweepPoint(len(out), _hashable(params), cfg))
         return out
 
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name, "description": self.description,
                 "planners": list(self.planners), "episodes": self.episodes, "seed": self.seed,
                 "base": self.base, "grid": self.grid, "zip": self.zip,
-                "metrics": list(self.metrics)}
+                "metrics": list(self.metrics), "modules": list(self.modules)}
 
 
 def _hashable(params: dict[str, Any]) -> dict[str, Any]:
@@ -119,6 +127,10 @@ def from_data(raw: dict[str, Any], source: str = "sweep",
     for k in raw:
         if k not in _KEYS:
             raise ConfigError(f"{k} = {raw[k]!r}: unknown sweep key (known: {sorted(_KEYS)})")
+    modules = raw.get("modules", [])
+    if not isinstance(modules, list) or not all(isinstance(m, str) and m for m in modules):
+        raise ConfigError(f"modules = {modules!r}: must be a list of module names")
+    import_modules(modules, import_paths)  # they may register planners, models, metrics
     planners = raw.get("planners", ["proposed", "dmpc", "rmpc"])
     if not isinstance(planners, list) or not planners:
         raise ConfigError(f"planners = {planners!r}: must be a non-empty list")
@@ -177,11 +189,7 @@ def from_data(raw: dict[str, Any], source: str = "sweep",
     sw = Sweep(name=str(raw.get("name", Path(source).stem)), planners=tuple(planners),
                episodes=episodes, seed=seed, base=base, grid=raw.get("grid", {}), zip=z,
                description=str(raw.get("description", "")), metrics=tuple(metrics),
-               import_paths=tuple(import_paths))
-    known = _config_keys()
-    for key in (*sw.grid, *sw.zip):  # a bare sweep key must be a config field
-        if key not in known:
-            raise ConfigError(f"{key}: unknown config key in grid/zip")
+               import_paths=tuple(import_paths), modules=tuple(modules))
     from mcjax.distribution import load_distribution, read_values
     from mcjax.metrics import add_import_paths, column_clash, resolve_metric
 
@@ -198,6 +206,12 @@ def from_data(raw: dict[str, Any], source: str = "sweep",
         if why:  # its column would replace that one in every row
             raise ConfigError(f"metrics = {m!r}: its name {name!r} {why} (rename the metric)")
         names[name] = m
+    sw = dataclasses.replace(sw, metric_names=tuple(names))
+    known = _config_keys() | plugin_keys(sw.planners, sw.metric_names, sv_model_names())
+    for key in (*sw.grid, *sw.zip):  # a bare sweep key must be a config field
+        if key not in known:
+            raise ConfigError(f"{key}: unknown config key in grid/zip (nor a declared "
+                              "parameter of a planner, metric or SV model of this sweep)")
     seen: set = set()
     for pt in sw.points():  # validates every point now, before any work starts
         if pt.config.distribution not in seen:  # and every distribution file it names

@@ -10,7 +10,7 @@ def test_defaults_are_the_code_variant_on_the_paper_tables():
     assert c.variant == "code"
     assert c.scenario.dt_s == 0.25 and c.scenario.horizon == 20 and c.nmpc.horizon == 10
     assert c.scenario.sv_x0_m == (812.5, 772.5) and c.decision.d_min_m == 0.5
-    # the authors' modelling choices (spec §9 rows 1-4, 6, 7, 9, 10) on mcjax's solvers
+    # the authors' modelling choices (docs/design.md §3.1 rows 1-4, 6, 7, 9, 10) on mcjax's solvers
     assert c.decision.k_lon == (0.0, 0.3487, 0.8663)
     assert c.reachability.worst_case_acc_mps2 == 7.0
     assert c.decision.qp_objective == "current" and c.decision.terminal_margin_m == 23.0

@@ -1,4 +1,4 @@
-"""The empirical acceleration distribution and its samplers (spec §2, §8)."""
+"""The empirical acceleration distribution and its samplers (docs/design.md §1.4, §1.5)."""
 
 import numpy as np
 import pytest
@@ -17,7 +17,7 @@ from mcjax.traffic._jax import jax, jnp
 
 DIST = builtin_distribution()
 
-# spec §8 quantile table, np.interp(p, cdf, xi)
+# docs/design.md §1.5 quantile table, np.interp(p, cdf, xi)
 QUANTILES = {
     0.001: -1.9031, 0.005: -1.1473, 0.01: -0.8354, 0.025: -0.4869, 0.05: -0.3188,
     0.10: -0.1836, 0.15: -0.0933, 0.20: -0.0250, 0.25: 0.0259, 0.30: 0.0671,
@@ -41,7 +41,7 @@ def test_builtin_grid_support_and_cdf_ends():
     assert DIST.xi.shape == (1000,) and DIST.cdf.shape == (1000,)
     assert DIST.support == pytest.approx((-3.43, 2.27), abs=1e-12)
     np.testing.assert_allclose(DIST.xi, np.linspace(-3.43, 2.27, 1000), atol=1e-8)
-    assert np.all(np.diff(DIST.cdf) > 0)  # strictly increasing (spec §8)
+    assert np.all(np.diff(DIST.cdf) > 0)  # strictly increasing (docs/design.md §1.5)
     assert DIST.cdf[0] == pytest.approx(1.630e-6, rel=1e-3)
     assert DIST.cdf[-1] == pytest.approx(0.99999678, abs=1e-8)
 
@@ -180,7 +180,7 @@ def test_leader_window_from_acceleration_range():
                                      jnp.asarray(u), method))
         np.testing.assert_allclose(a_j, a, rtol=0, atol=1e-15)  # jnp.interp: last-bit rounding
     dense = np.linspace(lo, hi, 100001)
-    assert np.unique(inverse_cdf(DIST.xi, DIST.cdf, dense)).size == 27  # spec §2
+    assert np.unique(inverse_cdf(DIST.xi, DIST.cdf, dense)).size == 27  # docs/design.md §1.4
     mean = float(np.mean(inverse_cdf(DIST.xi, DIST.cdf, dense)))
     assert mean == pytest.approx(0.962, abs=1e-3)
 

@@ -111,7 +111,7 @@ def test_alpha_first_step_is_exactly_zero_then_positive(model):
 
 
 def _explicit_rollout(s0, lat0, v_ref, y_ref, k_lon, k_lat, n):
-    """Spec §4.2 written out: s+ = A s + B u, u = -k1 (v - v_ref) - k2 a (no jerk in the
+    """docs/design.md §2.4.1 written out: s+ = A s + B u, u = -k1 (v - v_ref) - k2 a (no jerk in the
     position row); lateral u = -k1 (y - y_ref) - k2 v_y - k3 a_y with B_y = (T^3/6, T^2/2, T)."""
     a3 = np.array([[1, DT, DT * DT / 2], [0, 1, DT], [0, 0, 1]])
     bx = np.array([0.0, DT * DT / 2, DT])

@@ -1,4 +1,4 @@
-"""One closed-loop episode: metrics, trace, replay (spec §1.3, §1.5)."""
+"""One closed-loop episode: metrics, trace, replay (docs/design.md §1.7, §3.5)."""
 
 import math
 

@@ -12,7 +12,7 @@ from mcjax.bench import numpy_traffic_episode
 from mcjax.config import Config, ConfigError
 from mcjax.distribution import builtin_distribution
 from mcjax.traffic._jax import jax, jnp
-from mcjax.traffic.models import SVModel, model_names, register_sv_model
+from mcjax.traffic.models import SVModel, model_names, model_params, register_sv_model
 from mcjax.traffic.phase import traffic_batch
 
 DIST = builtin_distribution()
@@ -65,8 +65,17 @@ def test_default_models_are_the_papers():
 
 
 def test_model_names_are_validated_before_any_work():
+    """When a sweep or a command line resolves the config (in the main process); a worker
+    rebuilds the resolved config without the registry (docs/design.md §4.7)."""
+    from mcjax.plugins import resolve_plugins
+    from mcjax.sweep import from_data
+
+    cfg = Config().replace(**{"traffic.models": ["highd_leader", "teleporter"]})
     with pytest.raises(ConfigError, match="traffic.models.*'teleporter' unknown"):
-        Config().replace(**{"traffic.models": ["highd_leader", "teleporter"]})
+        resolve_plugins(cfg)
+    with pytest.raises(ConfigError, match="traffic.models.*'teleporter' unknown"):
+        from_data({"planners": ["dmpc"], "episodes": 1,
+                   "base": {"traffic": {"models": ["highd_leader", "teleporter"]}}})
     with pytest.raises(ConfigError, match="one model per SV"):
         Config().replace(**{"traffic.models": ["idm"]})
 
@@ -116,10 +125,10 @@ def test_a_model_registered_from_outside_mcjax():
 
     register_sv_model(SVModel(
         "test_brake", params=lambda cfg, dist: P(jnp.asarray(
-            dict(cfg.traffic.model_params).get("test_brake.a", -1.0))),
-        accel=lambda p, ctx: jnp.full(ctx.x.shape, p.a)))
+            model_params(cfg, "test_brake")["a"])),
+        accel=lambda p, ctx: jnp.full(ctx.x.shape, p.a), table={"a": -1.0}))
     cfg = Config().replace(**{"traffic.models": ["highd_leader", "test_brake"],
-                              "traffic.model_params": {"test_brake.a": -0.5},
+                              "traffic.model_params.test_brake.a": -0.5,
                               "scenario.steps": 5})
     b = traffic_batch(cfg, [0, 1], ["zero"], dist=DIST)
     np.testing.assert_array_equal(b.sv_a[:, :, 1], -0.5)

@@ -44,7 +44,8 @@ def reach(p0, v0, a_lo, a_hi, dt, n, clip_from=1, full=False, jit=True):
 
 
 def reach_auto(p0, v0, a_lo, a_hi, dt, n, clip_from=1):
-    """The fast path, recomputed with the full sweep when it says so (as montecarlo does)."""
+    """The fast path, recomputed with the full sweep when it says so (as
+    mcjax.traffic.phase does)."""
     iv, empty, needs = reach(p0, v0, a_lo, a_hi, dt, n, clip_from)
     if needs:
         iv, empty, _ = reach(p0, v0, a_lo, a_hi, dt, n, clip_from, full=True)

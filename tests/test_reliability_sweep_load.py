@@ -215,18 +215,22 @@ def test_a_run_time_collision_is_a_failure_row_whose_error_starts_with_metric(tm
     occ = np.zeros((k, s, n + 1, 2))
     occ[..., 0] = x[:-1, :, None] + 7.5 * np.arange(n + 1) - 4.3
     occ[..., 1] = occ[..., 0] + 8.6
-    task = {"point": 0, "planner": "dmpc", "episode": 0, "cfg_key": config_hash(cfg),
-            "cfg": to_dict(cfg), "metrics": ["sl_collide:planner_dict"],
-            "import_paths": [str(tmp_path)],  # the sweep file's folder, as study.py sends it
-            "traffic": {"sv_x": x, "sv_v": np.full((k + 1, s), 30.0), "sv_a": np.zeros((k, s)),
-                        "acc_bounds": np.zeros((k, s, 2)),
-                        "ev_init": np.array(cfg.scenario.ev_init), "init_draws": 1,
-                        "init_ok": True, "occupancy": {"zero": occ}}}
-    row = run_task(task)["row"]
-    assert row["failed"] and row["planner"] == "dmpc", row
-    assert row["error"].startswith("metric: "), row["error"]
-    assert "'planner_dict'" in row["error"] and "'planner'" in row["error"], row["error"]
-    assert "\n" not in row["error"]
+    from mcjax.contracts import EpisodeTraffic, Task
+
+    traffic = EpisodeTraffic(sv_x=x, sv_v=np.full((k + 1, s), 30.0), sv_a=np.zeros((k, s)),
+                             acc_bounds=np.zeros((k, s, 2)),
+                             ev_init=np.array(cfg.scenario.ev_init), init_draws=1,
+                             init_ok=True, occupancy={"zero": occ})
+    task = Task(point=0, planner="dmpc", episode=0, cfg_key=config_hash(cfg), cfg=to_dict(cfg),
+                user_metrics=("sl_collide:planner_dict",),
+                import_paths=(str(tmp_path),),  # the sweep file's folder, as study.py sends it
+                traffic=traffic)
+    res = run_task(task)
+    # no row: a broken row contract stops the run (fatal), it is never a planner failure
+    assert res.row is None and res.planner == "dmpc", res
+    assert res.fatal.startswith("metric: "), res.fatal
+    assert "'planner_dict'" in res.fatal and "'planner'" in res.fatal, res.fatal
+    assert "\n" not in res.fatal
 
 
 @pytest.mark.parametrize("value", ["rmpc", "a/../../../escaped"])

@@ -134,23 +134,22 @@ def test_dead_worker_is_retried_once_then_an_infrastructure_failure(tmp_path):
     from mcjax.traffic.phase import episode_slice, traffic_batch
 
     cfg = Config().replace(**{"scenario.steps": 5})
+    from mcjax.contracts import Task
+
     tr = episode_slice(traffic_batch(cfg, [0], ["zero"]), 0)
-    traffic = {"sv_x": tr.sv_x, "sv_v": tr.sv_v, "sv_a": tr.sv_a, "acc_bounds": tr.acc_bounds,
-               "occupancy": {"zero": tr.occupancy["zero"]}}
-    base = {"planner": "dmpc", "cfg_key": config_hash(cfg), "cfg": to_dict(cfg),
-            "traffic": traffic, "point": 0}
-    tasks = [dict(base, episode=i, die=(i == 2)) for i in range(4)]
+    tasks = [Task(planner="dmpc", cfg_key=config_hash(cfg), cfg=to_dict(cfg), traffic=tr,
+                  point=0, episode=i, die=(i == 2)) for i in range(4)]
     got = []
     ex = ProcessExecutor(2)
     try:
         ex.run(tasks, got.append)
     finally:
         ex.close()
-    rows = {r["row"]["episode"]: r["row"] for r in got if "row" in r}
-    lost = [r for r in got if "infra" in r]
+    rows = {r.episode: r.row for r in got if r.row is not None}
+    lost = [r for r in got if r.infra is not None]
     assert sorted(rows) == [0, 1, 3] and not any(r["failed"] for r in rows.values())
     # the episode that kills its worker gets no row (not the planner's failure), a reason
-    assert len(lost) == 1 and lost[0]["task"]["episode"] == 2 and "died" in lost[0]["infra"]
+    assert len(lost) == 1 and lost[0].episode == 2 and "died" in lost[0].infra
 
 
 @pytest.mark.parametrize("content,needle", [

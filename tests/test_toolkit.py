@@ -108,13 +108,15 @@ def test_workers_never_import_jax():
         occ[..., 0] = x[:-1, :, None] - 4.3 + 7.5 * 0.25 * np.arange(n + 1) / 0.25 * 0
         occ[..., 0] = x[:-1, :, None] + 7.5 * np.arange(n + 1) - 4.3
         occ[..., 1] = occ[..., 0] + 8.6
-        task = {"point": 0, "planner": "dmpc", "episode": 0, "cfg_key": config_hash(cfg),
-                "cfg": to_dict(cfg), "traffic": {
-                    "sv_x": x, "sv_v": np.full((k + 1, s), 30.0), "sv_a": np.zeros((k, s)),
-                    "acc_bounds": np.zeros((k, s, 2)), "ev_init": np.array(cfg.scenario.ev_init),
-                    "init_draws": 1, "init_ok": True, "occupancy": {"zero": occ}}}
+        from mcjax.contracts import EpisodeTraffic, Task
+        traffic = EpisodeTraffic(
+            sv_x=x, sv_v=np.full((k + 1, s), 30.0), sv_a=np.zeros((k, s)),
+            acc_bounds=np.zeros((k, s, 2)), ev_init=np.array(cfg.scenario.ev_init),
+            init_draws=1, init_ok=True, occupancy={"zero": occ})
+        task = Task(point=0, planner="dmpc", episode=0, cfg_key=config_hash(cfg),
+                    cfg=to_dict(cfg), traffic=traffic)
         res = run_task(task)
-        assert not res["row"]["failed"], res["row"]
+        assert not res.row["failed"], res.row
         print("jax" in sys.modules, "jaxlib" in sys.modules)
     """)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

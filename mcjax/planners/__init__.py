@@ -19,7 +19,7 @@ from mcjax.config import Config
 from mcjax.planners.base import Observation, Planner, PlannerSpec, StepPlan
 
 __all__ = ["Observation", "Planner", "PlannerSpec", "StepPlan", "register_planner",
-           "get_spec", "build_planner", "planner_names", "PLANNERS"]
+           "get_spec", "build_planner", "planner_names", "planner_params", "PLANNERS"]
 
 PLANNERS: dict[str, PlannerSpec] = {}
 
@@ -56,6 +56,13 @@ def get_spec(name: str) -> PlannerSpec:
         raise KeyError(f"planner = {name!r}: unknown (known: {', '.join(PLANNERS)})") from None
 
 
+def planner_params(cfg: Config, name: str) -> dict:
+    """A planner's parameters: its table in ``cfg`` over its declared defaults."""
+    from mcjax.plugins import table_defaults
+
+    return {**table_defaults(get_spec(name).params), **cfg.plugins.get(name, {})}
+
+
 def build_planner(cfg: Config, name: str, n_svs: int) -> Planner:
     """A planner object for one worker (its CasADi solvers are built here, once)."""
     return get_spec(name).build(cfg, n_svs)
@@ -84,6 +91,6 @@ for _spec in (
     PlannerSpec(name="rmpc", build=_occupancy_planner("rmpc"), occupancy="worst_case",
                 description="robust MPC: worst-case accelerations [-mu g, mu g]"),
     PlannerSpec(name="ia-bmpc", build=_branch_planner,
-                description="interaction-aware branch MPC (spec §7)"),
+                description="interaction-aware branch MPC (docs/design.md §2.7)"),
 ):
     register_planner(_spec)

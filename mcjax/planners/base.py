@@ -8,7 +8,7 @@ solvers are built there), reset at the start of each episode and asked for one
 from __future__ import annotations
 
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -17,7 +17,8 @@ import numpy as np
 from mcjax.config import Config
 from mcjax.traffic.policies import POLICIES
 
-__all__ = ["Observation", "StepPlan", "Planner", "PlannerSpec", "OCCUPANCY_POLICIES"]
+__all__ = ["Observation", "StepPlan", "SolverStats", "Planner", "PlannerSpec",
+           "OCCUPANCY_POLICIES"]
 
 # the occupancies the traffic side can compute for a planner: the names of the one list,
 # mcjax.traffic.policies.BUILTIN (a module without JAX)
@@ -43,13 +44,25 @@ class Observation:
     acc_bounds: np.ndarray | None = None  # f[S, 2] estimated bounds [min I_k, max I_k]
 
 
+class SolverStats(Protocol):
+    """What the episode loop reads of a planner's solver (an
+    :class:`mcjax.planners.nmpc.NMPCResult` is one)."""
+
+    success: bool  # the solver converged (or the plan is otherwise valid)
+    status: str  # the solver's return status
+    iterations: int
+    fallback: bool  # the applied input is a fallback, not the solver's
+    wall_s: float  # wall time of the solve [s]
+
+
 @dataclass
 class StepPlan:
-    """A planner's answer for one step."""
+    """A planner's answer for one step. ``nmpc`` is optional: a planner without a solver
+    returns None, and the step is recorded as solved in 0 iterations, no fallback."""
 
     u0: np.ndarray  # f[2] the input applied now (steering, jerk)
     x_pred: np.ndarray  # f[5, Np+1] predicted states, column 0 = now
-    nmpc: Any  # mcjax.planners.nmpc.NMPCResult: solver outcome, timing, fallback
+    nmpc: SolverStats | None = None  # solver outcome, timing, fallback
     decision_s: float = 0.0  # wall time of the decision layer [s]
     info: dict = field(default_factory=dict)  # flat per-step trace columns
 
@@ -72,6 +85,11 @@ class PlannerSpec:
     build: Callable[[Config, int], Planner]
     occupancy: str | None = None
     description: str = ""
+    # the planner's parameter table, name -> default or mcjax.plugins.Param: set in the
+    # config as the top-level table named after the planner (``[slow_merge] margin = 2``,
+    # ``--set slow_merge.margin=2``, sweepable), validated when the sweep loads, read by
+    # :func:`mcjax.planners.planner_params`
+    params: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if (not isinstance(self.name, str) or len(self.name) > NAME_MAX

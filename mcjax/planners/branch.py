@@ -1,19 +1,20 @@
-"""IA-BMPC baseline: interaction-aware branch MPC (paper §V-B, spec §7).
+"""IA-BMPC baseline: interaction-aware branch MPC (paper §V-B, docs/design.md §2.7).
 
 Per step, for every SV s (state (p, v) at y = lane-2 centre):
 
-1. the EV's constant-velocity prediction p^e_i = x + i T v cos(phi), i = 1..N (spec §7.1);
+1. the EV's constant-velocity prediction p^e_i = x + i T v cos(phi), i = 1..N
+   (docs/design.md §2.7.1);
 2. three modes m in (opt, keep, slow) with speeds v_opt (safety-aware: the closed-form
    deterministic equivalent of the SV's 1-D QP, clipped to [0, v_r_max]), v_keep = v and
    v_slow = min(v_opt, v_keep)/2, each rolled out by the SV tracking model
-   a = -K_SV (v_i - v_r) (spec §7.2);
+   a = -K_SV (v_i - v_r) (docs/design.md §2.7.2);
 3. mode probabilities P_m ∝ (D_m + Risk_m^2 + 0.001)^{-1/2} from the speed change D_m and
-   the collision risk Risk_m of the mode's trajectory against p^e (spec §7.3);
-4. an SV weight w_s ∝ 1/D_s, D_s the EV-SV centre distance (spec §7.4; for two SVs exactly
-   w_0 = D_1/(D_0 + D_1)).
+   the collision risk Risk_m of the mode's trajectory against p^e (docs/design.md §2.7.3);
+4. an SV weight w_s ∝ 1/D_s, D_s the EV-SV centre distance (docs/design.md §2.7.4; for two
+   SVs exactly w_0 = D_1/(D_0 + D_1)).
 
-Then one NLP (spec §7.5) with B = 3 S branches, each with its own states, inputs and dual
-multipliers, all started at the current EV state. Branch (s, m) avoids SV s in mode m
+Then one NLP (docs/design.md §2.7.5) with B = 3 S branches, each with its own states, inputs
+and dual multipliers, all started at the current EV state. Branch (s, m) avoids SV s in mode m
 through the exact dual of dist(p, box) >= d_min (:func:`mcjax.planners.nmpc.dual_collision`).
 Total cost sum_s w_s sum_m P_{s,m} [q_d sum delta^2 + q_e sum eta^2 + q_v (v_Np - v_nom)^2
 + q_y (y_Np - y_lane2)^2], v_nom = SV 0's current speed.
@@ -109,16 +110,16 @@ MODES = ("opt", "keep", "slow")
 
 
 def ev_constant_velocity(x_ev: np.ndarray, dt: float, n: int) -> np.ndarray:
-    """p^e_i = x + i T v cos(phi), i = 1..N (spec §7.1). Returns f[N]."""
+    """p^e_i = x + i T v cos(phi), i = 1..N (docs/design.md §2.7.1). Returns f[N]."""
     x, phi, v = float(x_ev[0]), float(x_ev[2]), float(x_ev[3])
     return x + dt * np.arange(1, n + 1) * v * np.cos(phi)
 
 
 def sv_tracking_affine(p: float, v: float, k_sv: float, dt: float,
                        n: int) -> tuple[np.ndarray, np.ndarray]:
-    """SV positions of the tracking model a_i = -K_SV (v_i - v_r) (spec §7.2), propagated with
-    p+ = p + T v + T^2/2 a, v+ = v + T a, as an affine map of v_r: p_i = c_i + b_i v_r,
-    i = 1..N. Returns (c, b), f[N] each; b_i > 0."""
+    """SV positions of the tracking model a_i = -K_SV (v_i - v_r) (docs/design.md §2.7.2),
+    propagated with p+ = p + T v + T^2/2 a, v+ = v + T a, as an affine map of v_r:
+    p_i = c_i + b_i v_r, i = 1..N. Returns (c, b), f[N] each; b_i > 0."""
     a = np.array([[1.0, dt - 0.5 * dt * dt * k_sv], [0.0, 1.0 - dt * k_sv]])
     e = np.array([0.5 * dt * dt * k_sv, dt * k_sv])
     s_c, s_b = np.array([p, v], float), np.zeros(2)
@@ -131,7 +132,7 @@ def sv_tracking_affine(p: float, v: float, k_sv: float, dt: float,
 
 def safety_speed(c: np.ndarray, b: np.ndarray, p_e: np.ndarray, v: float, length: float,
                  v_max: float) -> float:
-    """Closed form of the safety-aware mode's QP (spec §7.2):
+    """Closed form of the safety-aware mode's QP (docs/design.md §2.7.2):
 
         min (v - v_r)^2  s.t.  (p^e_i - p^s_i(v_r))^2 >= l^2, i = 1..N,   p^s_i = c_i + b_i v_r.
 
@@ -146,7 +147,7 @@ def safety_speed(c: np.ndarray, b: np.ndarray, p_e: np.ndarray, v: float, length
 def mode_probabilities(pos: np.ndarray, p_e: np.ndarray, v_modes: np.ndarray, v: float,
                        length: float, tol: float, v_scale: float, prob_eps: float = 1e-3
                        ) -> tuple[np.ndarray, np.ndarray]:
-    """Mode probabilities of one SV (spec §7.3).
+    """Mode probabilities of one SV (docs/design.md §2.7.3).
 
     pos: f[M, N] mode trajectories, p_e: f[N], v_modes: f[M]. Risk_m = #{i: |p^s_i - p^e_i|
     < l + tol}/N, D_m = (v_m - v)^2/v_scale^2, l_m = (D_m + Risk_m^2 + eps)^{-1/2},
@@ -158,9 +159,9 @@ def mode_probabilities(pos: np.ndarray, p_e: np.ndarray, v_modes: np.ndarray, v:
 
 
 def sv_weights(x: float, y: float, sv_x: np.ndarray, sv_y: float) -> np.ndarray:
-    """SV weights, the nearer SV weighing more (spec §7.4): w_s ∝ 1/D_s with D_s the distance
-    of (x, y) to (p_s, sv_y); for two SVs w_0 = D_1/(D_0 + D_1). An SV at distance 0 takes
-    all the weight. Returns f[S], summing to 1."""
+    """SV weights, the nearer SV weighing more (docs/design.md §2.7.4): w_s ∝ 1/D_s with D_s
+    the distance of (x, y) to (p_s, sv_y); for two SVs w_0 = D_1/(D_0 + D_1). An SV at
+    distance 0 takes all the weight. Returns f[S], summing to 1."""
     d = np.hypot(x - np.asarray(sv_x, float), y - sv_y)
     if np.any(d <= 0.0):
         w = (d <= 0.0).astype(float)
@@ -170,7 +171,7 @@ def sv_weights(x: float, y: float, sv_x: np.ndarray, sv_y: float) -> np.ndarray:
 
 
 class ModePrediction(NamedTuple):
-    """Spec §7.1-7.4 for one step; S SVs, M = 3 modes, N = scenario.horizon."""
+    """docs/design.md §2.7.1-2.7.4 for one step; S SVs, M = 3 modes, N = scenario.horizon."""
 
     p_ev: np.ndarray  # f[N] EV constant-velocity positions
     v_modes: np.ndarray  # f[S, M] (v_opt, v_keep, v_slow)
@@ -182,7 +183,7 @@ class ModePrediction(NamedTuple):
 
 def predict_modes(cfg: Config, x_ev: np.ndarray, sv_x: np.ndarray,
                   sv_v: np.ndarray) -> ModePrediction:
-    """Mode speeds, trajectories, probabilities and SV weights (spec §7.1-7.4)."""
+    """Mode speeds, trajectories, probabilities and SV weights (docs/design.md §2.7.1-2.7.4)."""
     br, sc = cfg.branch, cfg.scenario
     n, dt, length = sc.horizon, sc.dt_s, cfg.vehicle.length_m
     p_e = ev_constant_velocity(x_ev, dt, n)
@@ -273,8 +274,8 @@ def lane_end_floor(x, cfg: Config, sigmoid=None):
 
 
 class BranchNMPC(SolveCycle):
-    """The branch NMPC (spec §7.5, with the changes of the module docstring) as one CasADi
-    NLP (SX, IPOPT), built once per worker and called per step through the shared
+    """The branch NMPC (docs/design.md §2.7.5, with the changes of the module docstring) as
+    one CasADi NLP (SX, IPOPT), built once per worker and called per step through the shared
     :class:`mcjax.planners.nmpc.SolveCycle`.
 
     Per mode branch b and step k: the input u_k (one variable for every branch for
@@ -606,7 +607,8 @@ class BranchNMPC(SolveCycle):
 
 
 class BranchPlanner:
-    """IA-BMPC (spec §7): mode prediction + the branch NMPC; the target lane is always 2."""
+    """IA-BMPC (docs/design.md §2.7): mode prediction + the branch NMPC; the target lane is
+    always 2."""
 
     def __init__(self, cfg: Config, n_svs: int):
         self.cfg, self.n_svs = cfg, n_svs

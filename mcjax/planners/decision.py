@@ -1,5 +1,5 @@
 """Decision layer: Algorithm 1 (reference speeds), the QP of Eq. 10, maneuver cost and
-selection (paper §IV-A, spec §4).
+selection (paper §IV-A, docs/design.md §2.4).
 
 Each maneuver's QP has one variable v_ref with affine constraints: by
 :class:`mcjax.dynamics.TrackingModel`, p_i = alpha_i v_ref + beta_i, so
@@ -33,7 +33,7 @@ AHEAD, BEHIND, BETWEEN = 0, 1, 2  # VT2 branch (``vt2_gap_case`` of the referenc
 
 @dataclass(frozen=True)
 class DecisionRules:
-    """The planner-specific rules of spec §6."""
+    """The planner-specific rules of docs/design.md §2.6."""
 
     gap_fail_speed: float  # VT2 reference when the gap between two SVs is too small
     clamp_negative: bool  # clamp a negative QP speed to 0 (proposed planner only)
@@ -260,7 +260,7 @@ class DecisionLayer:
             ell = np.array([0.0, 1.0])
         mu = ell / ell.sum()
         m_star = int(np.argmax(mu))  # a tie goes to VT1
-        if x < sv_x[last]:  # behind every SV: merge behind them (spec §4.5 override)
+        if x < sv_x[last]:  # behind every SV: merge behind them (docs/design.md §2.4.4 override)
             m_star, mu = VT2, np.array([0.0, 1.0])
         return Decision(m_star, float(ref[m_star]), self.lane_y[m_star], ref, cost, mu, case,
                         infeasible, (status[VT1], status[VT2]))

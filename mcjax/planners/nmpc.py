@@ -1,4 +1,4 @@
-"""Motion-planning NMPC (paper Eq. 11, spec §5), built once per process with CasADi.
+"""Motion-planning NMPC (paper Eq. 11, docs/design.md §2.5), built once per process with CasADi.
 
 Decision vector (multiple shooting): U = (delta; eta) f[2, Np], X_1..X_Np f[5, Np] and the
 dual multipliers lambda^s_k f[4] per SV and step. Parameters: the current state x_0, the
@@ -144,7 +144,7 @@ def call_solver(solver, args: dict):
 
 def lane_low(cfg: Config, y: float) -> float:
     """Lower y bound of the NMPC: lane 2's lower edge + margin once the EV is near lane 2's
-    centre, else lane 1's (spec §5: after that the EV cannot return to lane 1)."""
+    centre, else lane 1's (docs/design.md §2.5: after that the EV cannot return to lane 1)."""
     c, w = cfg.nmpc, cfg.scenario.lane_width_m
     near = abs(y - cfg.scenario.lane_center_m(1)) <= c.lane2_lock_m
     return (w if near else 0.0) + c.lane_margin_m

@@ -19,7 +19,8 @@ from mcjax.planners.nmpc import make_nmpc
 
 __all__ = ["OccupancyPlanner", "RULES"]
 
-# spec §6: (gap-check failure speed: "zero" or the unavailable sentinel, clamp negatives)
+# docs/design.md §2.6: (gap-check failure speed: "zero" or the unavailable sentinel,
+# clamp negatives)
 RULES = {"proposed": ("zero", True), "dmpc": ("sentinel", False), "rmpc": ("sentinel", False)}
 
 

@@ -1,4 +1,4 @@
-"""The authors' solver calls, step for step (``variant = "reference"``, spec §5.1).
+"""The authors' solver calls, step for step (``variant = "reference"``, docs/design.md §3.3).
 
 On a feasible step every correct formulation of the NMPC (Eq. 11) and of the reference-speed
 QP (Eq. 10) has the same optimum, and mcjax's own solvers find it. On an *infeasible* step
@@ -46,7 +46,7 @@ def _ipopt(opti, cfg: Config) -> None:
 
 
 class OptiQP:
-    """The reference-speed QP of one maneuver (spec §4.3, §5.1 item 5): one variable v,
+    """The reference-speed QP of one maneuver (docs/design.md §2.4.2, §3.3 item 5): one variable v,
     minimise (v_x - v)^2 subject to ``lo + c <= alpha v + beta`` (N rows), then
     ``alpha v + beta <= up - c`` (N rows), c the clearance; inactive sides as +-1e6."""
 
@@ -76,7 +76,7 @@ class OptiQP:
 
 def box_hrep(x_lo, x_hi, y_lo: float, y_hi: float) -> tuple[np.ndarray, np.ndarray]:
     """H-representations {p: H p <= h} of axis-aligned boxes, rows in Qhull's order
-    (-1, 0), (0, 1), (0, -1), (1, 0) (spec §3.3), as the authors pass them:
+    (-1, 0), (0, 1), (0, -1), (1, 0) (docs/design.md §2.3.3), as the authors pass them:
     H f[4, 2 n] (H_i in columns 2i, 2i+1) and h f[4, n] = (-x_lo, y_hi, -y_lo, x_hi)."""
     x_lo, x_hi = np.asarray(x_lo, float), np.asarray(x_hi, float)
     n = x_lo.size
@@ -87,10 +87,10 @@ def box_hrep(x_lo, x_hi, y_lo: float, y_hi: float) -> tuple[np.ndarray, np.ndarr
 
 
 class OptiNMPC:
-    """Eq. 11 as the authors build it (spec §5, §5.1): variables X f[5, Np+1], U f[2, Np],
-    then lambda^s f[4, Np] per SV; constraints X_0 = x, the RK4 steps, for each k and SV the
-    dual distance (H p - h)^T lambda >= d_min, ||H^T lambda||^2 <= 1 and lambda >= 0, then
-    the bounded rows of y (lane_low..y_max), v, a on X_1..X_Np and of delta on U.
+    """Eq. 11 as the authors build it (docs/design.md §2.5, §3.3): variables X f[5, Np+1],
+    U f[2, Np], then lambda^s f[4, Np] per SV; constraints X_0 = x, the RK4 steps, for each k
+    and SV the dual distance (H p - h)^T lambda >= d_min, ||H^T lambda||^2 <= 1 and
+    lambda >= 0, then the bounded rows of y (lane_low..y_max), v, a on X_1..X_Np and of delta on U.
 
     The same interface as :class:`mcjax.nmpc.NMPC`. Cold start from zeros at every call (no
     warm start, no retry); the returned iterate is the plan whatever the status, unless it

@@ -38,8 +38,8 @@ A third-party model registers itself with :func:`register_sv_model` (or through 
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -51,8 +51,8 @@ from mcjax.traffic._jax import jax, jnp, x64
 from mcjax.traffic.sampling import inverse_cdf
 
 __all__ = ["SVModel", "SVState", "StepContext", "TrafficParams", "register_sv_model",
-           "sv_model", "model_names", "make_params", "sv_accelerations", "sv_step", "rollout",
-           "sampler_window", "sv_models"]
+           "sv_model", "model_names", "model_params", "make_params", "sv_accelerations",
+           "sv_step", "rollout", "sampler_window", "sv_models"]
 
 
 class SVState(NamedTuple):
@@ -85,6 +85,10 @@ class SVModel:
     accel: Callable[[Any, StepContext], jax.Array]
     window: Callable[[Config, Distribution], tuple[float, float]] = lambda cfg, d: (0.0, 1.0)
     description: str = ""
+    # the model's parameter table, name -> default or mcjax.plugins.Param, set as
+    # traffic.model_params.NAME.KEY (sweepable), validated when the sweep loads, read by
+    # :func:`model_params` in ``params``
+    table: Mapping[str, Any] = field(default_factory=dict)
 
 
 _MODELS: dict[str, SVModel] = {}
@@ -105,6 +109,13 @@ def sv_model(name: str) -> SVModel:
     except KeyError:
         raise KeyError(f"traffic.models: {name!r} unknown (known: {', '.join(_MODELS)})"
                        ) from None
+
+
+def model_params(cfg: Config, name: str) -> dict[str, Any]:
+    """An SV model's parameters: ``traffic.model_params.NAME`` over its declared defaults."""
+    from mcjax.plugins import table_defaults
+
+    return {**table_defaults(sv_model(name).table), **cfg.traffic.model_params.get(name, {})}
 
 
 def model_names(cfg: Config) -> tuple[str, ...]:
