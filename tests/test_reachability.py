@@ -1,4 +1,4 @@
-"""Exact projected reachable intervals and occupancies (Eq. 8-9, spec §3), in float64.
+"""Exact projected reachable intervals and occupancies (Eq. 8-9, docs/design.md §2.3), in float64.
 
 References used here are independent of mcjax: a numpy simulation of Eq. 2 for random
 admissible input sequences (enclosure), and a greedy dynamic-programming construction of the
@@ -358,7 +358,7 @@ def test_spline_matrix_partition_of_unity_and_quadratics():
 
 
 def test_spline_matrix_equals_scipy_quadratic_interp1d():
-    tc, tf = 1.25 * np.arange(5), 0.25 * np.arange(21)  # spec §3.2 grids
+    tc, tf = 1.25 * np.arange(5), 0.25 * np.arange(21)  # docs/design.md §2.3.2 grids
     s = spline_matrix(20, 4)
     rng = np.random.default_rng(1)
     for y in rng.normal(size=(10, 5)) * 100:

@@ -1,4 +1,4 @@
-"""SV behaviour models (spec §2, Eq. 2) and online acceleration bounds (Eq. 6-7)."""
+"""SV behaviour models (docs/design.md §1.4, Eq. 2) and online acceleration bounds (Eq. 6-7)."""
 
 import functools
 
@@ -33,7 +33,7 @@ PARAMS3 = make_params(_cfg(3), DIST)
 PARAMS = {n: make_params(_cfg(n), DIST) for n in (2, 3)}  # the paper's models, 2 or 3 SVs
 NAMES = {n: model_names(_cfg(n)) for n in (2, 3)}
 MODELS = {n: sv_models(_cfg(n)) for n in (2, 3)}  # the objects the stepping functions take
-LEAD_RANGE = (0.9006, 1.0490)  # the leader's window in m/s^2 (spec §2)
+LEAD_RANGE = (0.9006, 1.0490)  # the leader's window in m/s^2 (docs/design.md §1.4)
 KEYS = jax.vmap(jax.random.PRNGKey)(jnp.arange(64))
 
 
@@ -137,7 +137,7 @@ def test_follower_at_the_speed_cap_brakes_or_holds_even_with_a_long_gap(v):
 
 def test_standing_follower_time_gap_rule():
     # v = 0: (x_lead - x)/0 is +inf (lead ahead: rule false), -inf (lead behind: rule true),
-    # NaN (same position: rule false), spec §2.
+    # NaN (same position: rule false), docs/design.md §1.4.
     ahead = accs([900.0, 800.0], [30.0, 0.0])[:, 1]
     np.testing.assert_array_equal(ahead, FREE)
     behind = accs([800.0, 900.0], [30.0, 0.0])[:, 1]

@@ -19,18 +19,18 @@ through the exact dual of dist(p, box) >= d_min (:func:`mcjax.planners.nmpc.dual
 Total cost sum_s w_s sum_m P_{s,m} [q_d sum delta^2 + q_e sum eta^2 + q_v (v_Np - v_nom)^2
 + q_y (y_Np - y_lane2)^2], v_nom = SV 0's current speed.
 
-The spec's formulation collides in half of the Section V-B episodes and crosses the lane-1
-end in all of them: its super-ellipse lets the EV pass x = 1000 m at y = 4, only u_0 is
-shared so the unlikely branches postpone their escape, nothing keeps a way out reachable,
-and its relaxed (exact-penalty) version trades collisions for feasibility. What mcjax builds
-instead, each choice measured on the default and the Section V-B scenarios (the commit
-messages and the study of sweeps/ia_bmpc.toml and sweeps/section5b.toml):
+The formulation as the authors wrote it down collides and crosses the lane-1 end in the
+Section V-B scenario (docs/design.md §3.6): its super-ellipse lets the EV pass x = 1000 m at
+y = 4, only u_0 is shared so the unlikely branches postpone their escape, nothing keeps a
+way out reachable, and its relaxed (exact-penalty) version trades collisions for
+feasibility. What mcjax builds instead (the reasons in docs/design.md §3.6, the outcomes on
+docs/studies.md, from sweeps/ia_bmpc.toml and sweeps/section5b.toml):
 
 - **the road every metric applies**: y >= :func:`lane_end_floor` (x), a smooth inner corner
   of "x <= x_ter while y < w_lane", on every state of every branch; the super-ellipse is
   ``branch.road = "super_ellipse"``;
 - **a branching time**: the first ``branch.shared_steps`` inputs are one plan for every
-  branch (not only u_0); with one shared step collisions came back;
+  branch (not only u_0);
 - **a safe fallback kept reachable**: while the EV is in lane 1 (y <= the commit height) and
   can still stop before the lane end, a braking branch shares the first inputs and must
   stay in lane 1 and be able to stop before x_ter: the EV never commits to a lane change it
@@ -39,8 +39,8 @@ messages and the study of sweeps/ia_bmpc.toml and sweeps/section5b.toml):
   every branch ends at least as fast as that SV in its mode, so that constant speeds keep
   the order (braking in front of a faster SV is what a 2.5 s horizon cannot see);
 - **acceleration margins**: every mode's box grows by ``accel_margin_mps2`` t^2/2 over the
-  prediction. The modes are speed targets; the SVs of this scenario accelerate (SV 0 by up
-  to 1.05 m/s^2) and never yield. Smaller margins collided in most episodes;
+  prediction. The modes are speed targets; the SVs of this scenario accelerate (SV 0 within
+  ``traffic.lead_acc_window_mps2``) and never yield;
 - **an explicit relaxation order**, one level per solve of the same NLP, taken only while
   the previous level is infeasible: (0) every keep-out and terminal order hard, the comfort
   bound a >= a_min relaxable down to ``accel_emergency_mps2`` at a small penalty; (1) the
@@ -49,10 +49,9 @@ messages and the study of sweeps/ia_bmpc.toml and sweeps/section5b.toml):
   anything else is feasible: each SV's most likely mode; never at all: the road, the lane
   end. (2) The rescue, when even level 1 has no solution (the SVs' boxes, grown by the
   margins, leave no gap): the most likely modes' keep-outs at ``rescue_penalty`` per metre,
-  the braking branch dropped, so the plan violates the predicted boxes least. Without it
-  the cycle walked along the last plan, checked against nothing: in 1 of 100 default
-  episodes 19 such steps in a row braked the EV to a stop in lane 2 in front of SV 1. If
-  the rescue fails too, the shared :class:`mcjax.planners.nmpc.SolveCycle` retries from the
+  the braking branch dropped, so the plan violates the predicted boxes least (without it
+  the cycle would walk along the last plan, checked against nothing). If the rescue fails
+  too, the shared :class:`mcjax.planners.nmpc.SolveCycle` retries from the
   braking plan and falls back;
 - 1^T lambda >= 1 in each dual constraint (the feasible positions are unchanged; it removes
   the degenerate lambda = 0 and makes a slack the penetration depth), the EV's x relative to

@@ -11,8 +11,9 @@ default), the occupancy boxes as H-representations with the rows in Qhull's orde
 §3.3), IPOPT with its default options (MUMPS), zeros as the initial guess at every call, and
 the last iterate returned when IPOPT fails (its status is recorded).
 
-Measured on the authors' recorded seed-2 runs (tests/test_reference.py): the same status and
-iteration count at every step, and the recorded EV states to about 1e-12 m.
+tests/test_reference.py holds the replays of the authors' recorded seed-2 runs to the same
+status and iteration count at every step, and to the recorded EV states within its stated
+tolerance.
 """
 
 from __future__ import annotations

@@ -10,10 +10,10 @@ traffic is sampled before the EV plans (common random numbers for every planner)
 
 Built in:
 
-- ``highd_leader``, the paper's SV 0 ("sudden acceleration", spec §2): zero until
+- ``highd_leader``, the paper's SV 0 ("sudden acceleration", docs/design.md §1.4): zero until
   x >= ``traffic.lead_trigger_x_m``, then a sample of the CDF window of
   ``traffic.lead_acc_window_mps2``; zero once v >= ``traffic.speed_cap_mps``;
-- ``highd_follower``, the paper's SV 1 (spec §2): a sample of the full distribution,
+- ``highd_follower``, the paper's SV 1 (docs/design.md §1.4): a sample of the full distribution,
   replaced by -|a| (brake or hold) at v >= the speed cap or when the time gap
   (x_ahead - x)/v <= ``traffic.follower_time_gap_s``;
 - ``idm``, the Intelligent Driver Model (Treiber, Hennecke, Helbing 2000) plus a stochastic
@@ -153,7 +153,7 @@ def _leader_accel(p: HighDParams, c: StepContext) -> jax.Array:
 
 def _follower_accel(p: HighDParams, c: StepContext) -> jax.Array:
     # (x_ahead - x)/v <= gap, evaluated literally (also for v < 0); with v = 0 it is
-    # +inf / -inf / NaN for a gap > 0 / < 0 / = 0 (spec §2): it holds only for -inf
+    # +inf / -inf / NaN for a gap > 0 / < 0 / = 0 (docs/design.md §1.4): it holds only for -inf
     gap = c.x_ahead - c.x
     moving = c.v != 0
     v_safe = jnp.where(moving, c.v, 1.0)
@@ -198,9 +198,10 @@ def _lead_window(cfg: Config, dist: Distribution) -> tuple[float, float]:
 
 
 for _m in (SVModel("highd_leader", _highd_params, _leader_accel, _lead_window,
-                   "the paper's SV 0: sudden acceleration near the lane end (spec §2)"),
+                   "the paper's SV 0: sudden acceleration near the lane end (docs/design.md §1.4)"),
            SVModel("highd_follower", _highd_params, _follower_accel,
-                   description="the paper's SV 1: keeps a time gap, brakes or holds (spec §2)"),
+                   description="the paper's SV 1: keeps a time gap, brakes or holds "
+                               "(docs/design.md §1.4)"),
            SVModel("idm", _idm_params, _idm_accel,
                    description="Intelligent Driver Model + a sampled stochastic term")):
     register_sv_model(_m)

@@ -21,7 +21,7 @@ that batches add; K = scenario.steps, S = SVs, N = scenario.horizon):
 
 Policies (:data:`POLICIES`, the names of :data:`mcjax.traffic.policies.BUILTIN`):
 ``estimated`` (Û_k, proposed planner), ``zero`` ({0}, DMPC: constant velocity on the fine
-grid whatever the reachability method, spec §3.4) and ``worst_case`` ([-w, w] with
+grid whatever the reachability method, docs/design.md §2.6) and ``worst_case`` ([-w, w] with
 w = ``reachability.worst_case_acc_mps2``, RMPC). Each is an
 :class:`~mcjax.traffic.policies.OccupancyPolicy` object; names are resolved to objects once,
 in :meth:`TrafficSpec.from_config`.

@@ -9,7 +9,7 @@ through :func:`mcjax.traffic.reachability.occupancy`, so adding one is one entry
 
 - ``estimated``: Û_k = [min I_k, max I_k] (Eq. 7), the proposed planner;
 - ``zero``: {0}, DMPC: constant velocity on the fine grid whatever
-  ``reachability.method`` (spec §3.4);
+  ``reachability.method`` (docs/design.md §2.6);
 - ``worst_case``: [-w, w], w = ``reachability.worst_case_acc_mps2``, RMPC.
 
 This module imports no JAX (``mcjax.planners.base`` takes the names from it in workers that
@@ -72,7 +72,8 @@ BUILTIN: tuple[OccupancyPolicy, ...] = (
     OccupancyPolicy("estimated", _estimated,
                     description="Û_k = [min I_k, max I_k] (Eq. 7): the proposed planner"),
     OccupancyPolicy("zero", _zero, method="exact",
-                    description="{0}: DMPC, constant velocity on the fine grid (spec §3.4)"),
+                    description="{0}: DMPC, constant velocity on the fine grid "
+                                "(docs/design.md §2.6)"),
     OccupancyPolicy("worst_case", _worst_case,
                     description="[-w, w], w = reachability.worst_case_acc_mps2: RMPC"),
 )

@@ -1,4 +1,4 @@
-"""Forward reachable sets and occupancies of the SVs (paper Eq. 8-9, spec §3).
+"""Forward reachable sets and occupancies of the SVs (paper Eq. 8-9, docs/design.md §2.3).
 
 Exact projected reachable interval of the double integrator
 -----------------------------------------------------------
@@ -38,10 +38,10 @@ Cases (all handled by the sweeps; tests check each against brute-force sampling)
   positions never decrease); for p_0 < 0 the interval is clipped at 0 (a superset).
 
 ``clip_from`` is the first step where X is enforced: 1 for the paper's recursion, 2 for the
-authors' coarse grid, which does not clip its first step (spec §3.1).
+authors' coarse grid, which does not clip its first step (docs/design.md §2.3.2).
 
-The authors' approximation (``coarse_spline``, spec §3.1-3.2): the same exact routine on a
-coarse grid of N_c steps of T N / N_c, clipping from step 2, then a quadratic interpolating
+The authors' approximation (``coarse_spline``, docs/design.md §2.3.2): the same exact routine
+on a coarse grid of N_c steps of T N / N_c, clipping from step 2, then a quadratic interpolating
 spline through the N_c + 1 values onto the fine grid. The spline is linear in the values,
 so it is one fixed (N+1) x (N_c+1) matrix (:func:`spline_matrix`).
 """
@@ -143,7 +143,7 @@ def reach_interval(p0, v0, a_lo, a_hi, dt: float, n: int, v_max, clip_from: int 
     p0, v0, a_lo, a_hi, v_max: scalars. Returns ``(interval f[n+1, 2], empty bool[n+1],
     needs_full bool[])``; row 0 is [p0, p0]. With ``full=False`` the O(N) sweep is used and
     ``needs_full`` tells whether the O(N^2) backward sweep was required (then the result must
-    be recomputed with ``full=True``; :func:`mcjax.montecarlo` does so per batch).
+    be recomputed with ``full=True``; :func:`mcjax.traffic.phase.traffic_batch` does so per batch).
     """
     hi, e_hi, n_hi = _extreme(p0, v0, a_hi, a_lo, dt, n, v_max, 0.0, clip_from, full, True)
     lo, e_lo, n_lo = _extreme(p0, v0, a_lo, a_hi, dt, n, 0.0, v_max, clip_from, full, False)
@@ -177,7 +177,7 @@ def occupancy_box(interval, half_extent: float, midpoint_on_inversion: bool = Fa
 
     ``half_extent`` = l_veh: the SV's half-length plus the EV's half-length (the EV is a point
     in the NMPC, Eq. 12). With ``midpoint_on_inversion`` an interpolation artefact
-    p_min > p_max is replaced by [m - l, m + l] at the midpoint m (spec §3.3).
+    p_min > p_max is replaced by [m - l, m + l] at the midpoint m (docs/design.md §2.3.3).
     """
     lo, hi = interval[..., 0], interval[..., 1]
     if midpoint_on_inversion:

@@ -1,4 +1,4 @@
-"""Sampling on the JAX side: the SVs' inverse-CDF sampler (spec §2) and the per-episode
+"""Sampling on the JAX side: the SVs' inverse-CDF sampler (docs/design.md §1.4) and the per-episode
 random initial states of ``scenario.random``.
 
 Random initial states: each of ev_x, ev_v, sv_x[s], sv_v[s] gets an offset from its
