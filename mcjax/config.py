@@ -14,6 +14,7 @@ offending value, e.g. ``decision.d_min_m = -1.0: must be >= 0``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -838,6 +839,12 @@ def to_toml(cfg: Config) -> str:
     import tomli_w
 
     return tomli_w.dumps(to_dict(cfg))
+
+
+@functools.cache
+def config_keys() -> frozenset[str]:
+    """Every field of the default config by its dotted key (the keys a sweep may vary)."""
+    return frozenset(_flatten(to_dict(Config())))
 
 
 def config_hash(cfg: Config) -> str:

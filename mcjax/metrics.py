@@ -54,7 +54,7 @@ from typing import Any
 
 import numpy as np
 
-from mcjax.config import Config, ConfigError, to_dict
+from mcjax.config import Config, ConfigError
 
 __all__ = [
     "EpisodeLog",
@@ -443,18 +443,11 @@ def builtin_columns(n_svs: int) -> tuple[str, ...]:
     return (*fixed, *(f"{stem}_sv{s}" for stem in per_sv for s in range(n_svs)))
 
 
-@functools.cache
 def _config_columns() -> frozenset[str]:
     """Every config key by its dotted name: a swept parameter's column (mcjax.sweep)."""
+    from mcjax.config import config_keys
 
-    def walk(d, prefix=""):
-        for k, v in d.items():
-            if isinstance(v, dict):
-                yield from walk(v, f"{prefix}{k}.")
-            else:
-                yield f"{prefix}{k}"
-
-    return frozenset(walk(to_dict(Config())))
+    return config_keys()
 
 
 _PER_SV = re.compile(r"(.+)_sv\d+")

@@ -41,9 +41,9 @@ from mcjax.config import (
     Config,
     ConfigError,
     apply_overrides,
+    config_keys,
     from_dict,
     read_toml,
-    to_dict,
 )
 from mcjax.planners import planner_names
 from mcjax.plugins import import_modules, plugin_keys, resolve_plugins, sv_model_names
@@ -236,14 +236,7 @@ def input_files(cfg: Config) -> dict[str, str]:
 
 
 def _config_keys() -> set[str]:
-    def walk(d, prefix=""):
-        for k, v in d.items():
-            if isinstance(v, dict):
-                yield from walk(v, f"{prefix}{k}.")
-            else:
-                yield f"{prefix}{k}"
-
-    return set(walk(to_dict(Config())))
+    return set(config_keys())
 
 
 def load_sweep(path: str | Path, episodes: int | None = None,
