@@ -193,7 +193,9 @@ def test_built_in_columns_are_derived_from_the_built_ins_and_match_compute_metri
         assert set(got) == set(builtin_columns(n_svs))
         assert all(column_clash(c) for c in got)
     assert list(KEY_COLUMNS) == io.KEY
-    row = failure_row({"point": 0, "planner": "dmpc", "episode": 0}, "x")
+    from types import SimpleNamespace
+
+    row = failure_row(SimpleNamespace(point=0, planner="dmpc", episode=0), "x")
     assert set(row) <= set(KEY_COLUMNS) | set(BOOKKEEPING_COLUMNS)
     assert column_clash("my_own_column") is None
 
