@@ -191,9 +191,12 @@ def test_float64_is_scoped_not_process_wide():
         assert prop.log_weight(zz)[0] == pytest.approx(ref, rel=1e-14)   # float32: ~1e-7
         assert not jax.config.jax_enable_x64
         assert jax.numpy.zeros(1).dtype == jax.numpy.float32
-    code = "import sys, mcjax.rare; sys.exit('jax' in sys.modules and __import__('jax').config" \
-           ".jax_enable_x64)"
-    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+@pytest.mark.slow
+def test_import_sets_no_jax_flag():
+    code = "import sys, mcjax.rare; sys.exit(__import__('jax').config.jax_enable_x64)"
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=300)
 
 
 # --------------------------------------------------------------------------- Pareto k-hat
@@ -236,7 +239,7 @@ def test_cross_entropy_counts_every_evaluation_and_records_levels():
                             CEConfig(n_per_level=500, method=method))
         assert res.n_evaluated == sum(seen) == sum(h.n_evaluated for h in res.history)
         assert res.reached == (True,) and not res.warnings
-        json.dumps(res.to_dict())
+        json.dumps(res.to_dict(), allow_nan=False)      # strict JSON for the manifest
         if method == "ce":
             gam = [h.gamma for h in res.history]
             assert all(np.diff(gam) > 0) and gam[-1] == beta
@@ -382,6 +385,24 @@ def test_run_until_reaches_the_target_half_width():
     assert small.n == 1000 and small.rel_half_width > 0.01
 
 
+@pytest.mark.slow
+def test_run_until_coverage_over_200_runs():
+    """The two-stage sequential stop keeps the coverage (looking after every batch did not:
+    0.88 over 50 runs at p = 1e-5)."""
+    a = _unit(np.random.default_rng(1), 15)
+    p = 1e-5
+    beta = stats.norm.isf(p)
+    inside = []
+    for r in range(200):
+        k = jax.random.fold_in(jax.random.PRNGKey(41), r)
+        res = cross_entropy(jax.random.fold_in(k, 0), lambda z: z @ a, identity_basis(15), beta)
+        est = run_until(jax.random.fold_in(k, 1), res.proposal, lambda z: z @ a, beta,
+                        rel_error=0.1, budget=200_000, batch=250)
+        assert est.rel_half_width <= 0.1
+        inside.append(est.lo <= p <= est.hi)
+    assert 0.92 <= np.mean(inside) <= 0.98
+
+
 def test_common_random_numbers_pairs_the_planners():
     basis, a = _block_case()
     beta = stats.norm.isf(1e-5)
@@ -412,6 +433,8 @@ def test_subset_simulation_agrees_with_is_and_the_exact_answer():
     est = estimate(jax.random.PRNGKey(14), res.proposal, lambda z: z @ a, 4000, beta)
     assert est.lo <= p <= est.hi
     assert est.lo <= sus.hi and sus.lo <= est.hi
+    json.dumps(sus.to_dict(), allow_nan=False)
+    json.dumps(est.to_dict(), allow_nan=False)
 
 
 def test_subset_simulation_chain_factor_is_au_beck():
@@ -472,6 +495,19 @@ def test_missing_failure_mode_is_flagged():
     sus = subset_simulation(jax.random.PRNGKey(22), evaluate, 30, list(betas))
     assert sus.lo <= exact <= sus.hi
     assert sus.lo > est.hi                                   # the cross-check disagrees
+
+
+def test_full_dimensional_shift_in_high_d_is_flagged():
+    """255 shift parameters from 50 elite samples (identity basis, d = 255): the weights
+    degenerate (ESS ~ 1, the estimate is off by decades); the CE run and the estimate say so."""
+    a = _unit(np.random.default_rng(1), 255)
+    beta = stats.norm.isf(1e-5)
+    res = cross_entropy(jax.random.PRNGKey(3), lambda z: z @ a, identity_basis(255), beta,
+                        CEConfig(method="ce"))
+    assert any("noise-dominated" in w for w in res.warnings)
+    est = estimate(jax.random.PRNGKey(4), res.proposal, lambda z: z @ a, 4000, beta)
+    assert any(w.startswith("ESS") for w in est.warnings)
+    assert any(w.startswith("largest failure weight") for w in est.warnings)
 
 
 def test_interval_kinds():

@@ -12,6 +12,17 @@ traced) scores n episodes, failure of mode k being ``score_k >= threshold_k``.
 - :mod:`~mcjax.rare.subset`: subset simulation, the weight-free cross-check;
 - :mod:`~mcjax.rare.pareto`: the Pareto k-hat of a weight tail.
 
+Typical use (``evaluate`` runs the episodes of a z batch; ``B`` a time-block basis)::
+
+    cfg = CEConfig()                                    # improved CE, 500 episodes a level
+    ce = cross_entropy(k1, evaluate, B, threshold, cfg) # ce.proposal frozen, ce.history
+    est = run_until(k2, ce.proposal, evaluate, threshold, rel_error=0.1, budget=50_000)
+    episodes = ce.n_evaluated + est.n                   # est.warnings empty: trust est.lo/hi
+    check = subset_simulation(k3, evaluate, B.d, threshold)   # weight-free cross-check
+
+Keep the shift basis low-dimensional (m << 50): a full d = 255 shift from CE's elite samples
+degenerates the weights (the CE history and the estimate warn).
+
 Importing this package sets no JAX flag: float64 is entered per call (``jax.enable_x64``).
 """
 

@@ -35,7 +35,6 @@ Sampling, weights and updates are JAX (float64, vmapped over independent repeats
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from functools import partial
 from typing import Any, NamedTuple
@@ -47,6 +46,7 @@ from jax.scipy.special import log_ndtr
 
 from mcjax.rare import proposal as _prop
 from mcjax.rare._evaluate import Evaluate, call, thresholds
+from mcjax.rare._json import plain
 from mcjax.rare._x64 import x64
 from mcjax.rare.proposal import Basis, MixtureProposal
 
@@ -65,9 +65,10 @@ class CEConfig:
     max_levels: levels per mode before giving up (a warning says so).
     alpha: defensive weight of p in every level's and in the final mixture (weights <= 1/alpha).
     method: "ice" (improved CE, the default) or "ce" (plain multilevel). Measured on the
-        linear limit state in the 15-dim span of a time-block basis at n = 500: iCE's
-        fresh-batch relative variances were 4.6 / 6.6 / 9.5 at p = 1e-3 / 1e-5 / 1e-7, plain
-        CE's 5.6 / 10 / 37 (its elite weights degenerate at the later levels).
+        linear limit state in the 15-dim span of a time-block basis at n = 500 (1000 runs
+        each): iCE's fresh-batch relative variances n Var(p_hat) / p^2 were 4.9 / 7.3 / 9.2 at
+        p = 1e-3 / 1e-5 / 1e-7 (optimal shift: 3.5 / 4.8 / 5.9), plain CE's 5.6 / 10 / 37
+        (its elite weights degenerate at the later levels).
     cov_target: iCE's target c.o.v. of the weights (1.5 in Papaioannou et al. 2019).
     min_mix: a mode's mixture share is at least min_mix / K.
     """
@@ -124,7 +125,7 @@ class CELevel(NamedTuple):
     p_level: float
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self._asdict().items()}
+        return plain(self._asdict())
 
 
 @dataclass(frozen=True)
@@ -145,10 +146,10 @@ class CEResult:
     warnings: tuple[str, ...]
 
     def to_dict(self) -> dict[str, Any]:
-        return {"proposal": self.proposal.to_dict(),
-                "history": [h.to_dict() for h in self.history],
-                "n_evaluated": self.n_evaluated, "reached": list(self.reached),
-                "p_modes": list(self.p_modes), "warnings": list(self.warnings)}
+        return plain({"proposal": self.proposal.to_dict(),
+                      "history": [h.to_dict() for h in self.history],
+                      "n_evaluated": self.n_evaluated, "reached": self.reached,
+                      "p_modes": self.p_modes, "warnings": self.warnings})
 
 
 # --------------------------------------------------------------------------- level updates
@@ -365,8 +366,3 @@ def cross_entropy_repeats(keys, evaluate: Evaluate, basis: Basis | int,
                             p_modes=tuple(float(v) for v in p_modes[r]),
                             warnings=tuple(dict.fromkeys(warns[r]))))
     return out
-
-
-def levels_needed(p: float, rho: float = 0.1) -> int:
-    """The usual number of CE levels for a probability p: ceil(log p / log rho)."""
-    return max(1, math.ceil(math.log(p) / math.log(rho)))

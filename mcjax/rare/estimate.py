@@ -7,7 +7,8 @@ With z_i ~ q i.i.d. and y_i = w(z_i) 1_F(z_i) (failure: any mode's score >= its 
 
 is unbiased, and E_q[w] = 1 (the mean of *all* weights, a check on the weights themselves).
 The 95 % interval corrects the normal one for the skewness of y (IS terms are right-skewed:
-most are small, a few large, so the normal interval misses mostly above). Hall's (1992,
+most are small, a few large; a batch that drew few of the large ones has an estimate and an
+s.d. that are both too small, so the normal interval lies wholly below p too often). Hall's (1992,
 Ann. Statist. 20(2)) monotone cubic transformation of the studentised mean, with
 gamma = sample skewness of y and T = (p_hat - p) / s,
 
@@ -15,9 +16,17 @@ gamma = sample skewness of y and T = (p_hat - p) / s,
          = ((1 + gamma T / 3)^3 - 1) / gamma + gamma / (6 n),   sqrt(n) g(T) ~ N(0, 1),  (E2)
 
 is inverted in closed form: [p_hat - s g^-1(z / sqrt(n)), p_hat - s g^-1(-z / sqrt(n))]. It
-reduces to the normal interval for gamma -> 0. The choice was measured, not assumed: see
-the coverage test in the validation suite (tests/test_rare_core.py), which also holds the
-normal and log-scale alternatives' coverages for comparison.
+reduces to the normal interval for gamma -> 0. Measured, not assumed (1000 whole pipelines
+per p, CE adaptation + a fresh batch of 2000, linear limit state, the 15-dim reduction of the
+d = 255 time-block case; coverage, then the share of intervals wholly below / above p):
+
+    p      Hall (E2)              normal                 log-scale (delta method)
+    1e-3   0.944 (2.4 / 3.2 %)    0.941 (3.2 / 2.7 %)    0.945 (2.4 / 3.1 %)
+    1e-5   0.946 (2.7 / 2.7 %)    0.934 (4.0 / 2.6 %)    0.944 (2.9 / 2.7 %)
+    1e-7   0.941 (2.6 / 3.3 %)    0.948 (3.2 / 2.0 %)    0.944 (2.7 / 2.9 %)
+
+Hall's balances the two sides; the log-scale one does about as well here, the normal one
+lies below p in 4.0 % of the runs at 1e-5 (and fails the suite's 500-run check there).
 
 Diagnostics (Vehtari et al. 2024 for k-hat; Owen 2013, Ch. 9 for ESS): failures seen
 (>= 50), ESS of the failure weights (sum y)^2 / sum y^2, the largest failure weight's share
@@ -34,15 +43,16 @@ import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import partial
+from statistics import NormalDist
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy.stats import norm
 
 from mcjax.rare import proposal as _prop
 from mcjax.rare._evaluate import Evaluate, call, thresholds
+from mcjax.rare._json import plain
 from mcjax.rare._x64 import x64
 from mcjax.rare.pareto import pareto_khat
 from mcjax.rare.proposal import MixtureProposal
@@ -105,11 +115,7 @@ class Estimate:
         return not self.warnings
 
     def to_dict(self) -> dict[str, Any]:
-        out = {k: getattr(self, k) for k in self.__dataclass_fields__}
-        out["failures_by_mode"] = list(self.failures_by_mode)
-        out["ess_by_mode"] = list(self.ess_by_mode)
-        out["warnings"] = list(self.warnings)
-        return out
+        return plain({k: getattr(self, k) for k in self.__dataclass_fields__})
 
 
 # --------------------------------------------------------------------------- core statistics
@@ -129,7 +135,7 @@ def interval(p: float, sd: float, skew: float, n: int, level: float = 0.95,
     kind: "hall" (E2, the default everywhere), "normal" (p +- z sd/sqrt(n)) or "log"
     (p exp(+- z cv) with cv = sd / (p sqrt(n)), the delta method on log p).
     """
-    z = float(norm.ppf(0.5 + level / 2))
+    z = NormalDist().inv_cdf(0.5 + level / 2)
     if n < 2 or not math.isfinite(sd):
         return math.nan, math.nan
     se = sd / math.sqrt(n)
@@ -151,24 +157,26 @@ def interval(p: float, sd: float, skew: float, n: int, level: float = 0.95,
     return p - sd * t_hi, p - sd * t_lo
 
 
-@jax.jit
-def _moments(log_w, fail):
-    """Sums for (E1) of one batch: log_w f[n], fail bool[n] (vmappable)."""
+def _moments(log_w, fail, xp=np):
+    """Sums for (E1) of one batch: log_w f[n], fail bool[n]. ``xp``: numpy for one batch
+    (no recompilation as a sequential run grows), jax.numpy under vmap for lockstep repeats.
+    """
     n = log_w.shape[0]
-    w = jnp.exp(log_w)
-    y = jnp.where(fail, w, 0.0)
-    p = jnp.mean(y)
+    w = xp.exp(log_w)
+    y = xp.where(fail, w, 0.0)
+    p = xp.mean(y)
     dev = y - p
-    var = jnp.sum(dev * dev) / (n - 1)
-    m2 = jnp.mean(dev * dev)
-    skew = jnp.where(m2 > 0, jnp.mean(dev ** 3) / jnp.maximum(m2, 1e-300) ** 1.5, 0.0)
-    ysum = jnp.sum(y)
-    ess = jnp.where(ysum > 0, ysum * ysum / jnp.sum(y * y), 0.0)
-    share = jnp.where(ysum > 0, jnp.max(y) / ysum, jnp.nan)
-    wm = jnp.mean(w)
-    wse = jnp.std(w) / jnp.sqrt(n)
-    return dict(p=p, var=var, skew=skew, ess=ess, share=share, wm=wm, wse=wse,
-                failures=jnp.sum(fail))
+    var = xp.sum(dev * dev) / (n - 1)
+    m2 = xp.mean(dev * dev)
+    skew = xp.where(m2 > 0, xp.mean(dev ** 3) / xp.maximum(m2, 1e-300) ** 1.5, 0.0)
+    ysum = xp.sum(y)
+    ess = xp.where(ysum > 0, ysum * ysum / xp.maximum(xp.sum(y * y), 1e-300), 0.0)
+    share = xp.where(ysum > 0, xp.max(y) / xp.maximum(ysum, 1e-300), xp.nan)
+    return dict(p=p, var=var, skew=skew, ess=ess, share=share, wm=xp.mean(w),
+                wse=xp.std(w) / xp.sqrt(n), failures=xp.sum(fail))
+
+
+_moments_many = jax.jit(jax.vmap(partial(_moments, xp=jnp)))
 
 
 def _finish(mo: Mapping[str, Any], log_w: np.ndarray, fail: np.ndarray,
@@ -248,8 +256,7 @@ def summarise(log_w, scores, threshold: float | Sequence[float], *,
     if log_w.shape[0] < 2:
         raise ValueError(f"summarise: need n >= 2 episodes, got {log_w.shape[0]}")
     fail = fm.any(axis=1)
-    with x64():
-        mo = _moments(jnp.asarray(log_w), jnp.asarray(fail))
+    mo = _moments(log_w, fail)
     return _finish(mo, log_w, fail, fm, limits or Limits(), level, max_weight)
 
 
@@ -287,7 +294,7 @@ def estimate_repeats(keys, proposals: Sequence[MixtureProposal], evaluate: Evalu
         s = s.reshape(R, n, -1)
         lw_np = np.asarray(lw)
         fm = np.stack([_fail_modes(s[r], threshold) for r in range(R)])
-        mo = jax.vmap(_moments)(lw, jnp.asarray(fm.any(axis=2)))
+        mo = _moments_many(lw, jnp.asarray(fm.any(axis=2)))
         mo = {k: np.asarray(v) for k, v in mo.items()}
     lim = limits or Limits()
     return [_finish({k: v[r] for k, v in mo.items()}, lw_np[r], fm[r].any(axis=1), fm[r], lim,
@@ -298,12 +305,17 @@ def run_until(key, proposal: MixtureProposal, evaluate: Evaluate,
               threshold: float | Sequence[float], *, rel_error: float = 0.1,
               budget: int = 100_000, batch: int = 1000,
               limits: Limits | None = None) -> Estimate:
-    """Fresh batches of ``batch`` episodes until the relative half-width is <= ``rel_error``
-    with at least ``limits.min_failures`` failures seen, or ``budget`` episodes are spent.
+    """Fresh episodes until the relative half-width is <= ``rel_error`` with at least
+    ``limits.min_failures`` failures seen, or ``budget`` episodes are spent.
 
-    Batch b uses ``fold_in(key, b)``. Stopping on the observed half-width is a data-dependent
-    rule; at the batch sizes used here (hundreds of failures per look) its effect on the
-    coverage is within the validation's tolerance (measured in the test suite).
+    Two-stage, not look-after-every-batch: a pilot (batches until ``min_failures`` failures)
+    gives the relative variance, the run then jumps to the projected size
+    n = n_pilot (rel_pilot / rel_error)^2 and looks again only there (and extends the same way
+    if still short). Stopping at the first batch whose observed half-width is small stops on
+    the lucky runs (no large weight seen yet: p and its s.d. both low) and undercovers: with
+    looks every 250 episodes the measured coverage at p = 1e-5 was 0.88 (50 runs); the
+    two-stage rule's is in the test suite. Batch b (``batch`` episodes, one ``evaluate`` call)
+    uses ``fold_in(key, b)``.
     """
     if not 0 < rel_error < 1:
         raise ValueError(f"run_until: rel_error must be in (0, 1), got {rel_error!r}")
@@ -311,19 +323,27 @@ def run_until(key, proposal: MixtureProposal, evaluate: Evaluate,
         raise ValueError(f"run_until: need an int batch >= 2 and budget >= batch, got "
                          f"batch={batch!r}, budget={budget!r}")
     lim = limits or Limits()
-    lws, scs = [], []
-    used, b = 0, 0
-    while True:
-        z, lw = proposal.sample(jax.random.fold_in(key, b), batch)
-        lws.append(lw)
-        scs.append(call(evaluate, z))
-        used += batch
-        b += 1
-        est = summarise(np.concatenate(lws), np.concatenate(scs), threshold,
-                        max_weight=proposal.max_weight, limits=lim)
-        if (est.rel_half_width <= rel_error and est.failures >= lim.min_failures) \
-                or used + batch > budget:
-            return est
+    lws: list[np.ndarray] = []
+    scs: list[np.ndarray] = []
+
+    def draw(upto: int) -> Estimate:
+        while len(lws) * batch < upto:
+            z, lw = proposal.sample(jax.random.fold_in(key, len(lws)), batch)
+            lws.append(lw)
+            scs.append(call(evaluate, z))
+        return summarise(np.concatenate(lws), np.concatenate(scs), threshold,
+                         max_weight=proposal.max_weight, limits=lim)
+
+    max_n = budget // batch * batch
+    est = draw(batch)
+    while est.failures < lim.min_failures and est.n < max_n:     # stage 1: the pilot
+        est = draw(est.n + batch)
+    while est.n < max_n and not (est.rel_half_width <= rel_error
+                                 and est.failures >= lim.min_failures):
+        rel = est.rel_half_width if math.isfinite(est.rel_half_width) else 2.0
+        want = math.ceil(est.n * (rel / rel_error) ** 2 / batch) * batch
+        est = draw(min(max_n, max(want, est.n + batch)))
+    return est
 
 
 @dataclass(frozen=True)

@@ -43,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mcjax.rare._evaluate import Evaluate, call, thresholds
+from mcjax.rare._json import plain
 from mcjax.rare._x64 import x64
 
 __all__ = ["SubsetConfig", "SubsetLevel", "SubsetResult", "subset_simulation"]
@@ -97,7 +98,7 @@ class SubsetLevel(NamedTuple):
     n_evaluated: int
 
     def to_dict(self) -> dict[str, Any]:
-        return dict(self._asdict())
+        return plain(self._asdict())
 
 
 @dataclass(frozen=True)
@@ -115,9 +116,10 @@ class SubsetResult:
     warnings: tuple[str, ...]
 
     def to_dict(self) -> dict[str, Any]:
-        return {"p": self.p, "cov": self.cov, "lo": self.lo, "hi": self.hi,
-                "n_evaluated": self.n_evaluated, "levels": [lv.to_dict() for lv in self.levels],
-                "reached": self.reached, "warnings": list(self.warnings)}
+        return plain({"p": self.p, "cov": self.cov, "lo": self.lo, "hi": self.hi,
+                      "n_evaluated": self.n_evaluated,
+                      "levels": [lv.to_dict() for lv in self.levels],
+                      "reached": self.reached, "warnings": self.warnings})
 
 
 @partial(jax.jit, static_argnums=(1, 2))
