@@ -378,17 +378,17 @@ def test_run_until_reaches_the_target_half_width():
     res = cross_entropy(jax.random.PRNGKey(8), lambda z: z @ a, basis, beta)
     est = run_until(jax.random.PRNGKey(9), res.proposal, lambda z: z @ a, beta,
                     rel_error=0.1, budget=20000, batch=500)
-    assert est.rel_half_width <= 0.1 and est.n <= 20000
+    assert est.rel_half_width <= 0.1 and est.n < est.n_spent <= 20000   # the pilot set aside
     assert est.lo <= p <= est.hi
     small = run_until(jax.random.PRNGKey(9), res.proposal, lambda z: z @ a, beta,
                       rel_error=0.01, budget=1000, batch=500)
-    assert small.n == 1000 and small.rel_half_width > 0.01
+    assert small.n_spent == 1000 and small.rel_half_width > 0.01
 
 
 @pytest.mark.slow
 def test_run_until_coverage_over_200_runs():
     """The two-stage sequential stop keeps the coverage (looking after every batch did not:
-    0.88 over 50 runs at p = 1e-5)."""
+    0.88 over 50 runs at p = 1e-5; 0.96 measured here)."""
     a = _unit(np.random.default_rng(1), 15)
     p = 1e-5
     beta = stats.norm.isf(p)

@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 from statistics import NormalDist
 from typing import Any
@@ -89,7 +89,8 @@ class Estimate:
     max_share: the largest failure weight / their sum; k_hat: Pareto k-hat of the failure
     weights' tail;
     mean_weight: mean of all weights (E_q[w] = 1); gain: p(1-p)/s^2, the factor by which plain
-    MC would need more episodes; warnings: one line per failed diagnostic.
+    MC would need more episodes; warnings: one line per failed diagnostic; n_spent: episodes
+    evaluated for this estimate, n plus any pilot not pooled into it (:func:`run_until`).
     """
 
     p: float
@@ -109,6 +110,11 @@ class Estimate:
     mean_weight_se: float
     gain: float
     warnings: tuple[str, ...]
+    n_spent: int = 0
+
+    def __post_init__(self):
+        if self.n_spent < self.n:
+            object.__setattr__(self, "n_spent", self.n)
 
     @property
     def trusted(self) -> bool:
@@ -308,14 +314,15 @@ def run_until(key, proposal: MixtureProposal, evaluate: Evaluate,
     """Fresh episodes until the relative half-width is <= ``rel_error`` with at least
     ``limits.min_failures`` failures seen, or ``budget`` episodes are spent.
 
-    Two-stage, not look-after-every-batch: a pilot (batches until ``min_failures`` failures)
-    gives the relative variance, the run then jumps to the projected size
-    n = n_pilot (rel_pilot / rel_error)^2 and looks again only there (and extends the same way
-    if still short). Stopping at the first batch whose observed half-width is small stops on
-    the lucky runs (no large weight seen yet: p and its s.d. both low) and undercovers: with
-    looks every 250 episodes the measured coverage at p = 1e-5 was 0.88 (50 runs); the
-    two-stage rule's is in the test suite. Batch b (``batch`` episodes, one ``evaluate`` call)
-    uses ``fold_in(key, b)``.
+    Two stages (Stein's idea): a pilot (batches until ``min_failures`` failures) measures the
+    relative variance and is then set aside; a fresh stage of the projected size
+    n = 1.2 n_pilot (rel_pilot / rel_error)^2 (at least one batch) gives the estimate, whose
+    size thus does not depend on its own data (it is extended, and looked at again, only if
+    it falls short).
+    Looking after every batch stops on lucky runs (no large weight drawn yet: p and its s.d.
+    both low) and undercovers: 0.88 over 50 runs at p = 1e-5, and pooling the pilot into the
+    estimate still gave 0.92 over 300. ``n_spent`` counts the pilot too. Batch b (``batch``
+    episodes, one ``evaluate`` call) uses ``fold_in(key, b)``.
     """
     if not 0 < rel_error < 1:
         raise ValueError(f"run_until: rel_error must be in (0, 1), got {rel_error!r}")
@@ -325,25 +332,37 @@ def run_until(key, proposal: MixtureProposal, evaluate: Evaluate,
     lim = limits or Limits()
     lws: list[np.ndarray] = []
     scs: list[np.ndarray] = []
+    max_n = budget // batch * batch
 
-    def draw(upto: int) -> Estimate:
+    def draw(upto: int, start: int) -> Estimate:
         while len(lws) * batch < upto:
             z, lw = proposal.sample(jax.random.fold_in(key, len(lws)), batch)
             lws.append(lw)
             scs.append(call(evaluate, z))
-        return summarise(np.concatenate(lws), np.concatenate(scs), threshold,
+        i = start // batch
+        return summarise(np.concatenate(lws[i:]), np.concatenate(scs[i:]), threshold,
                          max_weight=proposal.max_weight, limits=lim)
 
-    max_n = budget // batch * batch
-    est = draw(batch)
-    while est.failures < lim.min_failures and est.n < max_n:     # stage 1: the pilot
-        est = draw(est.n + batch)
-    while est.n < max_n and not (est.rel_half_width <= rel_error
-                                 and est.failures >= lim.min_failures):
+    def done(e: Estimate) -> bool:
+        return e.rel_half_width <= rel_error and e.failures >= lim.min_failures
+
+    def spent(e: Estimate, start: int) -> Estimate:
+        return replace(e, n_spent=start + e.n)
+
+    pilot = draw(batch, 0)                                   # stage 1
+    while pilot.failures < lim.min_failures and pilot.n < max_n:
+        pilot = draw(pilot.n + batch, 0)
+    if pilot.n >= max_n:                                      # the budget went on the pilot
+        return pilot
+    start = pilot.n                                           # stage 2: fresh episodes
+    rel = pilot.rel_half_width if math.isfinite(pilot.rel_half_width) else 2.0
+    want = math.ceil(1.2 * pilot.n * (rel / rel_error) ** 2 / batch) * batch
+    est = draw(min(max_n, start + max(want, batch)), start)
+    while not done(est) and start + est.n < max_n:
         rel = est.rel_half_width if math.isfinite(est.rel_half_width) else 2.0
         want = math.ceil(est.n * (rel / rel_error) ** 2 / batch) * batch
-        est = draw(min(max_n, max(want, est.n + batch)))
-    return est
+        est = draw(min(max_n, start + max(want, est.n + batch)), start)
+    return spent(est, start)
 
 
 @dataclass(frozen=True)
