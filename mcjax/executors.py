@@ -277,26 +277,39 @@ class ProcessExecutor:
         and then recorded as failed, the others complete normally."""
         pending: Iterator[Task] = iter(tasks)
         suspects: list[Task] = []
+        unsent: list[Task] = []  # refused by a pool that broke meanwhile: not suspects
         inflight: dict = {}
         window = 2 * self.workers
         deaths: dict[tuple, int] = {}
+
+        def submit(t: Task) -> bool:
+            try:
+                inflight[self._pool.submit(run_task, t)] = t
+                return True
+            except BrokenProcessPool:  # a worker died after the last wait
+                unsent.append(t)
+                return False
+
         while True:
             solo = bool(suspects)
-            while not solo and len(inflight) < window:
-                t = next(pending, None)
+            broken = False
+            while not solo and len(inflight) < window and not broken:
+                t = unsent.pop(0) if unsent else next(pending, None)
                 if t is None:
                     break
-                inflight[self._pool.submit(run_task, t)] = t
-            if solo and not inflight:
-                t = suspects.pop(0)
-                inflight[self._pool.submit(run_task, t)] = t
-            if not inflight:
+                broken = not submit(t)
+            if solo and not inflight and not broken:
+                broken = not submit(suspects.pop(0))
+                if broken:  # still the suspect: it runs alone once the pool is back
+                    suspects.insert(0, unsent.pop())
+            if not inflight and not broken:
+                if unsent:
+                    continue
                 return
             done: set = set()
-            while not done:
+            while not done and not broken:
                 check_stop()
                 done, _ = wait(list(inflight), timeout=POLL_S, return_when=FIRST_COMPLETED)
-            broken = False
             for f in done:
                 try:
                     res = f.result()
@@ -316,6 +329,8 @@ class ProcessExecutor:
                 on_result(TaskResult.of(t, row=failure_row(
                     t, f"episode_timeout: a solver call exceeded run.episode_timeout_s + "
                        f"{TIMEOUT_GRACE_S:g} s; worker ended"), worker=worker_fingerprint()))
+            if not lost:  # the pool broke with nothing in flight: resend what it refused
+                continue
             if len(lost) == 1 and solo:  # died alone: this task kills its worker
                 t = lost[0]
                 k = t.key
@@ -359,7 +374,7 @@ class DaskExecutor:
         from dask.distributed import Client, LocalCluster
 
         self.batch = max(1, batch)
-        self._cluster, self._warm = None, []
+        self._cluster, self._warm, self._lost = None, [], False
         if scheduler:
             try:
                 self._client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
@@ -386,6 +401,7 @@ class DaskExecutor:
             if self._client.status in ("running", "connecting") and not isinstance(
                     e, CancelledError):
                 raise
+            self._lost = True
             raise ExecutorError(f"the Dask scheduler was lost ({type(e).__name__}); rows "
                                 "written so far are kept; `mcjax run ... --resume` continues "
                                 "once it is back") from None
@@ -428,10 +444,18 @@ class DaskExecutor:
                 submit()
 
     def close(self, kill: bool = False) -> None:
+        import logging
+
         for f in self._warm:
             with contextlib.suppress(Exception):
                 f.release()
         self._warm = []
+        # a client closed while it reconnects to a lost scheduler logs a traceback of its own
+        # reconnection (from its own threads, also after close returns); the run has said in
+        # one line what happened, and it is ending
+        if self._lost:
+            for name in ("distributed.client", "distributed.batched", "distributed.core"):
+                logging.getLogger(name).setLevel(logging.CRITICAL + 1)
         with contextlib.suppress(Exception):
             self._client.close()
         if self._cluster is not None:

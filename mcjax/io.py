@@ -547,9 +547,10 @@ class OutputDir:
                               "nothing to resume (run without --resume)")
         manifest = None
         if not self._fresh:
-            manifest = read_manifest(r)
-            if manifest is None and self._pending_swap:
-                manifest = read_manifest(st)
+            # a pending swap's complete new output becomes DIR's: it is what a resume
+            # continues (its manifest moves last, so it is in the staging folder until then)
+            pending = self._pending_swap and (st / MANIFEST).is_file()
+            manifest = read_manifest(st) if pending else read_manifest(r)
             if manifest is None:
                 raise OutputError(
                     f"--out {self.label}: exists, is not empty and is not an mcjax output "
