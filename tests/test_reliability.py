@@ -290,9 +290,56 @@ def test_6_episode_indices_beyond_uint32_are_rejected(tmp_path):
 # 7 ------------------------------------------------------------------------------------
 
 
+def _wait_until(cond, timeout: float, what):
+    """Poll ``cond()`` until it returns something true (returned); at the deadline, fail
+    saying what did not happen (``what``: a text, or a function giving it then). No fixed
+    delays: a loaded machine only makes it slower."""
+    deadline = time.monotonic() + timeout
+    while not (value := cond()):
+        if time.monotonic() > deadline:
+            pytest.fail(f"not within {timeout:g} s: {what() if callable(what) else what}")
+        time.sleep(0.02)
+    return value
+
+
+def _catches(pid: int, sig: int) -> bool:
+    """Process ``pid`` has a handler of its own for ``sig`` (/proc/PID/status, SigCgt)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    mask = next((ln.split()[1] for ln in status.splitlines() if ln.startswith("SigCgt:")), "0")
+    return bool(int(mask, 16) >> (sig - 1) & 1)
+
+
+def _wait_for_handlers(p: subprocess.Popen) -> None:
+    """Wait until ``p`` (the console script or ``python -m mcjax.cli``) has mcjax's signal
+    handlers in place. Python catches SIGINT from its start-up on (a Ctrl-C then is a
+    KeyboardInterrupt, or 'Fatal Python error: init_import_site' while site imports) but
+    never SIGTERM; mcjax.entry and mcjax.cli install SIGINT's handler, then SIGTERM's: a
+    caught SIGTERM is the sign that a SIGINT now reaches mcjax."""
+    try:
+        _wait_until(lambda: p.poll() is not None or _catches(p.pid, signal.SIGTERM), 120,
+                    f"pid {p.pid} to install mcjax's signal handlers")
+    except BaseException:  # pytest's failure too: no process left behind
+        p.kill()
+        p.wait()
+        raise
+    assert p.poll() is None, (p.returncode, p.stderr.read()[-1500:])
+
+
 def _workers_of(pid: int) -> list[int]:
+    """The pool workers among the children of ``pid`` (spawn's bootstrap on their command
+    line; not the resource tracker)."""
     out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True)
-    return [int(x) for x in out.stdout.split()]
+    workers = []
+    for w in map(int, out.stdout.split()):
+        try:
+            if "spawn_main" in Path(f"/proc/{w}/cmdline").read_text(errors="ignore"):
+                workers.append(w)
+        except OSError:  # it ended since ps listed it
+            pass
+    return workers
 
 
 def _alive(pid: int) -> bool:
@@ -301,7 +348,17 @@ def _alive(pid: int) -> bool:
     except ProcessLookupError:
         return False
     stat = Path(f"/proc/{pid}/stat")
-    return not (stat.exists() and stat.read_text().split()[2] == "Z")
+    try:
+        return stat.read_text().split()[2] != "Z"
+    except OSError:  # gone since os.kill
+        return False
+
+
+def _wait_gone(pids: list[int], what: str) -> None:
+    """Process deaths take a deadline, not a delay: they are prompt (the main process kills
+    its pool; a worker's parent-death signal), but a loaded machine schedules them late."""
+    _wait_until(lambda: not [w for w in pids if _alive(w)], 60,
+                lambda: f"{what}: {[w for w in pids if _alive(w)]} still alive")
 
 
 @pytest.mark.parametrize("sig,rc", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
@@ -309,20 +366,15 @@ def test_7_a_signal_to_the_main_process_stops_its_workers(tmp_path, sig, rc):
     out = tmp_path / "out"
     p = _popen("run", _sweep(tmp_path, 200, planners='["dmpc", "proposed"]', steps=8),
                "--out", out, "--workers", "2", "--quiet")
-    deadline = time.time() + 180
-    workers: list[int] = []
-    while time.time() < deadline:
-        workers = [w for w in _workers_of(p.pid)
-                   if "spawn_main" in Path(f"/proc/{w}/cmdline").read_text(errors="ignore")]
-        if len(workers) >= 2 and list(out.glob("episodes/planner=*/part-*.parquet")):
-            break
-        time.sleep(0.2)
+    workers = _wait_until(
+        lambda: (len(w := _workers_of(p.pid)) >= 2
+                 and list(out.glob("episodes/planner=*/part-*.parquet")) and w), 180,
+        "two pool workers and a part file")
     assert len(workers) >= 2
     p.send_signal(sig)
     p.communicate(timeout=60)
     assert p.returncode == rc
-    time.sleep(1.0)
-    assert not [w for w in workers if _alive(w)], "orphaned pool workers"
+    _wait_gone(workers, "orphaned pool workers")
     m = json.loads((out / "manifest.json").read_text())
     assert m["status"] == "interrupted" and len(mcjax.load(out)) > 0
     r = _mcjax("run", _sweep(tmp_path, 200, planners='["dmpc", "proposed"]', steps=8), "--out",
@@ -332,27 +384,32 @@ def test_7_a_signal_to_the_main_process_stops_its_workers(tmp_path, sig, rc):
     assert len(df) == 400 and not df.duplicated(["point", "planner", "episode"]).any()
 
 
-def test_7_sigkill_of_the_main_process_takes_its_workers_along(tmp_path):
+@pytest.mark.parametrize("when", ["spawned", "running"])
+def test_7_sigkill_of_the_main_process_takes_its_workers_along(tmp_path, when):
+    """``spawned``: killed as soon as both workers exist, typically while they are still in
+    spawn's start-up (before their parent-death signal is armed: they must notice the
+    orphaning themselves); ``running``: once rows are on disk (the signal is armed)."""
     out = tmp_path / "out"
     p = _popen("run", _sweep(tmp_path, 200, steps=8), "--out", out, "--workers", "2",
                "--quiet")
-    deadline = time.time() + 180
-    workers: list[int] = []
-    while time.time() < deadline and len(workers) < 2:
-        workers = [w for w in _workers_of(p.pid)
-                   if "spawn_main" in Path(f"/proc/{w}/cmdline").read_text(errors="ignore")]
-        time.sleep(0.2)
+    workers = _wait_until(
+        lambda: (len(w := _workers_of(p.pid)) >= 2
+                 and (when == "spawned" or list(out.glob("episodes/planner=*/part-*.parquet")))
+                 and w), 180, f"two pool workers ({when})")
     p.kill()
     p.wait()
-    time.sleep(1.5)
-    assert workers and not [w for w in workers if _alive(w)]
+    assert workers
+    _wait_gone(workers, "pool workers outliving the SIGKILLed main process")
 
 
 @pytest.mark.parametrize("delay", [0.2, 0.6, 1.0, 1.4, 2.0, 3.0])
 def test_7_ctrl_c_during_start_up_is_a_clean_exit(tmp_path, delay):
+    """``delay`` counts from the moment mcjax's handlers are in place (before: Python's own
+    start-up, whose Ctrl-C is not mcjax's to handle)."""
     out = tmp_path / "out"
     p = _popen("run", _sweep(tmp_path, 30, steps=8), "--out", out, "--workers", "2", "--quiet")
-    time.sleep(delay)
+    _wait_for_handlers(p)
+    time.sleep(delay)  # a point in mcjax's start-up, not a wait for anything
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=120)
     assert p.returncode in (130, 0), (p.returncode, err[-1500:])  # 0: it had finished
@@ -364,19 +421,45 @@ def test_7_ctrl_c_during_start_up_is_a_clean_exit(tmp_path, delay):
 @pytest.mark.parametrize("delay", [0.05, 0.1, 0.15, 0.25])
 def test_7_ctrl_c_while_the_console_script_imports_is_one_line(tmp_path, delay):
     """The installed `mcjax` script: a Ctrl-C before the command line's handlers are in
-    place (mcjax.entry's early handler) is exit code 130 and one line, never a traceback."""
+    place (mcjax.entry's early handler) is exit code 130 and one line, never a traceback.
+    ``delay`` counts from mcjax.entry's handlers being in place (see _wait_for_handlers)."""
     script = Path(sys.executable).with_name("mcjax")
     out = tmp_path / "out"
     p = subprocess.Popen([str(script), "run", str(_sweep(tmp_path, 30, steps=8)), "--out",
                           str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True)
-    time.sleep(delay)
+    _wait_for_handlers(p)
+    time.sleep(delay)  # a point in the imports after mcjax.entry's handler, not a wait
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=120)
     assert p.returncode in (130, 0), (p.returncode, err[-1500:])
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err[-1500:]
     if p.returncode == 130:
         assert len(err.strip().splitlines()) == 1 and err.startswith("mcjax: interrupted")
+
+
+def test_7_ctrl_c_while_the_console_script_is_stuck_in_an_import_is_one_line(tmp_path):
+    """The same without chance: the delays above land before or after the command line's
+    handlers as the machine allows; here the import that follows mcjax.entry's handler
+    (click's, by a stand-in that never finishes) is where the Ctrl-C lands, always."""
+    stub = tmp_path / "stub" / "click"
+    stub.mkdir(parents=True)
+    (stub / "__init__.py").write_text("import time\n\ntime.sleep(600)\n")
+    path = [str(stub.parent), *filter(None, [os.environ.get("PYTHONPATH")])]
+    p = subprocess.Popen([str(Path(sys.executable).with_name("mcjax")), "run",
+                          str(_sweep(tmp_path, 30, steps=8)), "--out", str(tmp_path / "out")],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env={**os.environ, "PYTHONPATH": os.pathsep.join(path)})
+    try:
+        _wait_for_handlers(p)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=120)
+    finally:  # the stand-in would keep it for 10 minutes
+        p.kill()
+        p.wait()
+    assert p.returncode == 130, (p.returncode, err[-1500:])
+    assert err == "mcjax: interrupted during start-up; nothing was written\n", err[-1500:]
+    assert not (tmp_path / "out").exists()
 
 
 # 8 ------------------------------------------------------------------------------------
@@ -414,19 +497,18 @@ def test_8_a_solver_call_that_never_returns_ends_its_worker_not_the_sweep():
     from mcjax.traffic.phase import episode_slice
 
     cfg = Config().replace(**{"scenario.steps": 4, "run.episode_timeout_s": 1.0})
+    from mcjax.contracts import Task
+
     tr = episode_slice(traffic_batch(cfg, [0], ["zero"]), 0)
-    traffic = {"sv_x": tr.sv_x, "sv_v": tr.sv_v, "sv_a": tr.sv_a, "acc_bounds": tr.acc_bounds,
-               "occupancy": {"zero": tr.occupancy["zero"]}}
-    base = {"planner": "dmpc", "cfg_key": config_hash(cfg), "cfg": to_dict(cfg),
-            "traffic": traffic, "point": 0}
-    tasks = [dict(base, episode=i, hang_s=(600 if i == 1 else 0)) for i in range(4)]
+    tasks = [Task(planner="dmpc", cfg_key=config_hash(cfg), cfg=to_dict(cfg), traffic=tr,
+                  point=0, episode=i, hang_s=(600 if i == 1 else 0)) for i in range(4)]
     got = []
     os.environ["MCJAX_TIMEOUT_GRACE_S"] = "1"
     try:
         ex = ProcessExecutor(2)
         t0 = time.monotonic()
         try:
-            ex.run(tasks, lambda r: got.append(r["row"]))
+            ex.run(tasks, lambda r: got.append(r.row))
         finally:
             ex.close()
     finally:
@@ -516,11 +598,11 @@ def test_10_a_truncated_part_file_is_named_and_recomputed_by_resume(tmp_path, co
     assert "--resume" in r.stderr
     r = _mcjax("run", sweep, "--out", out, "--resume", "--executor", "serial", "--quiet")
     assert r.returncode == 0, r.stderr
-    assert "unreadable" in r.stderr and "recomputed" in r.stderr
+    assert "fails its checksum" in r.stderr and "recomputed" in r.stderr
     got = mcjax.load(out)
     cols = [c for c in want.columns if "_ms_" not in c]
     pd.testing.assert_frame_equal(got[cols], want[cols])
-    assert list((out / "episodes" / "planner=dmpc").glob("*.corrupt"))  # set aside, not lost
+    assert list((out / "quarantine" / "episodes" / "planner=dmpc").glob("part-*"))  # not lost
 
 
 @pytest.mark.parametrize("opt", ["--trace-out", "--plot"])
