@@ -254,7 +254,7 @@ def run_cmd(sweep_path, out_dir, episodes, executor, workers, scheduler, dask_lo
     """Run the study SWEEP_PATH into --out, then print its Table-III summary and draw it."""
     from pathlib import Path
 
-    from mcjax.report import summary_figure
+    from mcjax.plots import summary_figure
     from mcjax.stats import render, table3
     from mcjax.study import run_study
     from mcjax.sweep import load_sweep

@@ -101,7 +101,7 @@ def _svg_text(path: Path) -> str:
 
 
 def test_summary_figure_has_a_panel_per_gap_and_the_success_rates(tiny_run, tmp_path):
-    from mcjax.report import summary_figure
+    from mcjax.plots import summary_figure
 
     df = mcjax.load(tiny_run)
     summary_figure(df, tmp_path / "s.svg")

@@ -153,7 +153,7 @@ SCRIPT = textwrap.dedent('''
 
     out = {"start": settings()}
     import numpy as np
-    import mcjax, mcjax.traffic, mcjax.planners, mcjax.plots, mcjax.report
+    import mcjax, mcjax.traffic, mcjax.planners, mcjax.plots
     from mcjax.bench import numpy_traffic_episode
     from mcjax.config import Config
     from mcjax.distribution import builtin_distribution
@@ -285,7 +285,7 @@ PLOT = textwrap.dedent('''
     import numpy as np, pandas as pd
     from mcjax.config import Config
     from mcjax.plots import plot_episode, save_figure
-    from mcjax.report import summary_figure
+    from mcjax.plots import summary_figure
 
     n = 12
     t = 0.25 * np.arange(n)
