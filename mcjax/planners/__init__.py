@@ -7,7 +7,7 @@ third-party packages (the ``mcjax.planners`` entry-point group, see :mod:`mcjax.
 - :mod:`mcjax.planners.nmpc`: the NMPC (Eq. 11) and the solve / retry / fallback cycle
   shared by every NMPC-based planner;
 - :mod:`mcjax.planners.reference`: the authors' exact NLP layouts (``variant = "reference"``);
-- :mod:`mcjax.planners.occupancy`: proposed / dmpc / rmpc; :mod:`mcjax.planners.branch`:
+- :mod:`mcjax.planners.proposed`: proposed / dmpc / rmpc; :mod:`mcjax.planners.branch`:
   ia-bmpc.
 
 Importing this package imports no solver: specs build their planners lazily.
@@ -70,7 +70,7 @@ def build_planner(cfg: Config, name: str, n_svs: int) -> Planner:
 
 def _occupancy_planner(name: str):
     def build(cfg: Config, n_svs: int) -> Planner:
-        from mcjax.planners.occupancy import OccupancyPlanner
+        from mcjax.planners.proposed import OccupancyPlanner
 
         return OccupancyPlanner(cfg, name, n_svs)
 
