@@ -1,6 +1,30 @@
-"""Nothing lost, nothing mixed, nothing mislabelled: the failure cases of the reliability
-review, one test each (numbered as in the review), run through the command line as users
-run it."""
+"""Nothing lost, nothing mixed, nothing mislabelled: mcjax's data-safety guarantees, run
+through the command line as users run it. This file is the index; the rules of
+docs/design.md §4.4 and where each is tested:
+
+1. mcjax deletes, moves or truncates only entries it created, named by itself:
+   tests 1-3 here (overwrite, staging, locks); tests/test_reliability_rules.py
+   ``test_rule_1*`` (``--out .``, ``X/sub/..``, symlinks, interrupted swaps, temp files, lock
+   files that are links, folders or garbage, leftover staging folders); the compiled-solver
+   cache: tests/test_reliability_cache.py (only its own entries are removed).
+2. Every byte read back is verified: test 10 here (a truncated part);
+   ``test_rule_2*`` (a bit flipped at every offset, resume after it, truncated traces, rows
+   outside the sweep); tests/test_reliability_cache.py (truncated, flipped or unverified
+   libraries are rebuilt, never loaded).
+3. A run is complete only when every expected row is there and was computed by the recorded
+   inputs: tests 4-5 here (inputs, seeds); ``test_rule_3*`` (output options, dependency
+   versions, dying workers, a worker running other code); tests/test_study.py (a dead worker
+   is an infrastructure failure).
+4. User code cannot corrupt the dataset: tests/test_reliability_sweep_load.py (metric names
+   and returned columns that collide with keys or built-ins, partition values, planner
+   names).
+5. Every failure is one line that says what to do: tests 6 and 8-11 here; ``test_rule_5*``
+   (a full disk, a manifest of the wrong types, report before the first row, resume of a
+   missing folder, a killed Dask scheduler); tests/test_reliability_sweep_load.py (empty
+   sweeps, duplicate grid values, a metric module beside the sweep).
+6. The tests pass on a busy machine: test 7 here waits for mcjax's signal handlers and for
+   process deaths with deadlines, never a fixed delay.
+"""
 
 import json
 import os
