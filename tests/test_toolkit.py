@@ -88,7 +88,8 @@ def test_a_user_metric_in_a_sweep_file_becomes_a_column(tmp_path):
             v = g[f"sv{s}_v"].to_numpy()
             assert row[f"speed_gain_per_sv_sv{s}"] == pytest.approx(v[-1] - v[0])
     m = json.loads((tmp_path / "o" / "manifest.json").read_text())
-    assert "metric my_metrics:max_abs_steer" in m["inputs"]  # by content hash
+    # by content hash, named with its module
+    assert "metric max_abs_steer (module my_metrics)" in m["inputs"], m["inputs"]
     bad = tmp_path / "bad.toml"
     bad.write_text('planners = ["dmpc"]\nmetrics = ["no_such_mod:f"]\n')
     r = _mcjax("run", bad, "--out", tmp_path / "o3")
