@@ -172,7 +172,7 @@ def test_2_an_interrupted_overwrite_leaves_the_old_output_as_it_was(tmp_path, co
 
 def test_3_a_second_run_into_the_same_directory_is_refused(tmp_path):
     out = tmp_path / "out"
-    first = _popen("run", _sweep(tmp_path, 40, name="first"), "--out", out, "--executor",
+    first = _popen("run", _sweep(tmp_path, 20000, name="first"), "--out", out, "--executor",
                    "serial", "--quiet")
     lock = out / ".mcjax.lock"
     deadline = time.time() + 120
