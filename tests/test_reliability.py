@@ -1,37 +1,39 @@
 """Nothing lost, nothing mixed, nothing mislabelled: mcjax's data-safety guarantees, run
-through the command line as users run it. This file is the index; the rules of
-docs/design.md §4.4 and where each is tested:
+through the command line as users run it. The rules of docs/design.md §4.4; the sections
+below follow them in order:
 
-1. mcjax deletes, moves or truncates only entries it created, named by itself:
-   tests 1-3 here (overwrite, staging, locks); tests/test_reliability_rules.py
-   ``test_rule_1*`` (``--out .``, ``X/sub/..``, symlinks, interrupted swaps, temp files, lock
-   files that are links, folders or garbage, leftover staging folders); the compiled-solver
-   cache: tests/test_reliability_cache.py (only its own entries are removed).
-2. Every byte read back is verified: test 10 here (a truncated part);
-   ``test_rule_2*`` (a bit flipped at every offset, resume after it, truncated traces, rows
-   outside the sweep); tests/test_reliability_cache.py (truncated, flipped or unverified
-   libraries are rebuilt, never loaded).
+1. mcjax deletes, moves or truncates only entries it created, named by itself: overwrite,
+   staging, locks, ``--out .``, ``X/sub/..``, symlinks, interrupted swaps, temp files, lock
+   files that are links, folders or garbage, leftover staging folders; the compiled-solver
+   cache removes only its own entries.
+2. Every byte read back is verified: a truncated part, a bit flipped at every offset, resume
+   after it, truncated traces, rows outside the sweep; truncated, flipped or unverified
+   libraries of the compiled-solver cache are rebuilt, never loaded.
 3. A run is complete only when every expected row is there and was computed by the recorded
-   inputs: tests 4-5 here (inputs, seeds); ``test_rule_3*`` (output options, dependency
-   versions, dying workers, a worker running other code); tests/test_study.py (a dead worker
-   is an infrastructure failure).
-4. User code cannot corrupt the dataset: tests/test_reliability_sweep_load.py (metric names
-   and returned columns that collide with keys or built-ins, partition values, planner
-   names).
-5. Every failure is one line that says what to do: tests 6 and 8-11 here; ``test_rule_5*``
-   (a full disk, a manifest of the wrong types, report before the first row, resume of a
-   missing folder, a killed Dask scheduler); tests/test_reliability_sweep_load.py (empty
-   sweeps, duplicate grid values, a metric module beside the sweep).
-6. The tests pass on a busy machine: test 7 here waits for mcjax's signal handlers and for
-   process deaths with deadlines, never a fixed delay.
+   inputs: inputs, seeds, output options, dependency versions, dying workers, a worker
+   running other code.
+4. User code cannot corrupt the dataset: metric names and returned columns that collide with
+   keys or built-ins, partition values, planner names.
+5. Every failure is one line that says what to do: bad values, files and sweeps, unwritable
+   targets, unfinished runs, a full disk, a manifest of the wrong types, report before the
+   first row, resume of a missing folder, a killed Dask scheduler, empty sweeps, duplicate
+   grid values, a metric module beside the sweep.
+6. The tests pass on a busy machine: the signal tests wait for mcjax's signal handlers and
+   for process deaths with deadlines, never a fixed delay.
 """
 
+import dataclasses
+import hashlib
 import json
 import os
+import random
+import re
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -40,15 +42,20 @@ import pandas as pd
 import pytest
 
 import mcjax
-from mcjax.config import Config
+import mcjax.io
+from mcjax.config import Config, ConfigError
+from mcjax.io import OutputError
+from mcjax.planners import codegen
+from mcjax.planners.codegen import compiler
 from mcjax.traffic.phase import traffic_batch
 
 SV_COLUMNS = ["sv0_x", "sv1_x", "sv0_v", "sv1_v"]
+KEY = ["point", "planner", "episode"]
 
 
-def _mcjax(*args, env=None, timeout=300):
+def _mcjax(*args, env=None, timeout=300, cwd=None):
     return subprocess.run([sys.executable, "-m", "mcjax.cli", *map(str, args)],
-                          capture_output=True, text=True, timeout=timeout,
+                          capture_output=True, text=True, timeout=timeout, cwd=cwd,
                           env={**os.environ, **(env or {})})
 
 
@@ -76,9 +83,45 @@ def _tree(d: Path) -> dict[str, bytes]:
     return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
 
 
+def _copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst, symlinks=True)
+    return dst
+
+
+def _keys(df: pd.DataFrame) -> set[tuple[int, str, int]]:
+    return set(zip(df["point"].astype(int), df["planner"].astype(str), df["episode"].astype(int),
+                   strict=True))
+
+
+def _expected(points, planners, episodes) -> set[tuple[int, str, int]]:
+    return {(p, pl, e) for p in range(points) for pl in planners for e in range(episodes)}
+
+
+def _manifest(out: Path) -> dict:
+    return json.loads((out / "manifest.json").read_text())
+
+
+def _wait_until(cond, timeout: float, what):
+    """Poll ``cond()`` until it returns something true (returned); at the deadline, fail
+    saying what did not happen (``what``: a text, or a function giving it then). No fixed
+    delays: a loaded machine only makes it slower."""
+    deadline = time.monotonic() + timeout
+    while not (value := cond()):
+        if time.monotonic() > deadline:
+            pytest.fail(f"not within {timeout:g} s: {what() if callable(what) else what}")
+        time.sleep(0.02)
+    return value
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 @pytest.fixture(scope="module")
 def complete_run(tmp_path_factory):
-    """A finished 4-row run to overwrite and resume."""
+    """A finished 4-row run (1 point x 2 planners x 2 episodes) to overwrite and resume."""
     d = tmp_path_factory.mktemp("complete")
     sweep = _sweep(d, 2, planners='["dmpc", "proposed"]')
     r = _mcjax("run", sweep, "--out", d / "out", "--executor", "serial", "--quiet")
@@ -86,14 +129,109 @@ def complete_run(tmp_path_factory):
     return sweep, d / "out"
 
 
-def _copy(src: Path, dst: Path) -> Path:
-    import shutil
-
-    shutil.copytree(src, dst)
-    return dst
+# user modules (metrics) written for a test ------------------------------------------------
 
 
-# 1 ------------------------------------------------------------------------------------
+def _module(folder: Path, name: str, body: str) -> Path:
+    p = folder / f"{name}.py"
+    p.write_text(textwrap.dedent(body))
+    return p
+
+
+@pytest.fixture
+def isolated():
+    """Undo what loading a sweep does to this process: user metrics registered, their
+    modules imported, the sweep's folder appended to sys.path."""
+    from mcjax import metrics
+
+    reg, path, mods = dict(metrics._REGISTRY), list(sys.path), set(sys.modules)
+    yield
+    metrics._REGISTRY.clear()
+    metrics._REGISTRY.update(reg)
+    sys.path[:] = path
+    for m in set(sys.modules) - mods:
+        if m.startswith("sl_"):
+            del sys.modules[m]
+
+
+# the compiled-solver cache (mcjax.planners.codegen) ---------------------------------------
+# A tiny two-variable NLP with a closed-form optimum stands in for the planners' problems.
+# Loading a damaged library can kill the loading process (a bus error), so every run that
+# loads a library the test damaged runs in a subprocess: a crash shows as a negative return
+# code.
+
+# min (x0 - a)^2 + (x1 - 1)^2  s.t.  x0 + x1 <= 1: for a > 0 the optimum is
+# x = (a/2, 1 - a/2), f = a^2/2
+SCRIPT = r"""
+import json, logging, sys
+import casadi as ca
+from mcjax.planners.codegen import compiled_nlpsol
+
+logging.basicConfig(stream=sys.stderr, level=logging.WARNING, format="%(levelname)s %(message)s")
+name = sys.argv[1]
+x, p = ca.SX.sym("x", 2), ca.SX.sym("p", 1)
+nlp = {"x": x, "p": p, "f": (x[0] - p) ** 2 + (x[1] - 1) ** 2, "g": x[0] + x[1]}
+opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes"}
+s = compiled_nlpsol(name, "ipopt", nlp, opts, {})
+out = []
+for a in (2.0, 3.0):
+    r = s(x0=[0, 0], p=a, lbg=-ca.inf, ubg=1)
+    out.append({"a": a, "x": r["x"].full().ravel().tolist(), "f": float(r["f"])})
+print(json.dumps(out))
+"""
+
+
+@pytest.fixture
+def cache(tmp_path):
+    """The casadi cache folder of a temporary MCJAX_CACHE_DIR."""
+    if compiler() is None:
+        pytest.skip("no C compiler on this machine")
+    return tmp_path / "cache" / "casadi"
+
+
+def _run(cache: Path, name: str = "tiny") -> subprocess.CompletedProcess:
+    env = {**os.environ, "MCJAX_CACHE_DIR": str(cache.parent), "MCJAX_CODEGEN": "1"}
+    return subprocess.run([sys.executable, "-c", SCRIPT, name], env=env, capture_output=True,
+                          text=True, timeout=120)
+
+
+def _solves(r: subprocess.CompletedProcess) -> None:
+    """The run exited normally and found the closed-form optima."""
+    assert r.returncode == 0, f"exit {r.returncode} (a signal if negative):\n{r.stderr}"
+    for sol in json.loads(r.stdout.splitlines()[-1]):
+        a = sol["a"]
+        assert sol["x"] == pytest.approx([a / 2, 1 - a / 2], abs=1e-6)
+        assert sol["f"] == pytest.approx(a * a / 2, abs=1e-6)
+
+
+def _built(cache: Path, name: str = "tiny") -> Path:
+    """Build the tiny problem's cache entry in a subprocess; the library's path."""
+    r = _run(cache, name)
+    _solves(r)
+    assert "WARNING" not in r.stderr, r.stderr
+    (lib,) = cache.glob(f"{name}-*.so")
+    return lib
+
+
+def _verifies(lib: Path) -> None:
+    """``lib`` matches the sha256 and size in its sidecar."""
+    side = lib.with_name(lib.name + ".sha256")
+    assert side.is_file(), f"no sidecar {side.name}"
+    data = lib.read_bytes()
+    assert side.read_text() == f"{hashlib.sha256(data).hexdigest()} {len(data)}\n"
+
+
+def _warned(r: subprocess.CompletedProcess, lib: Path, reason: str) -> None:
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("WARNING")]
+    assert len(lines) == 1, r.stderr
+    assert str(lib) in lines[0] and "rebuilding" in lines[0] and re.search(reason, lines[0]), \
+        lines[0]
+
+
+# ===== Rule 1: mcjax deletes, moves or truncates only entries it created, named by itself
+
+
+# overwrite --------------------------------------------------------------------------------
 
 
 def test_1_overwrite_refuses_a_directory_mcjax_did_not_write(tmp_path):
@@ -123,13 +261,7 @@ def test_1_overwrite_replaces_an_mcjax_output_and_keeps_the_users_files(tmp_path
     assert not list(tmp_path.glob(".out.mcjax-*"))  # no staging directory left behind
 
 
-# 2 ------------------------------------------------------------------------------------
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+# the new output is built beside the old one -----------------------------------------------
 
 
 def test_2_a_failed_overwrite_leaves_the_old_output_as_it_was(tmp_path, complete_run):
@@ -167,7 +299,7 @@ def test_2_an_interrupted_overwrite_leaves_the_old_output_as_it_was(tmp_path, co
     assert not staging.exists()
 
 
-# 3 ------------------------------------------------------------------------------------
+# locks ------------------------------------------------------------------------------------
 
 
 def test_3_a_second_run_into_the_same_directory_is_refused(tmp_path):
@@ -216,7 +348,553 @@ def test_3_a_stale_lock_of_a_dead_run_is_taken_over_and_reported(tmp_path, compl
     assert (out / ".mcjax.lock").read_text() == ""  # released cleanly
 
 
-# 4 ------------------------------------------------------------------------------------
+# where an overwrite builds and swaps, temp files, lock files, leftover staging folders ----
+
+
+@pytest.fixture(scope="module")
+def new_run(tmp_path_factory):
+    """Another finished run, of another sweep (its own base config: 3 dmpc episodes of 5
+    steps): the new output of an overwrite."""
+    d = tmp_path_factory.mktemp("new")
+    sweep = _sweep(d, 3, name="new", steps=5)
+    r = _mcjax("run", sweep, "--out", d / "out", "--executor", "serial", "--quiet")
+    assert r.returncode == 0, r.stderr
+    return sweep, d / "out"
+
+
+NEW_KEYS = _expected(1, ["dmpc"], 3)
+OLD_KEYS = _expected(1, ["dmpc", "proposed"], 2)
+
+
+def _staging_folders(root: Path) -> list[str]:
+    """Every staging folder (``.NAME.mcjax-new``, ``..mcjax-new``) under ``root``."""
+    return sorted(str(p) for p in root.rglob("*mcjax-new*"))
+
+
+def _user_files(d: Path) -> dict[str, bytes]:
+    """A user's file and a user's subfolder with files (and a subfolder of its own) in
+    ``d``; returns them by relative path."""
+    (d / "thesis" / "figures").mkdir(parents=True)
+    files = {"my_notes.txt": b"keep me\n", "thesis/draft.tex": b"\\documentclass{article}\n",
+             "thesis/figures/plot.bin": bytes(range(256)) * 3}
+    for rel, data in files.items():
+        (d / rel).write_bytes(data)
+    return files
+
+
+def _assert_user_files(d: Path, files: dict[str, bytes]) -> None:
+    """Every user file byte-identical and in place, and nothing added to the user's folder."""
+    assert {rel: (d / rel).read_bytes() if (d / rel).is_file() else None for rel in files} \
+        == files
+    assert _tree(d / "thesis") == {rel.removeprefix("thesis/"): data
+                                   for rel, data in files.items() if rel.startswith("thesis/")}
+
+
+def test_rule_1a_overwrite_of_the_current_directory_from_inside_it(tmp_path, complete_run,
+                                                                   new_run):
+    _, src = complete_run
+    new_sweep, _ = new_run
+    out = _copy(src, tmp_path / "out")
+    mine = _user_files(out)
+    r = _mcjax("run", new_sweep, "--out", ".", "--overwrite", "--executor", "serial", "--quiet",
+               cwd=out)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert _keys(mcjax.load(out)) == NEW_KEYS
+    assert _manifest(out)["sweep"]["name"] == "new"
+    _assert_user_files(out, mine)
+    assert _staging_folders(tmp_path) == []  # neither inside (..mcjax-new) nor beside
+
+
+def test_rule_1b_an_out_with_dot_dot_resolves_before_anything_is_named(tmp_path, complete_run,
+                                                                       new_run):
+    _, src = complete_run
+    new_sweep, _ = new_run
+    out = _copy(src, tmp_path / "out")
+    mine = _user_files(out)
+    r = _mcjax("run", new_sweep, "--out", f"{out}/thesis/..", "--overwrite", "--executor",
+               "serial", "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert _keys(mcjax.load(out)) == NEW_KEYS  # the output is out itself
+    assert _manifest(out)["sweep"]["name"] == "new"
+    _assert_user_files(out, mine)  # nothing built in, moved into or out of thesis/
+    assert _staging_folders(tmp_path) == []
+
+
+def _interrupted_swap(tmp_path: Path, complete_run, new_run, phase: str):
+    """The state a kill leaves during an overwrite's swap (OutputDir.finish, _complete_swap):
+    R is the old output with a user's file; .R.mcjax-new holds the complete new output (with
+    the stale lock of the killed run) and the journal. Phase 3: R's own entries are in
+    .R.mcjax-new/.mcjax-old/ already (the manifest first) and some new entries in R."""
+    _, src = complete_run
+    _, new_out = new_run
+    R = _copy(src, tmp_path / "R")
+    (R / "my_notes.txt").write_bytes(b"keep me\n")
+    st = _copy(new_out, tmp_path / ".R.mcjax-new")
+    (st / ".mcjax.lock").write_text("pid 999999 on host elsewhere, since 2026-01-01\n")
+    (st / ".mcjax-swap").write_text(f"{phase}\n")
+    if phase == "3":
+        old = st / ".mcjax-old"
+        old.mkdir()
+        for name in ("manifest.json", "episodes", "summary.png"):
+            os.rename(R / name, old / name)
+        os.rename(st / "episodes", R / "episodes")  # the manifest moves last: still in st
+    return R, st
+
+
+@pytest.mark.parametrize("phase", ["2", "3"])
+def test_rule_1c_an_interrupted_swap_is_noted_and_finished_by_the_next_run(tmp_path, complete_run,
+                                                                           new_run, phase):
+    new_sweep, new_out = new_run
+    want = mcjax.load(new_out)
+    R, st = _interrupted_swap(tmp_path, complete_run, new_run, phase)
+    r = _mcjax("report", R, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert any(ln.startswith("note: ") and repr(str(st)) in ln and "interrupted" in ln
+               for ln in r.stdout.splitlines()), r.stdout[-2000:]
+    r = _mcjax("run", new_sweep, "--out", R, "--resume", "--executor", "serial", "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "finished the swap" in r.stderr, r.stderr[-2000:]
+    pd.testing.assert_frame_equal(mcjax.load(R), want)  # the new output's rows, as they were
+    m = _manifest(R)
+    assert m["sweep"]["name"] == "new" and m["status"] == "complete"
+    assert (R / "my_notes.txt").read_bytes() == b"keep me\n"
+    assert not st.exists() and _staging_folders(tmp_path) == []
+    assert not list(R.rglob(".mcjax-*")), "the swap's bookkeeping left in R"
+
+
+def test_rule_1c_a_pending_swap_is_never_resumed_with_the_old_sweep(tmp_path, complete_run,
+                                                                    new_run):
+    """Journal "2": the new output is complete and the swap committed, though R still holds
+    the old manifest. Resuming the old sweep must not keep the new output's rows (computed
+    with another base config) under the old sweep's manifest."""
+    old_sweep, _ = complete_run
+    _, new_out = new_run
+    want = mcjax.load(new_out)
+    R, st = _interrupted_swap(tmp_path, complete_run, new_run, "2")
+    r = _mcjax("run", old_sweep, "--out", R, "--resume", "--executor", "serial", "--quiet")
+    _one_line_error(r, "sweep differs")
+    # the new output's rows are not lost: in R (swap finished) or still beside it
+    got = mcjax.load(R) if _manifest(R)["sweep"]["name"] == "new" else mcjax.load(st)
+    pd.testing.assert_frame_equal(got, want)
+
+
+def test_rule_1d_overwrite_through_a_symlinked_out(tmp_path, complete_run, new_run):
+    _, src = complete_run
+    new_sweep, _ = new_run
+    real = _copy(src, tmp_path / "real")
+    mine = _user_files(real)
+    link = tmp_path / "link"
+    link.symlink_to(real)
+    r = _mcjax("run", new_sweep, "--out", link, "--overwrite", "--executor", "serial",
+               "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]  # the link's target is the output
+    assert link.is_symlink() and os.readlink(link) == str(real)
+    assert _keys(mcjax.load(real)) == NEW_KEYS
+    _assert_user_files(real, mine)
+    assert _staging_folders(tmp_path) == []
+
+
+def test_rule_1e_resume_removes_only_mcjaxs_own_temp_files(tmp_path, complete_run):
+    sweep, src = complete_run
+    out = _copy(src, tmp_path / "out")
+    (out / "notes").mkdir()
+    theirs = {"notes/.draft.tmp": b"draft", ".mine.tmp": b"mine",
+              "episodes/planner=dmpc/.x.tmp": b"x",
+              "episodes/planner=dmpc/.part-1.parquet.tmp": b"not mcjax's pattern"}
+    own = ["episodes/planner=dmpc/.part-1.parquet.mcjax-abc.tmp",
+           ".manifest.json.mcjax-k2j4x9.tmp"]
+    for rel, data in theirs.items():
+        (out / rel).write_bytes(data)
+    for rel in own:
+        (out / rel).write_bytes(b"half a file")
+    r = _mcjax("run", sweep, "--out", out, "--resume", "--executor", "serial", "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert {rel: (out / rel).read_bytes() if (out / rel).exists() else None
+            for rel in theirs} == theirs
+    assert [rel for rel in own if (out / rel).exists()] == []  # a killed write's leftovers
+    assert _keys(mcjax.load(out)) == OLD_KEYS
+
+
+@pytest.mark.parametrize("kind", ["symlink", "directory", "garbage"])
+def test_rule_1f_a_lock_file_mcjax_did_not_write(tmp_path, complete_run, kind):
+    sweep, src = complete_run
+    out = _copy(src, tmp_path / "out")
+    lock = out / ".mcjax.lock"
+    lock.unlink()
+    target = tmp_path / "precious.txt"
+    secret = b"SECRET-CONTENT-of-the-user 1234\n"
+    if kind == "symlink":
+        target.write_bytes(secret)
+        lock.symlink_to(target)
+    elif kind == "directory":
+        lock.mkdir()
+        (lock / "inside.txt").write_bytes(secret)
+    else:
+        lock.write_bytes(random.Random(7).randbytes(4096))
+    before = _tree(out)
+    # a relative --out: the lines' length is mcjax's, not that of pytest's tmp_path
+    r = _mcjax("run", sweep, "--out", "out", "--resume", "--executor", "serial", "--quiet",
+               cwd=tmp_path)
+    if kind == "garbage":
+        assert r.returncode == 0, r.stderr[-2000:]  # a stale lock, taken over
+        assert "stale lock" in r.stderr
+        lines = r.stderr.splitlines()
+        assert max(map(len, lines)) <= 300, max(lines, key=len)
+        assert all(c.isprintable() for ln in lines for c in ln), r.stderr
+        assert lock.is_file() and not lock.is_symlink()
+        return
+    _one_line_error(r, ".mcjax.lock")
+    assert "Traceback" not in r.stderr
+    assert secret.decode().strip() not in r.stdout + r.stderr
+    assert _tree(out) == before
+    if kind == "symlink":
+        assert lock.is_symlink() and os.readlink(lock) == str(target)
+        assert target.read_bytes() == secret
+    else:
+        assert lock.is_dir() and (lock / "inside.txt").read_bytes() == secret
+
+
+def _leftover_staging(R: Path, new_out: Path) -> Path:
+    """What an overwrite killed while building leaves beside R: its manifest and rows."""
+    st = R.parent / f".{R.name}.mcjax-new"
+    st.mkdir()
+    shutil.copy2(new_out / "manifest.json", st / "manifest.json")
+    shutil.copytree(new_out / "episodes", st / "episodes")
+    return st
+
+
+def test_rule_1g_a_leftover_staging_folder_with_a_users_file_is_refused(tmp_path, complete_run,
+                                                                        new_run):
+    _, src = complete_run
+    new_sweep, new_out = new_run
+    R = _copy(src, tmp_path / "R")
+    st = _leftover_staging(R, new_out)
+    (st / "keep.txt").write_bytes(b"the user's\n")
+    before_r, before_st = _tree(R), _tree(st)
+    r = _mcjax("run", new_sweep, "--out", R, "--overwrite", "--executor", "serial", "--quiet")
+    _one_line_error(r, repr(str(st)))
+    assert "keep.txt" in r.stderr
+    assert _tree(R) == before_r and _tree(st) == before_st
+
+
+def test_rule_1g_a_leftover_staging_folder_of_mcjax_own_files_is_noted_then_removed(
+        tmp_path, complete_run, new_run):
+    _, src = complete_run
+    new_sweep, new_out = new_run
+    R = _copy(src, tmp_path / "R")
+    st = _leftover_staging(R, new_out)
+    r = _mcjax("report", R, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert any(ln.startswith("note: ") and repr(str(st)) in ln
+               for ln in r.stdout.splitlines()), r.stdout[-2000:]
+    r = _mcjax("run", new_sweep, "--out", R, "--overwrite", "--executor", "serial", "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert any("removed" in ln and repr(str(st)) in ln for ln in r.stderr.splitlines()), \
+        r.stderr[-2000:]
+    assert _keys(mcjax.load(R)) == NEW_KEYS
+    assert not st.exists() and _staging_folders(tmp_path) == []
+
+
+# the compiled-solver cache removes only its own entries -----------------------------------
+
+
+def test_only_the_bad_entry_is_removed(cache):
+    """Rebuilding a bad entry touches its two files only: files mcjax did not write, a
+    foreign library and another problem's entry stay as they are, and nothing is left over
+    (no temporary build folder or discarded file)."""
+    other = _built(cache, "other")
+    lib = _built(cache)
+    cache.joinpath("notes.txt").write_text("mine\n")
+    cache.joinpath("foreign.so").write_bytes(b"\x7fELF not mcjax's")
+    cache.joinpath("foreign.so.sha256").write_text("also not mcjax's\n")
+    kept = {p.name: (p.stat().st_ino, p.read_bytes()) for p in cache.iterdir()
+            if not p.name.startswith("tiny-")}
+    lib.write_bytes(lib.read_bytes()[:100])
+    r = _run(cache)
+    _solves(r)
+    _warned(r, lib, "checksum file says")
+    assert {p.name: (p.stat().st_ino, p.read_bytes()) for p in cache.iterdir()
+            if not p.name.startswith("tiny-")} == kept
+    assert sorted(p.name for p in cache.iterdir()) == sorted(
+        [*kept, lib.name, lib.name + ".sha256"])
+    _verifies(lib)
+    _verifies(other)
+
+
+def test_discarding_keeps_a_good_entry_renamed_in_meanwhile(tmp_path):
+    """Between a process finding an entry bad and removing it, another process may rename a
+    good build over it: that one stays."""
+    path = tmp_path / "x.so"
+    path.write_bytes(b"bad")
+    bad = path.stat()
+    fresh = tmp_path / ".build-x.so"
+    fresh.write_bytes(b"good")
+    os.replace(fresh, path)  # the other process's rename
+    codegen._discard(path, bad)
+    assert path.read_bytes() == b"good"
+    assert [p.name for p in tmp_path.iterdir()] == ["x.so"]
+    codegen._discard(path, path.stat())  # still the file that failed: removed
+    assert not list(tmp_path.iterdir())
+    codegen._discard(path, bad)  # already gone: nothing happens
+
+
+# ===== Rule 2: Every byte read back is verified
+
+
+# episode rows and traces ------------------------------------------------------------------
+
+
+def test_10_a_truncated_part_file_is_named_and_recomputed_by_resume(tmp_path, complete_run):
+    sweep, src = complete_run
+    out = _copy(src, tmp_path / "out")
+    want = mcjax.load(out)
+    part = next((out / "episodes" / "planner=dmpc").glob("part-*.parquet"))
+    data = part.read_bytes()
+    part.write_bytes(data[: len(data) // 2])
+    r = _mcjax("report", out, timeout=60)
+    _one_line_error(r, part.name)
+    assert "--resume" in r.stderr
+    r = _mcjax("run", sweep, "--out", out, "--resume", "--executor", "serial", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "fails its checksum" in r.stderr and "recomputed" in r.stderr
+    got = mcjax.load(out)
+    cols = [c for c in want.columns if "_ms_" not in c]
+    pd.testing.assert_frame_equal(got[cols], want[cols])
+    assert list((out / "quarantine" / "episodes" / "planner=dmpc").glob("part-*"))  # not lost
+
+
+def _part(out: Path, planner="dmpc", dataset="episodes") -> Path:
+    parts = sorted((out / dataset / f"planner={planner}").glob("part-*.parquet"))
+    assert len(parts) == 1, parts
+    return parts[0]
+
+
+def _no_timing(df: pd.DataFrame) -> pd.DataFrame:
+    """Without the wall-time columns (rows: ``*_ms_*``; traces: ``t_*_ms``), the only ones a
+    recomputation changes."""
+    return df[[c for c in df.columns if "_ms_" not in c and not c.endswith("_ms")]]
+
+
+def test_rule_2a_a_flipped_bit_at_any_offset_of_a_part_is_detected(tmp_path, complete_run):
+    _, src = complete_run
+    out = _copy(src, tmp_path / "out")
+    want = mcjax.load(out)
+    part = _part(out)
+    data = part.read_bytes()
+    silent, wrong = [], []
+    fd = os.open(part, os.O_RDWR)
+    try:
+        for off in range(len(data)):
+            os.pwrite(fd, bytes([data[off] ^ (1 << off % 8)]), off)
+            try:
+                mcjax.load(out)
+                silent.append(off)
+            except Exception as e:  # noqa: BLE001 - which one is checked below
+                cls = getattr(mcjax.io, "CorruptFile", None)
+                if cls is None or not isinstance(e, cls) or str(part) not in str(e):
+                    wrong.append((off, f"{type(e).__name__}: {e}"[:200]))
+            finally:
+                os.pwrite(fd, data[off:off + 1], off)
+    finally:
+        os.close(fd)
+    assert not silent, f"{len(silent)} of {len(data)} offsets read silently (e.g. {silent[:5]})"
+    assert not wrong, f"{len(wrong)} of {len(data)} offsets: {wrong[:3]}"
+    pd.testing.assert_frame_equal(mcjax.load(out), want)  # restored
+
+
+def _silent_flip(part: Path) -> tuple[int, bytes]:
+    """An offset and flipped bytes that a reader without checksums reads as other values in
+    a column other than the keys and the wall times (found with pyarrow, not mcjax)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    data = part.read_bytes()
+    want = pq.read_table(pa.BufferReader(data)).to_pandas()
+    cols = [c for c in want.columns if "_ms_" not in c and c not in KEY]
+    for off in range(4, len(data) - 8):
+        flipped = bytearray(data)
+        flipped[off] ^= 0x01
+        try:
+            got = pq.read_table(pa.BufferReader(bytes(flipped))).to_pandas()
+        except Exception:  # noqa: BLE001 - a reader would notice this one
+            continue
+        same_keys = got[["point", "episode"]].equals(want[["point", "episode"]])
+        if list(got.columns) == list(want.columns) and same_keys and not got[cols].equals(
+                want[cols]):
+            return off, bytes(flipped)
+    pytest.fail(f"no silently readable flip in {part}")
+
+
+def test_rule_2b_resume_after_a_flipped_bit_keeps_no_invented_row(tmp_path, complete_run):
+    sweep, src = complete_run
+    out = _copy(src, tmp_path / "out")
+    want = mcjax.load(out)
+    part = _part(out)
+    off, flipped = _silent_flip(part)
+    part.write_bytes(flipped)
+    r = _mcjax("run", sweep, "--out", out, "--resume", "--executor", "serial", "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    set_aside = out / "quarantine" / "episodes" / "planner=dmpc" / part.name
+    assert set_aside.is_file() and set_aside.read_bytes() == flipped, f"offset {off}"
+    got = mcjax.load(out)
+    assert len(got) == 1 * 2 * 2  # points x planners x episodes
+    pd.testing.assert_frame_equal(_no_timing(got), _no_timing(want))
+
+
+def test_rule_2c_a_truncated_trace_part_is_named_then_recomputed(tmp_path):
+    sweep = _sweep(tmp_path, 2, planners='["dmpc", "proposed"]')
+    out = tmp_path / "out"
+    r = _mcjax("run", sweep, "--out", out, "--traces", "--executor", "serial", "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    want = mcjax.load_traces(out)
+    part = _part(out, "dmpc", "steps")
+    data = part.read_bytes()
+    part.write_bytes(data[: len(data) // 2])
+    with pytest.raises(OutputError) as e:
+        mcjax.load_traces(out)
+    assert str(part) in str(e.value)
+    r = _mcjax("run", sweep, "--out", out, "--resume", "--traces", "--executor", "serial",
+               "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    got = mcjax.load_traces(out)
+    assert _keys(got) == _expected(1, ["dmpc", "proposed"], 2)
+    pd.testing.assert_frame_equal(_no_timing(got), _no_timing(want))
+
+
+def test_rule_2d_rows_outside_the_sweep_are_set_aside_not_kept(tmp_path, complete_run):
+    sweep, src = complete_run
+    out = _copy(src, tmp_path / "out")
+    want = mcjax.load(out)
+    extra = want[want["planner"] == "dmpc"].assign(point=7).drop(columns=["planner"])
+    extra = extra.reset_index(drop=True)
+    mcjax.io._write_parquet(extra, out / "episodes" / "planner=dmpc" / "part-0000000099.parquet",
+                            {})
+    r = _mcjax("run", sweep, "--out", out, "--resume", "--executor", "serial", "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    got = mcjax.load(out)
+    pd.testing.assert_frame_equal(got, want)  # only the sweep's rows, as they were
+    q = sorted((out / "quarantine").rglob("*.parquet"))
+    assert q, "the rows outside the sweep were dropped, not set aside"
+    kept = pd.concat([pd.read_parquet(p) for p in q], ignore_index=True)
+    kept = kept[kept["point"] == 7].sort_values("episode").reset_index(drop=True)
+    pd.testing.assert_frame_equal(kept[list(extra.columns)], extra)
+
+
+# the compiled-solver cache verifies each library before loading it: a truncated, corrupted
+# or unverifiable (older-format) ``.so`` is named in a warning, removed and rebuilt, never
+# loaded -----------------------------------------------------------------------------------
+
+
+def test_a_truncated_library_is_rebuilt_not_loaded(cache):
+    lib = _built(cache)
+    data = lib.read_bytes()
+    lib.write_bytes(data[: len(data) // 2])  # in place: this process never loaded it
+    r = _run(cache)
+    _solves(r)  # no bus error: the truncated file was never loaded
+    _warned(r, lib, r"is \d+ bytes, its checksum file says \d+")
+    assert lib.stat().st_size == len(data)
+    _verifies(lib)
+
+
+def test_a_flipped_byte_is_rebuilt(cache):
+    lib = _built(cache)
+    data = bytearray(lib.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    lib.write_bytes(data)
+    r = _run(cache)
+    _solves(r)
+    _warned(r, lib, "fails its checksum")
+    _verifies(lib)
+
+
+def test_a_library_without_sidecar_is_rebuilt(cache):
+    """An entry of the older format (a .so with no sidecar) is unverified: rebuilt."""
+    lib = _built(cache)
+    lib.with_name(lib.name + ".sha256").unlink(missing_ok=True)
+    ino = lib.stat().st_ino
+    r = _run(cache)
+    _solves(r)
+    _warned(r, lib, "no checksum file")
+    assert lib.stat().st_ino != ino  # a new file, renamed in
+    _verifies(lib)
+
+
+def test_a_garbled_sidecar_is_rebuilt(cache):
+    lib = _built(cache)
+    lib.with_name(lib.name + ".sha256").write_text("not a checksum\n")
+    r = _run(cache)
+    _solves(r)
+    _warned(r, lib, "garbled checksum file")
+    _verifies(lib)
+
+
+def test_a_good_entry_is_loaded_as_it_is(cache):
+    lib = _built(cache)
+    _verifies(lib)
+    before = {p.name: p.stat().st_mtime_ns for p in cache.iterdir()}
+    r = _run(cache)
+    _solves(r)
+    assert "WARNING" not in r.stderr, r.stderr
+    assert {p.name: p.stat().st_mtime_ns for p in cache.iterdir()} == before
+
+
+def _tiny(name: str = "tiny"):
+    import casadi as ca
+
+    x, p = ca.SX.sym("x", 2), ca.SX.sym("p", 1)
+    nlp = {"x": x, "p": p, "f": (x[0] - p) ** 2 + (x[1] - 1) ** 2, "g": x[0] + x[1]}
+    return nlp, {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes"}
+
+
+def test_the_sidecar_is_in_place_before_the_library_and_cwd_is_untouched(cache, monkeypatch,
+                                                                        caplog):
+    """A build renames its sidecar into place first (a library is never there without its
+    checksum), and never changes the process's working directory."""
+    monkeypatch.setenv("MCJAX_CACHE_DIR", str(cache.parent))
+    monkeypatch.setenv("MCJAX_CODEGEN", "1")
+
+    def no_chdir(path):
+        raise AssertionError(f"os.chdir({path!r})")
+
+    renamed = []
+    replace = os.replace
+
+    def spy(src, dst):
+        renamed.append(Path(dst).name)
+        replace(src, dst)
+
+    monkeypatch.setattr(os, "chdir", no_chdir)
+    monkeypatch.setattr(os, "replace", spy)
+    nlp, opts = _tiny()
+    s = codegen.compiled_nlpsol("tiny", "ipopt", nlp, opts, {})
+    assert "interpreting" not in caplog.text
+    (lib,) = cache.glob("tiny-*.so")
+    assert renamed == [lib.name + ".sha256", lib.name]
+    _verifies(lib)
+    r = s(x0=[0, 0], p=2.0, lbg=-float("inf"), ubg=1)
+    assert r["x"].full().ravel() == pytest.approx([1.0, 0.0], abs=1e-6)
+
+
+def test_the_generated_c_file_is_generate_dependencies_one(tmp_path, monkeypatch):
+    """The C file generated without changing directory is the one CasADi's
+    generate_dependencies writes into the working directory."""
+    import casadi as ca
+
+    nlp, opts = _tiny()
+    solver = ca.nlpsol("tiny", "ipopt", nlp, opts)
+    (tmp_path / "build").mkdir()
+    c = codegen._generate(solver, "tiny", tmp_path / "build")
+    assert c == tmp_path / "build" / "tiny.c"
+    monkeypatch.chdir(tmp_path)
+    solver.generate_dependencies("tiny.c", {"with_header": False})
+    assert c.read_bytes() == (tmp_path / "tiny.c").read_bytes()
+
+
+# ===== Rule 3: A run is complete only when every expected row is there and was computed
+# by the recorded inputs
+
+
+# inputs -----------------------------------------------------------------------------------
 
 
 def test_4_resume_refuses_a_changed_input_file(tmp_path):
@@ -239,7 +917,7 @@ def test_4_resume_refuses_a_changed_input_file(tmp_path):
     assert _tree(out / "episodes") == before
 
 
-# 5 ------------------------------------------------------------------------------------
+# seeds ------------------------------------------------------------------------------------
 
 
 def _traffic_of(out: Path) -> pd.DataFrame:
@@ -293,7 +971,386 @@ def test_5_contradicting_seeds_are_an_error(tmp_path):
     _one_line_error(r, "contradicts base run.seed")
 
 
-# 6 ------------------------------------------------------------------------------------
+# output options, dependency versions ------------------------------------------------------
+
+
+def test_rule_3a_resume_with_traces_after_a_run_without(tmp_path, complete_run):
+    sweep, src = complete_run
+    out = _copy(src, tmp_path / "out")
+    before = _tree(out)
+    r = _mcjax("run", sweep, "--out", out, "--resume", "--traces", "--executor", "serial",
+               "--quiet")
+    _one_line_error(r, "--traces")
+    assert _tree(out) == before
+
+
+def test_rule_3b_resume_with_another_dependency_version(tmp_path, complete_run):
+    sweep, src = complete_run
+    out = _copy(src, tmp_path / "out")
+    m = _manifest(out)
+    assert m["numpy"]
+    m["numpy"] = "0.0.1.other"
+    (out / "manifest.json").write_text(json.dumps(m, indent=2))
+    before = _tree(out)
+    r = _mcjax("run", sweep, "--out", out, "--resume", "--executor", "serial", "--quiet")
+    _one_line_error(r, "numpy")
+    assert _tree(out) == before  # the manifest too
+
+
+# dying workers, a worker running other code -----------------------------------------------
+
+
+def _dying(monkeypatch, which):
+    """Make the worker of every task ``which(task)`` selects SIGKILL itself."""
+    import mcjax.study
+
+    orig = mcjax.study._tasks
+
+    def tasks(*args, **kwargs):
+        for t in orig(*args, **kwargs):
+            yield dataclasses.replace(t, die=True) if which(t) else t
+
+    monkeypatch.setattr(mcjax.study, "_tasks", tasks)
+
+
+def _incomplete(run) -> str:
+    """``run()`` must raise mcjax.study.IncompleteRun (looked up after the run: an older
+    mcjax without it fails here, not at collection); its message."""
+    import mcjax.study
+
+    try:
+        run()
+    except Exception as e:  # noqa: BLE001 - its class is checked
+        cls = getattr(mcjax.study, "IncompleteRun", None)
+        assert cls is not None and isinstance(e, cls), f"{type(e).__name__}: {e}"
+        assert isinstance(e, OutputError)
+        return str(e)
+    pytest.fail("the run ended as if complete")
+
+
+def test_rule_3c_all_workers_dying_is_no_complete_run(tmp_path, monkeypatch):
+    from mcjax.study import run_study
+    from mcjax.sweep import load_sweep
+
+    _dying(monkeypatch, lambda t: True)
+    out = tmp_path / "out"
+    sweep = load_sweep(_sweep(tmp_path, 1))
+    _incomplete(lambda: run_study(sweep, out, executor="process", workers=1, quiet=True))
+    if (out / "manifest.json").exists():
+        assert _manifest(out)["status"] != "complete"
+    assert not list(out.glob("episodes/*/part-*.parquet"))  # no row at all
+
+
+def test_rule_3c_one_worker_death_is_an_incomplete_run_that_resume_completes(tmp_path,
+                                                                            monkeypatch):
+    from mcjax.study import run_study
+    from mcjax.sweep import load_sweep
+
+    _dying(monkeypatch, lambda t: t.episode == 1)
+    out = tmp_path / "out"
+    path = _sweep(tmp_path, 3)
+    msg = _incomplete(lambda: run_study(load_sweep(path), out, executor="process", workers=1,
+                                        quiet=True))
+    assert "1 of 3" in msg, msg
+    m = _manifest(out)
+    assert m["status"] == "incomplete"
+    infra = m["infrastructure_failures"]
+    assert len(infra) == 1 and "episode 1" in infra[0] and "died" in infra[0], infra
+    df = mcjax.load(out)
+    assert _keys(df) == {(0, "dmpc", 0), (0, "dmpc", 2)}  # no row for the lost episode
+    assert not df["failed"].any(), df[["episode", "error"]]  # no planner failure either
+    r = _mcjax("report", out, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    note = r.stdout.splitlines()[0]
+    assert note.startswith("note: ") and "infrastructure" in note and "episode 1" in note, note
+    monkeypatch.undo()
+    df = run_study(load_sweep(path), out, executor="serial", resume=True, quiet=True)
+    assert _keys(df) == _expected(1, ["dmpc"], 3) and _keys(mcjax.load(out)) == _keys(df)
+    assert _manifest(out)["status"] == "complete"
+
+
+def test_rule_3c_a_worker_death_noticed_while_a_result_is_handled(tmp_path):
+    """The pool learns of the death between two results (the main process busy with the
+    first one, e.g. writing a part): the next submission meets a broken pool. The outcome
+    must be the same as for a death noticed while waiting: the others' rows, and the lost
+    episode an infrastructure failure."""
+    import multiprocessing
+
+    from mcjax.config import Config, config_hash, to_dict
+    from mcjax.executors import ProcessExecutor
+    from mcjax.traffic.phase import episode_slice, traffic_batch
+
+    cfg = Config().replace(**{"scenario.steps": 4})
+    from mcjax.contracts import Task
+
+    tr = episode_slice(traffic_batch(cfg, [0], ["zero"]), 0)
+    tasks = [Task(planner="dmpc", cfg_key=config_hash(cfg), cfg=to_dict(cfg), traffic=tr,
+                  point=0, episode=i, die=(i == 1)) for i in range(3)]
+    got = []
+    ex = ProcessExecutor(1)
+
+    def on_result(res):
+        got.append(res)
+        if len(got) == 1:  # episode 1's worker dies meanwhile: wait until the pool knows
+            _wait_until(lambda: not multiprocessing.active_children()
+                        and getattr(ex._pool, "_broken", True), 120,
+                        "the pool to notice its dead worker")
+
+    try:
+        ex.run(tasks, on_result)
+    finally:
+        ex.close(kill=True)
+    rows = sorted(r.episode for r in got if r.row is not None)
+    lost = [r for r in got if r.infra is not None]
+    assert rows == [0, 2] and not any(r.row["failed"] for r in got if r.row), got
+    assert len(lost) == 1 and lost[0].episode == 1 and "died" in lost[0].infra
+
+
+def test_rule_3d_a_worker_running_other_code_contributes_no_row(tmp_path):
+    pytest.importorskip("distributed")
+    from dask.distributed import Client, LocalCluster
+
+    from mcjax.study import run_study
+    from mcjax.sweep import load_sweep
+
+    out = tmp_path / "out"
+    sweep = load_sweep(_sweep(tmp_path, 2))
+    cluster = LocalCluster(n_workers=1, processes=True, threads_per_worker=1,
+                           dashboard_address=None)
+    try:
+        with Client(cluster) as client:
+            client.run(lambda: setattr(__import__("mcjax.executors").executors,
+                                       "worker_fingerprint", lambda: "other"))
+            fps = client.run(lambda: __import__("mcjax.executors").executors
+                             .worker_fingerprint())
+            assert list(fps.values()) == ["other"], fps
+        _incomplete(lambda: run_study(sweep, out, executor="dask",
+                                      scheduler=cluster.scheduler_address, quiet=True))
+    finally:
+        cluster.close()
+    if (out / "manifest.json").exists():
+        assert _manifest(out)["status"] != "complete"
+    assert not list(out.glob("episodes/*/part-*.parquet"))  # none of its rows
+
+
+# ===== Rule 4: User code cannot corrupt the dataset
+
+
+# a user metric's name is refused at load when it is a column already ----------------------
+
+
+@pytest.mark.parametrize("name", ["episode", "success", "planner"])
+def test_a_user_metric_named_like_a_key_or_built_in_column_is_refused_at_load(tmp_path, name):
+    _module(tmp_path, "sl_named", f"""
+        def {name}(log, cfg):
+            return 1.0
+    """)
+    sweep = _sweep(tmp_path, 1, extra=f'metrics = ["sl_named:{name}"]')
+    r = _mcjax("run", sweep, "--out", tmp_path / "o", "--executor", "serial", "--quiet",
+               env={"PYTHONPATH": str(tmp_path)})
+    _one_line_error(r, f"metrics = 'sl_named:{name}'")
+    assert repr(name) in r.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_user_metric_names_refused_at_load_bookkeeping_swept_built_in_and_twice(
+        tmp_path, isolated):
+    from mcjax import metrics
+    from mcjax.sweep import load_sweep
+
+    _module(tmp_path, "sl_load", """
+        from mcjax.metrics import register_metric
+
+        def failed(log, cfg):
+            return 1.0
+
+        def init_draws(log, cfg):
+            return 1.0
+
+        def outcome(log, cfg):          # a built-in metric's registry name
+            return {"mine": 1.0}
+
+        def f(log, cfg):
+            return 1.0
+
+        @register_metric("decision.d_min_m")  # a swept parameter's column
+        def d_min(log, cfg):
+            return 1.0
+    """)
+    _module(tmp_path, "sl_other", """
+        def f(log, cfg):
+            return 2.0
+    """)
+    _module(tmp_path, "sl_registers_builtin", """
+        from mcjax.metrics import register_metric
+
+        @register_metric("motion")
+        def motion(log, cfg):
+            return 0.0
+    """)
+    sys.path.insert(0, str(tmp_path))  # (as PYTHONPATH would: independent of import_paths)
+    builtin = {n: metrics._REGISTRY[n] for n in ("outcome", "motion")}
+    grid = '[grid]\n"decision.d_min_m" = [0.5, 1.0]\n'
+    cases = {
+        '["sl_load:failed"]': "'failed'",
+        '["sl_load:init_draws"]': "'init_draws'",
+        '["sl_load:outcome"]': "'outcome'",
+        '["sl_load:d_min"]': "'decision.d_min_m'",
+        '["sl_load:f", "sl_other:f"]': "'sl_other:f'",
+        '["sl_load:f", "sl_load:f"]': "listed twice",
+        '["sl_registers_builtin:motion"]': "'motion'",
+    }
+    for i, (spec, needle) in enumerate(cases.items()):
+        sweep = _sweep(tmp_path, 1, name=f"s{i}", extra=f"metrics = {spec}", base=grid)
+        with pytest.raises(ConfigError) as e:
+            load_sweep(sweep)
+        msg = str(e.value)
+        assert msg.startswith("metrics = ") and "\n" not in msg and needle in msg, (spec, msg)
+    # refusing did not replace the built-ins in this process's registry
+    assert {n: metrics._REGISTRY[n] for n in builtin} == builtin
+
+
+# columns returned at run time -------------------------------------------------------------
+
+
+def _log(n_svs=2, k=4):
+    cfg = Config()
+    ev = np.tile(np.asarray(cfg.scenario.ev_init, float), (k + 1, 1))
+    ev[:, 0] += 30.0 * 0.25 * np.arange(k + 1)
+    sv_x = 700.0 + 40.0 * np.arange(n_svs)[None, :] + 7.5 * np.arange(k + 1)[:, None]
+    return cfg, mcjax.metrics.EpisodeLog(0.25, ev, sv_x, np.full_like(sv_x, 30.0),
+                                         np.full_like(sv_x, 6.0), {})
+
+
+def test_a_returned_column_that_is_taken_raises_a_metric_error(isolated):
+    from mcjax.metrics import MetricError, compute_metrics, register_metric
+
+    cfg, log = _log()
+    cases = {
+        "sl_success": ({"success": True}, "'success'"),
+        "sl_planner": ({"planner": "rmpc"}, "'planner'"),
+        "sl_bookkeeping": ({"init_draws": 9}, "'init_draws'"),
+        "sl_per_sv": ({"min_d_sv7": 0.0}, "'min_d_sv7'"),  # a built-in's, with 8 SVs
+        "sl_swept": ({"decision.d_min_m": 1.0}, "'decision.d_min_m'"),
+        "sl_not_a_name": ({3: 1.0}, "3"),
+    }
+    for name, (value, needle) in cases.items():
+        register_metric(name, lambda log, cfg, v=value: v)
+        for names in (None, (name,)):  # every metric, or this one alone
+            with pytest.raises(MetricError) as e:
+                compute_metrics(log, cfg, names)
+            assert f"metric {name!r}" in str(e.value) and needle in str(e.value), str(e.value)
+        mcjax.metrics._REGISTRY.pop(name)
+    register_metric("sl_first", lambda log, cfg: {"sl_col": 1.0})
+    register_metric("sl_second", lambda log, cfg: {"sl_col": 2.0})
+    with pytest.raises(MetricError, match="'sl_second'.*'sl_col'.*'sl_first'"):
+        compute_metrics(log, cfg, ("sl_first", "sl_second"))
+    assert issubclass(MetricError, ValueError)
+
+
+def test_built_in_columns_are_derived_from_the_built_ins_and_match_compute_metrics():
+    from mcjax import io
+    from mcjax.executors import failure_row
+    from mcjax.metrics import (
+        BOOKKEEPING_COLUMNS,
+        BUILTIN,
+        KEY_COLUMNS,
+        builtin_columns,
+        column_clash,
+        compute_metrics,
+    )
+
+    for n_svs in (1, 3):
+        cfg, log = _log(n_svs)
+        got = compute_metrics(log, cfg, BUILTIN)
+        assert set(got) == set(builtin_columns(n_svs))
+        assert all(column_clash(c) for c in got)
+    assert list(KEY_COLUMNS) == io.KEY
+    from types import SimpleNamespace
+
+    row = failure_row(SimpleNamespace(point=0, planner="dmpc", episode=0), "x")
+    assert set(row) <= set(KEY_COLUMNS) | set(BOOKKEEPING_COLUMNS)
+    assert column_clash("my_own_column") is None
+
+
+def test_a_run_time_collision_is_a_failure_row_whose_error_starts_with_metric(tmp_path,
+                                                                              isolated):
+    """run_task catches every exception (one episode's crash is its failure row); a metric
+    error is recognisable there by the prefix ``metric: `` (the main process may abort)."""
+    from mcjax.config import config_hash, to_dict
+    from mcjax.executors import run_task
+
+    _module(tmp_path, "sl_collide", """
+        def planner_dict(log, cfg):
+            return {"planner": "rmpc"}
+    """)
+    cfg = Config().replace(**{"scenario.steps": 3})
+    k, s, n = 3, 2, cfg.scenario.horizon
+    x = np.array([[812.5, 772.5]] * (k + 1)) + 7.5 * np.arange(k + 1)[:, None]
+    occ = np.zeros((k, s, n + 1, 2))
+    occ[..., 0] = x[:-1, :, None] + 7.5 * np.arange(n + 1) - 4.3
+    occ[..., 1] = occ[..., 0] + 8.6
+    from mcjax.contracts import EpisodeTraffic, Task
+
+    traffic = EpisodeTraffic(sv_x=x, sv_v=np.full((k + 1, s), 30.0), sv_a=np.zeros((k, s)),
+                             acc_bounds=np.zeros((k, s, 2)),
+                             ev_init=np.array(cfg.scenario.ev_init), init_draws=1,
+                             init_ok=True, occupancy={"zero": occ})
+    task = Task(point=0, planner="dmpc", episode=0, cfg_key=config_hash(cfg), cfg=to_dict(cfg),
+                user_metrics=("sl_collide:planner_dict",),
+                import_paths=(str(tmp_path),),  # the sweep file's folder, as study.py sends it
+                traffic=traffic)
+    res = run_task(task)
+    # no row: a broken row contract stops the run (fatal), it is never a planner failure
+    assert res.row is None and res.planner == "dmpc", res
+    assert res.fatal.startswith("metric: "), res.fatal
+    assert "'planner_dict'" in res.fatal and "'planner'" in res.fatal, res.fatal
+    assert "\n" not in res.fatal
+
+
+@pytest.mark.parametrize("value", ["rmpc", "a/../../../escaped"])
+def test_a_metric_returning_a_planner_column_files_nothing_elsewhere(tmp_path, value):
+    _module(tmp_path, "sl_partition", f"""
+        def where(log, cfg):
+            return {{"planner": {value!r}}}
+    """)
+    sweep = _sweep(tmp_path, 2, extra='metrics = ["sl_partition:where"]')
+    before = {p.name for p in tmp_path.iterdir()}
+    r = _mcjax("run", sweep, "--out", tmp_path / "o", "--executor", "serial", "--quiet",
+               env={"PYTHONPATH": str(tmp_path)})
+    assert {p.name for p in tmp_path.iterdir()} - before <= {"o", "__pycache__"}, r.stderr
+    episodes = tmp_path / "o" / "episodes"
+    if episodes.exists():  # rows, if any were written, are dmpc's own failure rows
+        assert {p.name for p in episodes.iterdir()} <= {"planner=dmpc"}
+        df = mcjax.load(tmp_path / "o")
+        assert set(df["planner"]) <= {"dmpc"}
+        assert df["failed"].all() and df["error"].str.startswith("metric: ").all()
+
+
+# planner names are safe path components ---------------------------------------------------
+
+
+def test_a_planner_name_that_is_not_a_safe_path_component_is_refused():
+    from mcjax.planners import PlannerSpec, planner_names, register_planner
+
+    def build(cfg, n_svs):
+        raise AssertionError("never built")
+
+    for bad in ["../evil", "a/b", ".hidden", "..", "", "-x", "a b", "x" * 65, "a\\b", "é"]:
+        with pytest.raises(ValueError) as e:
+            register_planner(PlannerSpec(name=bad, build=build))
+        assert repr(bad) in str(e.value) and "\n" not in str(e.value)
+        assert bad not in planner_names()
+    for name in ("proposed", "dmpc", "rmpc", "ia-bmpc"):
+        assert name in planner_names()
+    PlannerSpec(name="my_planner-2.v1", build=build)  # a safe name is accepted
+    PlannerSpec(name="x" * 64, build=build)
+
+
+# ===== Rule 5: Every failure is one line that says what to do
+
+
+# episode indices --------------------------------------------------------------------------
 
 
 def test_6_episode_indices_beyond_uint32_are_rejected(tmp_path):
@@ -311,19 +1368,413 @@ def test_6_episode_indices_beyond_uint32_are_rejected(tmp_path):
     assert not np.array_equal(top.sv_a, zero.sv_a)
 
 
-# 7 ------------------------------------------------------------------------------------
+# absurd values, time limits ---------------------------------------------------------------
 
 
-def _wait_until(cond, timeout: float, what):
-    """Poll ``cond()`` until it returns something true (returned); at the deadline, fail
-    saying what did not happen (``what``: a text, or a function giving it then). No fixed
-    delays: a loaded machine only makes it slower."""
-    deadline = time.monotonic() + timeout
-    while not (value := cond()):
-        if time.monotonic() > deadline:
-            pytest.fail(f"not within {timeout:g} s: {what() if callable(what) else what}")
-        time.sleep(0.02)
-    return value
+def test_8_absurd_accelerations_in_a_distribution_are_rejected(tmp_path):
+    csv = tmp_path / "huge.csv"
+    csv.write_text("xi,cdf\n-1e308,0.1\n0,0.5\n1e308,1.0\n")
+    r = _mcjax("run", _sweep(tmp_path, base=f'distribution.path = "{csv}"\n'), "--out",
+               tmp_path / "o", timeout=60)
+    _one_line_error(r, "physically meaningful")
+    assert not (tmp_path / "o").exists()
+
+
+def test_8_absurd_positions_in_a_replay_are_rejected(tmp_path):
+    f = tmp_path / "rec.csv"
+    pd.DataFrame([{"t": 0.25 * k, "sv": s, "x": 1e300 if k == 2 else 800.0 + 7.5 * k - 40 * s,
+                   "v": 30.0} for k in range(4) for s in (0, 1)]).to_csv(f, index=False)
+    r = _mcjax("episode", "--replay", f, timeout=60)
+    _one_line_error(r, "x at row")
+
+
+def test_8_an_episode_past_its_time_limit_is_recorded_as_failed(tmp_path):
+    out = tmp_path / "out"
+    r = _mcjax("run", _sweep(tmp_path, 2, base="run.episode_timeout_s = 1e-6\n"), "--out", out,
+               "--executor", "serial", "--quiet")
+    assert r.returncode == 0, r.stderr
+    df = mcjax.load(out)
+    assert df["failed"].all() and df["error"].str.startswith("episode_timeout").all()
+
+
+def test_8_a_solver_call_that_never_returns_ends_its_worker_not_the_sweep():
+    from mcjax.config import config_hash, to_dict
+    from mcjax.executors import ProcessExecutor
+    from mcjax.traffic.phase import episode_slice
+
+    cfg = Config().replace(**{"scenario.steps": 4, "run.episode_timeout_s": 1.0})
+    from mcjax.contracts import Task
+
+    tr = episode_slice(traffic_batch(cfg, [0], ["zero"]), 0)
+    tasks = [Task(planner="dmpc", cfg_key=config_hash(cfg), cfg=to_dict(cfg), traffic=tr,
+                  point=0, episode=i, hang_s=(600 if i == 1 else 0)) for i in range(4)]
+    got = []
+    os.environ["MCJAX_TIMEOUT_GRACE_S"] = "1"
+    try:
+        ex = ProcessExecutor(2)
+        t0 = time.monotonic()
+        try:
+            ex.run(tasks, lambda r: got.append(r.row))
+        finally:
+            ex.close()
+    finally:
+        del os.environ["MCJAX_TIMEOUT_GRACE_S"]
+    assert time.monotonic() - t0 < 120
+    rows = {r["episode"]: r for r in got}
+    assert sorted(rows) == [0, 1, 2, 3]
+    assert rows[1]["failed"] and rows[1]["error"].startswith("episode_timeout")
+    assert not any(rows[e]["failed"] for e in (0, 2, 3))
+
+
+# bad fields, distribution files and sweeps ------------------------------------------------
+
+
+@pytest.mark.parametrize("key,value,needle", [
+    ("nmpc.y_max_m", "nan", "nmpc.y_max_m = nan: must be finite"),
+    ("nmpc.lane_margin_m", "nan", "nmpc.lane_margin_m = nan"),
+    ("nmpc.v_bounds_mps", "[0, inf]", "nmpc.v_bounds_mps"),
+    ("nmpc.a_bounds_mps2", "[-inf, 2.5]", "nmpc.a_bounds_mps2"),
+    ("nmpc.linear_solver", "spooky", "nmpc.linear_solver = 'spooky'"),
+    ("nmpc.horizon", "21", "nmpc.horizon = 21: must be <= scenario.horizon"),
+    ("decision.d_min_m", "inf", "decision.d_min_m"),
+    ("scenario.sv_x0_m", "[800.0, 799.0]", "scenario.sv_x0_m"),
+])
+def test_9_bad_fields_are_one_line_errors(key, value, needle):
+    r = _mcjax("config", "--set", f"{key}={value}", timeout=60)
+    _one_line_error(r, needle)
+
+
+@pytest.mark.parametrize("rows,needle", [
+    ("xi,cdf\n-1,0.1\n0,0.3\n1,0.5\n", "must reach 1"),
+    ("xi,cdf\n-1,0.1,7\n0,0.5\n1,1.0\n", "has 3 cells"),
+])
+def test_9_bad_distribution_files_are_one_line_errors(tmp_path, rows, needle):
+    csv = tmp_path / "d.csv"
+    csv.write_text(rows)
+    r = _mcjax("run", _sweep(tmp_path, base=f'distribution.path = "{csv}"\n'), "--out",
+               tmp_path / "o", timeout=60)
+    _one_line_error(r, needle)
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("extra,needle", [
+    ('planners = ["dmpc", "dmpc"]', "listed twice"),
+    ('[grid]\n"decision.d_min_m" = [0.5]\n[zip]\n"decision.d_min_m" = [1.0]',
+     "swept in both grid and zip"),
+])
+def test_9_bad_sweeps_are_one_line_errors(tmp_path, extra, needle):
+    p = tmp_path / "s.toml"
+    text = f"episodes = 1\n{extra}\n" if extra.startswith("planners") else \
+        f'planners = ["dmpc"]\nepisodes = 1\n{extra}\n'
+    p.write_text(text)
+    r = _mcjax("run", p, "--out", tmp_path / "o", timeout=60)
+    _one_line_error(r, needle)
+
+
+# bad files, unwritable targets, an unreachable scheduler ----------------------------------
+
+
+def test_10_binary_toml_and_huge_seeds_are_one_line_errors(tmp_path):
+    p = tmp_path / "bin.toml"
+    p.write_bytes(bytes(range(256)) * 4)
+    _one_line_error(_mcjax("run", p, "--out", tmp_path / "o", timeout=60), "not a UTF-8")
+    _one_line_error(_mcjax("config", "--set", f"run.seed={2**64}", timeout=60), "run.seed")
+    _one_line_error(_mcjax("episode", "--seed", 2**64, timeout=60), "--seed")
+
+
+@pytest.mark.parametrize("sv,needle", [(float("nan"), "sv at row"), ("left", "sv at row")])
+def test_10_bad_replay_sv_column(tmp_path, sv, needle):
+    f = tmp_path / "rec.csv"
+    rows = [{"t": 0.25 * k, "sv": s, "x": 800.0 + 7.5 * k - 40 * s, "v": 30.0}
+            for k in range(4) for s in (0, 1)]
+    rows[3]["sv"] = sv
+    pd.DataFrame(rows).to_csv(f, index=False)
+    _one_line_error(_mcjax("episode", "--replay", f, timeout=60), needle)
+
+
+@pytest.mark.parametrize("opt", ["--trace-out", "--plot"])
+def test_10_an_unwritable_target_fails_before_computing(tmp_path, opt):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    target = blocker / ("t.csv" if opt == "--trace-out" else "p.png")  # a file is no dir
+    t0 = time.monotonic()
+    r = _mcjax("episode", opt, target, "--set", "scenario.steps=30", timeout=60)
+    _one_line_error(r, "not writable")
+    r2 = _mcjax("episode", opt, Path("/proc/mcjax-no") / target.name, timeout=60)
+    _one_line_error(r2, "not writable")  # read-only even for root
+    assert time.monotonic() - t0 < 60
+
+
+def test_10_an_unwritable_overwrite_target_fails_before_computing(tmp_path):
+    r = _mcjax("run", _sweep(tmp_path), "--out", "/proc/mcjax-no/out", "--overwrite",
+               timeout=60)
+    _one_line_error(r, "not writable")
+
+
+def test_10_an_unreachable_scheduler_leaves_no_manifest(tmp_path):
+    pytest.importorskip("distributed")
+    out = tmp_path / "out"
+    t0 = time.monotonic()
+    r = _mcjax("run", _sweep(tmp_path), "--out", out, "--scheduler",
+               f"tcp://127.0.0.1:{_free_port()}", timeout=120)
+    _one_line_error(r, "no Dask scheduler answered")
+    assert time.monotonic() - t0 < 60
+    assert not out.exists()
+
+
+# reports of unfinished runs ---------------------------------------------------------------
+
+
+def test_11_report_says_when_a_run_is_unfinished(tmp_path, complete_run):
+    _, src = complete_run
+    out = _copy(src, tmp_path / "out")
+    m = json.loads((out / "manifest.json").read_text())
+    m["status"] = "interrupted"
+    (out / "manifest.json").write_text(json.dumps(m))
+    r = _mcjax("report", out, timeout=60)
+    assert r.returncode == 0
+    first = r.stdout.splitlines()[0]
+    assert first.startswith("note: this run is not complete") and "4 of 4" in first
+
+
+def test_11_compare_with_an_unknown_planner_is_an_error(complete_run):
+    _, out = complete_run
+    _one_line_error(_mcjax("report", out, "--compare", "proposed", "teleport", timeout=60),
+                    "--compare 'teleport'")
+    r = _mcjax("report", out, "--compare", "proposed", "dmpc", timeout=60)
+    assert r.returncode == 0 and "proposed - dmpc" in r.stdout
+
+
+# a full disk, a manifest of the wrong types, report before the first row, resume of nothing,
+# a killed Dask scheduler ------------------------------------------------------------------
+
+
+def _mcjax_with_file_size_limit(n: int, *args, env=None):
+    """The command line with RLIMIT_FSIZE = ``n`` and SIGXFSZ ignored (a write past the limit
+    fails with EFBIG, as on a full disk). Set by a small launcher that then execs the
+    command line, rather than by preexec_fn: this test process runs JAX's threads, and
+    preexec_fn forks it (CPython warns of a likely deadlock); both settings survive exec."""
+    launcher = ("import os, resource, signal, sys; "
+                "signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+                f"resource.setrlimit(resource.RLIMIT_FSIZE, ({n}, {n})); "
+                "os.execv(sys.executable, [sys.executable, '-m', 'mcjax.cli', *sys.argv[1:]])")
+    return subprocess.run([sys.executable, "-c", launcher, *map(str, args)],
+                          capture_output=True, text=True, timeout=300,
+                          env={**os.environ, **(env or {})})
+
+
+@pytest.mark.parametrize("what", ["manifest", "part"])
+def test_rule_5a_a_full_disk_is_one_line(tmp_path, complete_run, what):
+    """A file-size limit between the sizes of the files the run writes: below the manifest's
+    (nothing can be written), or between the manifest's and the first part's."""
+    sweep, src = complete_run
+    manifest = (src / "manifest.json").stat().st_size
+    part = min(p.stat().st_size for p in src.glob("episodes/*/part-*.parquet"))
+    assert 2 * manifest < part
+    n = manifest // 2 if what == "manifest" else (manifest + part) // 2
+    out = tmp_path / "out"
+    r = _mcjax_with_file_size_limit(n, "run", sweep, "--out", out, "--executor", "serial",
+                                    "--quiet", env={"MCJAX_CACHE_DIR": "off",
+                                                    "MCJAX_CODEGEN": "0",
+                                                    "PYTHONDONTWRITEBYTECODE": "1"})
+    _one_line_error(r, "--out")
+    assert "Traceback" not in r.stderr
+    if (out / "manifest.json").exists():
+        assert _manifest(out)["status"] != "running"
+
+
+@pytest.mark.parametrize("field,value", [("counts", "x"), ("sweep", 3)])
+def test_rule_5b_a_manifest_with_wrong_types_is_one_line(tmp_path, complete_run, field, value):
+    sweep, src = complete_run
+    out = _copy(src, tmp_path / "out")
+    m = _manifest(out)
+    m[field] = value
+    (out / "manifest.json").write_text(json.dumps(m, indent=2))
+    before = _tree(out)
+    for args in (("report", out), ("run", sweep, "--out", out, "--resume", "--executor",
+                                   "serial", "--quiet")):
+        r = _mcjax(*args, timeout=120)
+        _one_line_error(r, f"{field} = ")
+        assert "restore manifest.json" in r.stderr or "another --out" in r.stderr, r.stderr
+    assert _tree(out) == before
+
+
+def test_rule_5c_report_before_the_first_row(tmp_path, complete_run):
+    _, src = complete_run
+    out = tmp_path / "out"
+    out.mkdir()
+    m = _manifest(src)
+    m.update(status="running", counts={"total": 4, "done_before": 0})
+    (out / "manifest.json").write_text(json.dumps(m, indent=2))
+    r = _mcjax("report", out, timeout=120)
+    _one_line_error(r, "no episode rows yet")
+    assert "--resume" in r.stderr
+
+
+@pytest.mark.parametrize("kind", ["missing", "empty"])
+def test_rule_5d_resume_of_nothing(tmp_path, kind):
+    out = tmp_path / "out"
+    if kind == "empty":
+        out.mkdir()
+    r = _mcjax("run", _sweep(tmp_path, 1), "--out", out, "--resume", "--executor", "serial",
+               "--quiet")
+    _one_line_error(r, "nothing to resume")
+    if kind == "missing":
+        assert not out.exists()
+    else:
+        assert list(out.iterdir()) == []
+
+
+def _stop(p: subprocess.Popen) -> None:
+    if p.poll() is None:
+        p.terminate()
+        try:
+            p.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def test_rule_5e_a_killed_dask_scheduler_is_one_line(tmp_path):
+    pytest.importorskip("distributed")
+    dask = Path(sys.executable).with_name("dask")
+    if not dask.exists():
+        pytest.skip("no dask command line")
+    port = _free_port()
+    addr = f"tcp://127.0.0.1:{port}"
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    sched = subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port",
+                              str(port), "--no-dashboard"], **quiet)
+    worker = None
+    run = None
+    try:
+        worker = subprocess.Popen([str(dask), "worker", addr, "--nworkers", "1", "--nthreads",
+                                   "1", "--no-dashboard", "--death-timeout", "60"], **quiet)
+        out = tmp_path / "out"
+        run = _popen("run", _sweep(tmp_path, 2000), "--out", out, "--scheduler", addr,
+                     "--quiet")
+        _wait_until(lambda: run.poll() is not None
+                    or list(out.glob("episodes/planner=*/part-*.parquet")), 240,
+                    "a first part file")
+        assert run.poll() is None, run.communicate()[1][-2000:]
+        sched.kill()
+        sched.wait()
+        _, err = run.communicate(timeout=120)
+        assert run.returncode != 0
+        lines = err.strip().splitlines()
+        assert "Traceback" not in err, err[-3000:]
+        assert len(lines) == 1 and lines[0].startswith("mcjax: error: "), err[-3000:]
+        assert "--resume" in lines[0]
+        assert _manifest(out)["status"] == "interrupted" and len(mcjax.load(out)) > 0
+    finally:
+        for p in (run, worker, sched):
+            if p is not None:
+                _stop(p)
+
+
+# an empty sweep file ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("text", ["", "# only comments\n\n   \n# and blanks\n"])
+def test_an_empty_sweep_file_is_refused(tmp_path, text):
+    sweep = tmp_path / "empty.toml"
+    sweep.write_text(text)
+    r = _mcjax("run", sweep, "--out", tmp_path / "o", "--executor", "serial", "--quiet",
+               "--episodes", "1", "--set", "scenario.steps=2")
+    _one_line_error(r, "empty")
+    assert "planners" in r.stderr and "episodes" in r.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_non_empty_sweep_file_without_planners_keeps_the_default(tmp_path, isolated):
+    from mcjax.sweep import load_sweep
+
+    p = tmp_path / "noplanners.toml"
+    p.write_text("episodes = 1\n")
+    assert load_sweep(p).planners == ("proposed", "dmpc", "rmpc")
+    with pytest.raises(ConfigError, match="empty"):  # but an empty one is refused
+        (tmp_path / "e.toml").write_text("\n")
+        load_sweep(tmp_path / "e.toml")
+
+
+# repeated grid values, repeated zip combinations ------------------------------------------
+
+
+def test_a_repeated_grid_value_is_refused_on_the_command_line(tmp_path):
+    sweep = _sweep(tmp_path, 1, base='[grid]\n"decision.d_min_m" = [0.5, 0.5]\n')
+    r = _mcjax("run", sweep, "--out", tmp_path / "o", "--executor", "serial", "--quiet")
+    _one_line_error(r, "grid.decision.d_min_m = [0.5, 0.5]")
+    assert "0.5 is listed twice" in r.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_repeated_grid_values_and_zip_combinations_are_refused(isolated):
+    from mcjax.sweep import from_data
+
+    base = {"planners": ["dmpc"], "episodes": 1}
+    win = "traffic.lead_acc_window_mps2"
+    with pytest.raises(ConfigError, match=r"^grid\.traffic\.lead_acc_window_mps2 = .*"
+                                          r"\[0\.9, 1\.05\] is listed twice"):
+        from_data({**base, "grid": {win: [[0.9, 1.05], [0.4, 0.6], [0.9, 1.05]]}})
+    with pytest.raises(ConfigError, match=r"^zip = .*listed twice.*positions 0 and 1"):
+        from_data({**base, "zip": {"decision.d_min_m": [0.5, 0.5],
+                                   win: [[0.9, 1.05], [0.9, 1.05]]}})
+    # a value repeated within one zip list is a different combination: allowed
+    sw = from_data({**base, "zip": {"decision.d_min_m": [0.5, 0.5],
+                                    win: [[0.9, 1.05], [0.4, 0.6]]}})
+    assert len(sw.points()) == 2
+
+
+# a metric module beside the sweep file ----------------------------------------------------
+
+
+@pytest.mark.parametrize("executor", [("--executor", "serial"), ("--workers", "1")])
+def test_a_metric_module_beside_the_sweep_file_needs_no_pythonpath(tmp_path, executor):
+    study = tmp_path / "study"
+    study.mkdir()
+    _module(study, "sl_beside", """
+        def final_y(log, cfg):
+            return float(log.ev[-1, 1])
+    """)
+    sweep = _sweep(study, 1, extra='metrics = ["sl_beside:final_y"]')
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    r = subprocess.run([sys.executable, "-m", "mcjax.cli", "run", str(sweep), "--out",
+                        str(tmp_path / "o"), "--quiet", *executor],
+                       capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    df = mcjax.load(tmp_path / "o")
+    assert len(df) == 1 and not df["failed"].any(), df.get("error")
+    assert np.isfinite(df["final_y"]).all()
+    from mcjax.metrics import BOOKKEEPING_COLUMNS, KEY_COLUMNS, builtin_columns
+
+    # a row is exactly the declared keys and bookkeeping, the built-ins and the user's metric
+    assert set(df.columns) == {*KEY_COLUMNS, *BOOKKEEPING_COLUMNS, *builtin_columns(2),
+                               "final_y"}
+
+
+def test_a_sweep_records_its_folder_as_an_import_path_outside_to_dict(tmp_path, isolated):
+    from mcjax.sweep import from_data, load_sweep
+
+    _module(tmp_path, "sl_path", """
+        def sl_path_metric(log, cfg):
+            return 0.0
+    """)
+    sweep = _sweep(tmp_path, 1, extra='metrics = ["sl_path:sl_path_metric"]')
+    sw = load_sweep(sweep)
+    folder = str(tmp_path.resolve())
+    assert sw.import_paths == (folder,)
+    assert sys.path[-1] == folder  # appended: a module there cannot shadow mcjax or stdlib
+    assert "import_paths" not in sw.to_dict()
+    assert from_data({"planners": ["dmpc"], "episodes": 1}).import_paths == ()
+    n = sys.path.count(folder)
+    load_sweep(sweep)
+    assert sys.path.count(folder) == n  # added once
+    assert sw.to_dict()["metrics"] == ["sl_path:sl_path_metric"]
+
+
+# ===== Rule 6: The tests pass on a busy machine
+# Signals reach mcjax and its workers; the tests wait for mcjax's signal handlers and for
+# process deaths with deadlines, never a fixed delay.
 
 
 def _catches(pid: int, sig: int) -> bool:
@@ -484,199 +1935,3 @@ def test_7_ctrl_c_while_the_console_script_is_stuck_in_an_import_is_one_line(tmp
     assert p.returncode == 130, (p.returncode, err[-1500:])
     assert err == "mcjax: interrupted during start-up; nothing was written\n", err[-1500:]
     assert not (tmp_path / "out").exists()
-
-
-# 8 ------------------------------------------------------------------------------------
-
-
-def test_8_absurd_accelerations_in_a_distribution_are_rejected(tmp_path):
-    csv = tmp_path / "huge.csv"
-    csv.write_text("xi,cdf\n-1e308,0.1\n0,0.5\n1e308,1.0\n")
-    r = _mcjax("run", _sweep(tmp_path, base=f'distribution.path = "{csv}"\n'), "--out",
-               tmp_path / "o", timeout=60)
-    _one_line_error(r, "physically meaningful")
-    assert not (tmp_path / "o").exists()
-
-
-def test_8_absurd_positions_in_a_replay_are_rejected(tmp_path):
-    f = tmp_path / "rec.csv"
-    pd.DataFrame([{"t": 0.25 * k, "sv": s, "x": 1e300 if k == 2 else 800.0 + 7.5 * k - 40 * s,
-                   "v": 30.0} for k in range(4) for s in (0, 1)]).to_csv(f, index=False)
-    r = _mcjax("episode", "--replay", f, timeout=60)
-    _one_line_error(r, "x at row")
-
-
-def test_8_an_episode_past_its_time_limit_is_recorded_as_failed(tmp_path):
-    out = tmp_path / "out"
-    r = _mcjax("run", _sweep(tmp_path, 2, base="run.episode_timeout_s = 1e-6\n"), "--out", out,
-               "--executor", "serial", "--quiet")
-    assert r.returncode == 0, r.stderr
-    df = mcjax.load(out)
-    assert df["failed"].all() and df["error"].str.startswith("episode_timeout").all()
-
-
-def test_8_a_solver_call_that_never_returns_ends_its_worker_not_the_sweep():
-    from mcjax.config import config_hash, to_dict
-    from mcjax.executors import ProcessExecutor
-    from mcjax.traffic.phase import episode_slice
-
-    cfg = Config().replace(**{"scenario.steps": 4, "run.episode_timeout_s": 1.0})
-    from mcjax.contracts import Task
-
-    tr = episode_slice(traffic_batch(cfg, [0], ["zero"]), 0)
-    tasks = [Task(planner="dmpc", cfg_key=config_hash(cfg), cfg=to_dict(cfg), traffic=tr,
-                  point=0, episode=i, hang_s=(600 if i == 1 else 0)) for i in range(4)]
-    got = []
-    os.environ["MCJAX_TIMEOUT_GRACE_S"] = "1"
-    try:
-        ex = ProcessExecutor(2)
-        t0 = time.monotonic()
-        try:
-            ex.run(tasks, lambda r: got.append(r.row))
-        finally:
-            ex.close()
-    finally:
-        del os.environ["MCJAX_TIMEOUT_GRACE_S"]
-    assert time.monotonic() - t0 < 120
-    rows = {r["episode"]: r for r in got}
-    assert sorted(rows) == [0, 1, 2, 3]
-    assert rows[1]["failed"] and rows[1]["error"].startswith("episode_timeout")
-    assert not any(rows[e]["failed"] for e in (0, 2, 3))
-
-
-# 9 ------------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("key,value,needle", [
-    ("nmpc.y_max_m", "nan", "nmpc.y_max_m = nan: must be finite"),
-    ("nmpc.lane_margin_m", "nan", "nmpc.lane_margin_m = nan"),
-    ("nmpc.v_bounds_mps", "[0, inf]", "nmpc.v_bounds_mps"),
-    ("nmpc.a_bounds_mps2", "[-inf, 2.5]", "nmpc.a_bounds_mps2"),
-    ("nmpc.linear_solver", "spooky", "nmpc.linear_solver = 'spooky'"),
-    ("nmpc.horizon", "21", "nmpc.horizon = 21: must be <= scenario.horizon"),
-    ("decision.d_min_m", "inf", "decision.d_min_m"),
-    ("scenario.sv_x0_m", "[800.0, 799.0]", "scenario.sv_x0_m"),
-])
-def test_9_bad_fields_are_one_line_errors(key, value, needle):
-    r = _mcjax("config", "--set", f"{key}={value}", timeout=60)
-    _one_line_error(r, needle)
-
-
-@pytest.mark.parametrize("rows,needle", [
-    ("xi,cdf\n-1,0.1\n0,0.3\n1,0.5\n", "must reach 1"),
-    ("xi,cdf\n-1,0.1,7\n0,0.5\n1,1.0\n", "has 3 cells"),
-])
-def test_9_bad_distribution_files_are_one_line_errors(tmp_path, rows, needle):
-    csv = tmp_path / "d.csv"
-    csv.write_text(rows)
-    r = _mcjax("run", _sweep(tmp_path, base=f'distribution.path = "{csv}"\n'), "--out",
-               tmp_path / "o", timeout=60)
-    _one_line_error(r, needle)
-    assert not (tmp_path / "o").exists()
-
-
-@pytest.mark.parametrize("extra,needle", [
-    ('planners = ["dmpc", "dmpc"]', "listed twice"),
-    ('[grid]\n"decision.d_min_m" = [0.5]\n[zip]\n"decision.d_min_m" = [1.0]',
-     "swept in both grid and zip"),
-])
-def test_9_bad_sweeps_are_one_line_errors(tmp_path, extra, needle):
-    p = tmp_path / "s.toml"
-    text = f"episodes = 1\n{extra}\n" if extra.startswith("planners") else \
-        f'planners = ["dmpc"]\nepisodes = 1\n{extra}\n'
-    p.write_text(text)
-    r = _mcjax("run", p, "--out", tmp_path / "o", timeout=60)
-    _one_line_error(r, needle)
-
-
-# 10 -----------------------------------------------------------------------------------
-
-
-def test_10_binary_toml_and_huge_seeds_are_one_line_errors(tmp_path):
-    p = tmp_path / "bin.toml"
-    p.write_bytes(bytes(range(256)) * 4)
-    _one_line_error(_mcjax("run", p, "--out", tmp_path / "o", timeout=60), "not a UTF-8")
-    _one_line_error(_mcjax("config", "--set", f"run.seed={2**64}", timeout=60), "run.seed")
-    _one_line_error(_mcjax("episode", "--seed", 2**64, timeout=60), "--seed")
-
-
-@pytest.mark.parametrize("sv,needle", [(float("nan"), "sv at row"), ("left", "sv at row")])
-def test_10_bad_replay_sv_column(tmp_path, sv, needle):
-    f = tmp_path / "rec.csv"
-    rows = [{"t": 0.25 * k, "sv": s, "x": 800.0 + 7.5 * k - 40 * s, "v": 30.0}
-            for k in range(4) for s in (0, 1)]
-    rows[3]["sv"] = sv
-    pd.DataFrame(rows).to_csv(f, index=False)
-    _one_line_error(_mcjax("episode", "--replay", f, timeout=60), needle)
-
-
-def test_10_a_truncated_part_file_is_named_and_recomputed_by_resume(tmp_path, complete_run):
-    sweep, src = complete_run
-    out = _copy(src, tmp_path / "out")
-    want = mcjax.load(out)
-    part = next((out / "episodes" / "planner=dmpc").glob("part-*.parquet"))
-    data = part.read_bytes()
-    part.write_bytes(data[: len(data) // 2])
-    r = _mcjax("report", out, timeout=60)
-    _one_line_error(r, part.name)
-    assert "--resume" in r.stderr
-    r = _mcjax("run", sweep, "--out", out, "--resume", "--executor", "serial", "--quiet")
-    assert r.returncode == 0, r.stderr
-    assert "fails its checksum" in r.stderr and "recomputed" in r.stderr
-    got = mcjax.load(out)
-    cols = [c for c in want.columns if "_ms_" not in c]
-    pd.testing.assert_frame_equal(got[cols], want[cols])
-    assert list((out / "quarantine" / "episodes" / "planner=dmpc").glob("part-*"))  # not lost
-
-
-@pytest.mark.parametrize("opt", ["--trace-out", "--plot"])
-def test_10_an_unwritable_target_fails_before_computing(tmp_path, opt):
-    blocker = tmp_path / "a_file"
-    blocker.write_text("")
-    target = blocker / ("t.csv" if opt == "--trace-out" else "p.png")  # a file is no dir
-    t0 = time.monotonic()
-    r = _mcjax("episode", opt, target, "--set", "scenario.steps=30", timeout=60)
-    _one_line_error(r, "not writable")
-    r2 = _mcjax("episode", opt, Path("/proc/mcjax-no") / target.name, timeout=60)
-    _one_line_error(r2, "not writable")  # read-only even for root
-    assert time.monotonic() - t0 < 60
-
-
-def test_10_an_unwritable_overwrite_target_fails_before_computing(tmp_path):
-    r = _mcjax("run", _sweep(tmp_path), "--out", "/proc/mcjax-no/out", "--overwrite",
-               timeout=60)
-    _one_line_error(r, "not writable")
-
-
-def test_10_an_unreachable_scheduler_leaves_no_manifest(tmp_path):
-    pytest.importorskip("distributed")
-    out = tmp_path / "out"
-    t0 = time.monotonic()
-    r = _mcjax("run", _sweep(tmp_path), "--out", out, "--scheduler",
-               f"tcp://127.0.0.1:{_free_port()}", timeout=120)
-    _one_line_error(r, "no Dask scheduler answered")
-    assert time.monotonic() - t0 < 60
-    assert not out.exists()
-
-
-# 11 -----------------------------------------------------------------------------------
-
-
-def test_11_report_says_when_a_run_is_unfinished(tmp_path, complete_run):
-    _, src = complete_run
-    out = _copy(src, tmp_path / "out")
-    m = json.loads((out / "manifest.json").read_text())
-    m["status"] = "interrupted"
-    (out / "manifest.json").write_text(json.dumps(m))
-    r = _mcjax("report", out, timeout=60)
-    assert r.returncode == 0
-    first = r.stdout.splitlines()[0]
-    assert first.startswith("note: this run is not complete") and "4 of 4" in first
-
-
-def test_11_compare_with_an_unknown_planner_is_an_error(complete_run):
-    _, out = complete_run
-    _one_line_error(_mcjax("report", out, "--compare", "proposed", "teleport", timeout=60),
-                    "--compare 'teleport'")
-    r = _mcjax("report", out, "--compare", "proposed", "dmpc", timeout=60)
-    assert r.returncode == 0 and "proposed - dmpc" in r.stdout
