@@ -19,34 +19,47 @@ from __future__ import annotations
 from mcjax.distribution import inverse_cdf
 from mcjax.traffic._jax import jax, jnp
 
-__all__ = ["uniform_extremes", "initial_bounds", "running_bounds"]
+__all__ = ["uniform_extremes", "extreme_uniforms", "extremes_from_uniforms", "initial_bounds",
+           "running_bounds"]
 
 
 def uniform_extremes(key: jax.Array, n: int, shape: tuple[int, ...]) -> tuple[jax.Array, jax.Array]:
     """(min, max) of ``n`` i.i.d. U(0, 1) draws, each f[shape], from their exact joint law."""
+    w, v = extreme_uniforms(key, shape)
+    return extremes_from_uniforms(w, v, n)
+
+
+def extreme_uniforms(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+    """The two uniforms f[2, *shape] (W, V) :func:`uniform_extremes` maps to (min, max)."""
     kw, kv = jax.random.split(key)
-    w = jax.random.uniform(kw, shape, dtype=jnp.float64)
+    return jnp.stack([jax.random.uniform(kw, shape, dtype=jnp.float64),
+                      jax.random.uniform(kv, shape, dtype=jnp.float64)])
+
+
+def extremes_from_uniforms(w, v, n: int) -> tuple[jax.Array, jax.Array]:
+    """(min, max) of n i.i.d. U(0, 1) draws from two independent uniforms W, V."""
     u_max = w ** (1.0 / n)
     if n == 1:
         return u_max, u_max
-    v = jax.random.uniform(kv, shape, dtype=jnp.float64)
     return u_max * (1.0 - v ** (1.0 / (n - 1))), u_max
 
 
 def initial_bounds(key: jax.Array, windows: jax.Array, xi: jax.Array, cdf: jax.Array,
                    initial: str, initial_values, initial_size: int,
-                   method: str = "nearest") -> jax.Array:
+                   method: str = "nearest", uniforms=None) -> jax.Array:
     """Bounds of I_0 per SV, f[S, 2] = (min, max).
 
     windows: f[S, 2] CDF window of each SV's sampler; initial_values: f[V] the values of
     the ``default`` I_0 (numbers, traced in the traffic phase: only their min and max
-    matter); ``initial`` and ``initial_size`` select code and shapes (static).
+    matter); ``initial`` and ``initial_size`` select code and shapes (static);
+    ``uniforms``: the (W, V) f[2, S] of a sampled I_0 given instead of drawn from ``key``.
     """
     n_svs = windows.shape[0]
     if initial == "default":
         vals = jnp.asarray(initial_values, jnp.float64)
         return jnp.broadcast_to(jnp.stack([vals.min(), vals.max()]), (n_svs, 2))
-    u_lo, u_hi = uniform_extremes(key, initial_size, (n_svs,))
+    wv = extreme_uniforms(key, (n_svs,)) if uniforms is None else uniforms
+    u_lo, u_hi = extremes_from_uniforms(wv[0], wv[1], initial_size)
     width = windows[:, 1] - windows[:, 0]
     lo = inverse_cdf(xi, cdf, windows[:, 0] + width * u_lo, method)
     hi = inverse_cdf(xi, cdf, windows[:, 0] + width * u_hi, method)

@@ -52,7 +52,8 @@ from mcjax.traffic.sampling import inverse_cdf
 
 __all__ = ["SVModel", "SVState", "StepContext", "TrafficParams", "register_sv_model",
            "sv_model", "model_names", "model_params", "make_params", "sv_accelerations",
-           "sv_step", "rollout", "sampler_window", "sv_models"]
+           "sv_step", "rollout", "sampler_window", "sv_models", "accelerations_from_uniforms",
+           "rollout_uniforms", "rollout_from_uniforms"]
 
 
 class SVState(NamedTuple):
@@ -252,10 +253,18 @@ def sampler_window(params: TrafficParams, n_svs: int) -> jax.Array:
 def sv_accelerations(state: SVState, key: jax.Array, params: TrafficParams,
                      models: tuple[SVModel, ...], method: str = "nearest") -> jax.Array:
     """The accelerations f[S] the SVs apply at this step; ``models``: each SV's model."""
+    u = jax.random.uniform(key, state.x.shape, dtype=jnp.float64)
+    return accelerations_from_uniforms(state, u, params, models, method)
+
+
+def accelerations_from_uniforms(state: SVState, u: jax.Array, params: TrafficParams,
+                                models: tuple[SVModel, ...], method: str = "nearest"
+                                ) -> jax.Array:
+    """:func:`sv_accelerations` with the step's uniforms ``u`` f[S] in [0, 1) given (one per
+    SV, mapped into each SV's CDF window): the traffic as a function of its random inputs."""
     _check_models(models)
     n = state.x.shape[0]
     win = params.windows
-    u = jax.random.uniform(key, (n,), dtype=jnp.float64)
     sample = inverse_cdf(params.xi, params.cdf, win[:, 0] + (win[:, 1] - win[:, 0]) * u, method)
     first = jnp.arange(n) == 0
     ctx = StepContext(
@@ -279,6 +288,12 @@ def sv_step(state: SVState, key: jax.Array, params: TrafficParams,
     return nxt, a
 
 
+def rollout_uniforms(key: jax.Array, steps: int, n_svs: int) -> jax.Array:
+    """The uniforms f[steps, S] that :func:`rollout` draws from ``key`` (row k: step k)."""
+    keys = jax.random.split(key, steps)
+    return jax.vmap(lambda k: jax.random.uniform(k, (n_svs,), dtype=jnp.float64))(keys)
+
+
 def rollout(init: SVState, key: jax.Array, params: TrafficParams, steps: int,
             models: tuple[SVModel, ...], method: str = "nearest") -> tuple[SVState, jax.Array]:
     """``steps`` SV steps with ``lax.scan``.
@@ -286,13 +301,22 @@ def rollout(init: SVState, key: jax.Array, params: TrafficParams, steps: int,
     Returns states (x, v each f[steps+1, S], row k = state at step k) and the applied
     accelerations f[steps, S] (row k applied from k to k+1).
     """
-    keys = jax.random.split(key, steps)
+    u = rollout_uniforms(key, steps, init.x.shape[0])
+    return rollout_from_uniforms(init, u, params, models, method)
 
-    def body(s, k):
-        nxt, a = sv_step(s, k, params, models, method)
+
+def rollout_from_uniforms(init: SVState, u: jax.Array, params: TrafficParams,
+                          models: tuple[SVModel, ...], method: str = "nearest"
+                          ) -> tuple[SVState, jax.Array]:
+    """:func:`rollout` with its uniforms ``u`` f[steps, S] given (docs/design.md §6)."""
+
+    def body(s, uk):
+        a = accelerations_from_uniforms(s, uk, params, models, method)
+        dt = params.dt
+        nxt = SVState(x=s.x + dt * s.v + 0.5 * dt * dt * a, v=s.v + dt * a)
         return nxt, (nxt, a)
 
-    _, (states, acc) = jax.lax.scan(body, init, keys)
+    _, (states, acc) = jax.lax.scan(body, init, u)
     xs = jnp.concatenate([init.x[None], states.x], axis=0)
     vs = jnp.concatenate([init.v[None], states.v], axis=0)
     return SVState(xs, vs), acc

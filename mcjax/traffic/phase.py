@@ -49,19 +49,30 @@ from mcjax.cache import use_jax_cache_if_cli
 from mcjax.config import MAX_EPISODES, Config, ConfigError
 from mcjax.distribution import Distribution, load_distribution
 from mcjax.traffic._jax import jax, jnp, x64
-from mcjax.traffic.bounds import initial_bounds, running_bounds
+from mcjax.traffic.bounds import extreme_uniforms, initial_bounds, running_bounds
 from mcjax.traffic.models import (
     SVModel,
     SVState,
     TrafficParams,
     make_params,
     rollout,
+    rollout_from_uniforms,
+    rollout_uniforms,
     sampler_window,
     sv_models,
 )
 from mcjax.traffic.policies import BUILTIN, POLICIES, OccupancyPolicy, resolve_policies
 from mcjax.traffic.reachability import occupancy
-from mcjax.traffic.sampling import InitParams, InitSpec, init_params, init_spec, initial_states
+from mcjax.traffic.sampling import (
+    InitParams,
+    InitSpec,
+    init_params,
+    init_spec,
+    initial_states,
+    initial_states_from_uniforms,
+    state_inputs,
+    state_uniforms,
+)
 
 __all__ = [
     "POLICIES",
@@ -75,6 +86,13 @@ __all__ = [
     "traffic_batch",
     "traffic_for_episodes",
     "traffic_from_record",
+    "InputLayout",
+    "input_layout",
+    "episode_uniforms",
+    "episode_traffic_from_uniforms",
+    "standard_inputs",
+    "traffic_batch_z",
+    "traffic_for_inputs",
 ]
 
 
@@ -184,10 +202,11 @@ def derive_traffic(sv_x, sv_v, sv_a, init_bounds, params: PhaseParams, spec: Tra
                           acc_bounds, occ, empty, needs)
 
 
-def _initial_bounds(key, params: PhaseParams, spec: TrafficSpec):
+def _initial_bounds(key, params: PhaseParams, spec: TrafficSpec, uniforms=None):
     p = params.traffic
     return initial_bounds(key, sampler_window(p, spec.n_svs), p.xi, p.cdf, spec.initial,
-                          params.scenario.initial_set, spec.initial_size, spec.sampling)
+                          params.scenario.initial_set, spec.initial_size, spec.sampling,
+                          uniforms)
 
 
 def episode_traffic(key, params: PhaseParams, spec: TrafficSpec,
@@ -199,6 +218,92 @@ def episode_traffic(key, params: PhaseParams, spec: TrafficSpec,
                           spec.steps, spec.models, spec.sampling)
     b0 = _initial_bounds(jax.random.fold_in(key, 1), params, spec)
     return derive_traffic(states.x, states.v, acc, b0, params, spec, full, ev0, draws, ok)
+
+
+# ------------------------------------------------------------ the random inputs as data
+# Every random number of an episode is a function of d uniforms (docs/design.md §6), laid
+# out as [SV samples f[K, S] row by row | (W, V) f[2, S] of a sampled I_0 | the initial
+# states' f[max_draws, 2 + 2S]]. From a key they are the very draws of
+# :func:`episode_traffic` (bit for bit for the SV samples and I_0; the initial states' to
+# rounding); from a standard normal z they are u = Phi(z), which a proposal may shift.
+
+
+class InputLayout(NamedTuple):
+    """Where an episode's inputs sit in its vector (static: sizes only)."""
+
+    steps: int
+    n_svs: int
+    init_set: int  # 2 S for a sampled I_0, else 0
+    states: int  # max_draws (2 + 2S) for random initial states, else 0
+
+    @property
+    def d(self) -> int:
+        return self.steps * self.n_svs + self.init_set + self.states
+
+    def sv_index(self) -> np.ndarray:
+        """i[K, S]: the position of SV s's sample at step k."""
+        return np.arange(self.steps * self.n_svs).reshape(self.steps, self.n_svs)
+
+
+def input_layout(spec: TrafficSpec) -> InputLayout:
+    return InputLayout(spec.steps, spec.n_svs, 2 * spec.n_svs if spec.initial == "sampled" else 0,
+                       state_inputs(spec.init, spec.n_svs))
+
+
+def episode_uniforms(key, params: PhaseParams, spec: TrafficSpec) -> jax.Array:
+    """The inputs f[d] in [0, 1) that :func:`episode_traffic` draws from ``key``."""
+    lay = input_layout(spec)
+    parts = [rollout_uniforms(jax.random.fold_in(key, 0), spec.steps, spec.n_svs).reshape(-1)]
+    if lay.init_set:
+        parts.append(extreme_uniforms(jax.random.fold_in(key, 1), (spec.n_svs,)).reshape(-1))
+    if lay.states:
+        parts.append(state_uniforms(jax.random.fold_in(key, 2), spec.init, params.init
+                                    ).reshape(-1))
+    return jnp.concatenate(parts)
+
+
+def episode_traffic_from_uniforms(u, params: PhaseParams, spec: TrafficSpec,
+                                  full: bool = False) -> EpisodeTraffic:
+    """One episode's traffic from its inputs u f[d] (see :func:`episode_uniforms`)."""
+    lay = input_layout(spec)
+    k_s = spec.steps * spec.n_svs
+    u_sv = u[:k_s].reshape(spec.steps, spec.n_svs)
+    u_set = u[k_s:k_s + lay.init_set].reshape(2, spec.n_svs) if lay.init_set else None
+    u_st = u[k_s + lay.init_set:].reshape(spec.init.max_draws, -1) if lay.states else None
+    ev0, x0, v0, draws, ok = initial_states_from_uniforms(u_st, spec.init, params.init) \
+        if lay.states else initial_states(None, spec.init, params.init)
+    states, acc = rollout_from_uniforms(SVState(x0, v0), u_sv, params.traffic, spec.models,
+                                        spec.sampling)
+    b0 = _initial_bounds(None, params, spec, u_set)
+    return derive_traffic(states.x, states.v, acc, b0, params, spec, full, ev0, draws, ok)
+
+
+_U_MAX = 1.0 - 2.0 ** -53
+
+
+@functools.partial(jax.jit, static_argnames=("spec", "full"))
+def _batch_z(z, params: PhaseParams, spec: TrafficSpec, full: bool = False) -> EpisodeTraffic:
+    u = jnp.clip(jax.scipy.special.ndtr(z), 0.0, _U_MAX)
+    return jax.vmap(lambda ui: episode_traffic_from_uniforms(ui, params, spec, full))(u)
+
+
+@functools.partial(jax.jit, static_argnames=("spec",))
+def _uniforms_batch(seed, indices, params: PhaseParams, spec: TrafficSpec):
+    master = jax.random.PRNGKey(seed)
+    keys = jax.vmap(lambda i: jax.random.fold_in(master, i))(indices)
+    return jax.vmap(lambda k: episode_uniforms(k, params, spec))(keys)
+
+
+def standard_inputs(cfg: Config, indices: Sequence[int] | np.ndarray,
+                    dist: Distribution | None = None) -> np.ndarray:
+    """z f[E, d] = Phi^-1(u) of plain episodes ``indices``: :func:`traffic_batch_z` of it is
+    their traffic (to rounding). u = 0 maps to a finite z of -38.5."""
+    dist = dist or load_distribution(cfg.distribution)
+    spec = TrafficSpec.from_config(cfg)
+    idx = check_indices(indices)
+    with x64():
+        u = _uniforms_batch(cfg.run.seed, jnp.asarray(idx), phase_params(cfg, dist), spec)
+        return np.asarray(jax.scipy.special.ndtri(jnp.clip(u, 1e-300, _U_MAX)))
 
 
 @functools.partial(jax.jit, static_argnames=("spec", "full"))
@@ -261,21 +366,41 @@ def traffic_batch(cfg: Config, indices: Sequence[int] | np.ndarray,
     Episodes that need the O(N^2) reachability sweep (``needs_full``, see
     :mod:`mcjax.traffic.reachability`) are recomputed with it, in a second call on those alone.
     """
+    idx = check_indices(indices)
+    seed = cfg.run.seed
+    return _run_batch(cfg, policies, dist, lean, idx.size,
+                      lambda p, sp, full: _batch(seed, _sharded(idx), p, sp, full),
+                      lambda p, sp, rows: _batch(seed, jnp.asarray(idx[rows]), p, sp, True))
+
+
+def traffic_batch_z(cfg: Config, z: np.ndarray,
+                    policies: Sequence[str | OccupancyPolicy] = POLICIES,
+                    dist: Distribution | None = None, lean: bool = False) -> EpisodeTraffic:
+    """:func:`traffic_batch` of episodes given by their standard inputs z f[E, d]
+    (u = Phi(z), :func:`input_layout` of the config): the traffic of a proposal's draws."""
+    spec = TrafficSpec.from_config(cfg, policies, lean)
+    z = np.asarray(z, np.float64)
+    d = input_layout(spec).d
+    if z.ndim != 2 or z.shape[1] != d:
+        raise ConfigError(f"z: shape {z.shape}, expected [episodes, {d}] for this config")
+    return _run_batch(cfg, policies, dist, lean, z.shape[0],
+                      lambda p, sp, full: _batch_z(jnp.asarray(z), p, sp, full),
+                      lambda p, sp, rows: _batch_z(jnp.asarray(z[rows]), p, sp, True))
+
+
+def _run_batch(cfg, policies, dist, lean, n, first, redo_rows) -> EpisodeTraffic:
     dist = dist or load_distribution(cfg.distribution)
     spec = TrafficSpec.from_config(cfg, policies, lean)
-    idx = check_indices(indices)
     use_jax_cache_if_cli()
     with x64():
         params = phase_params(cfg, dist)
-        out = jax.tree_util.tree_map(_to_numpy, _batch(cfg.run.seed, _sharded(idx), params,
-                                                       spec))
-        if out.sv_x.shape[0] != idx.size:  # padded for the devices
-            out = jax.tree_util.tree_map(lambda a: a[: idx.size], out)
+        out = jax.tree_util.tree_map(_to_numpy, first(params, spec, False))
+        if out.sv_x.shape[0] != n:  # padded for the devices
+            out = jax.tree_util.tree_map(lambda a: a[:n], out)
         redo = np.flatnonzero(out.needs_full)
         if redo.size:
             out = jax.tree_util.tree_map(np.array, out)  # writable copies
-            fix = _batch(cfg.run.seed, jnp.asarray(idx[redo]), params, spec, True)
-            fix = jax.tree_util.tree_map(_to_numpy, fix)
+            fix = jax.tree_util.tree_map(_to_numpy, redo_rows(params, spec, redo))
 
             def put(a, b):
                 a[redo] = b
@@ -284,6 +409,23 @@ def traffic_batch(cfg: Config, indices: Sequence[int] | np.ndarray,
             out = jax.tree_util.tree_map(put, out, fix)
             out.needs_full[redo] = True  # recomputed with the full sweep, which they needed
     return out
+
+
+def traffic_for_inputs(cfg: Config, z: np.ndarray,
+                       policies: Sequence[str | OccupancyPolicy] = POLICIES,
+                       chunk_size: int | None = None, dist: Distribution | None = None,
+                       lean: bool = False):
+    """Yield ``(rows, EpisodeTraffic)`` chunk by chunk for z f[E, d] (equal-size chunks, the
+    last padded: one compilation)."""
+    dist = dist or load_distribution(cfg.distribution)
+    z = np.asarray(z, np.float64)
+    size = max(1, min(chunk_size or cfg.run.chunk_size, len(z))) if len(z) else 1
+    for start in range(0, len(z), size):
+        chunk = z[start:start + size]
+        pad = np.concatenate([chunk, np.repeat(chunk[-1:], size - len(chunk), 0)])
+        out = traffic_batch_z(cfg, pad, policies, dist, lean)
+        n = len(chunk)
+        yield np.arange(start, start + n), jax.tree_util.tree_map(lambda a: a[:n], out)  # noqa: B023
 
 
 def traffic_for_episodes(cfg: Config, indices: Sequence[int],

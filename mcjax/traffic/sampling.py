@@ -19,7 +19,8 @@ from mcjax.config import Config, Draw
 from mcjax.distribution import inverse_cdf, read_values
 from mcjax.traffic._jax import jax, jnp, x64
 
-__all__ = ["inverse_cdf", "InitParams", "InitSpec", "init_spec", "init_params", "initial_states"]
+__all__ = ["inverse_cdf", "InitParams", "InitSpec", "init_spec", "init_params", "initial_states",
+           "state_inputs", "state_uniforms", "initial_states_from_uniforms"]
 
 _KINDS = ("fixed", "uniform", "normal", "empirical")
 
@@ -121,7 +122,12 @@ def initial_states(key, spec: InitSpec, p: InitParams):
         ev = p.ev0.at[0].add(o[0]).at[3].add(o[1])
         return ev, p.sv_x0 + o[2], p.sv_v0 + o[3]
 
-    ev, sx, sv = jax.vmap(one)(keys)  # f[m, 5], f[m, S], f[m, S]
+    return _first_possible(*jax.vmap(one)(keys), p)
+
+
+def _first_possible(ev, sx, sv, p: InitParams):
+    """The first physically possible of m candidates ev f[m, 5], sx, sv f[m, S]."""
+    m, n_sv = sx.shape
     spacing_ok = jnp.all(sx[:, :-1] - sx[:, 1:] >= p.min_spacing, axis=1) if n_sv > 1 else \
         jnp.ones(m, bool)
     speed_ok = jnp.all((sv >= 0) & (sv <= p.v_adm), axis=1)
@@ -132,3 +138,84 @@ def initial_states(key, spec: InitSpec, p: InitParams):
     ok = spacing_ok & speed_ok & ev_ok & apart
     first = jnp.argmax(ok)
     return ev[first], sx[first], sv[first], first + 1, ok[first]
+
+
+# -------------------------------------------------------- the random inputs as uniforms
+# (docs/design.md §6): candidate j of the initial states takes 2 + 2S uniforms, in the order
+# ev_x, ev_v, sv_x[0..S-1], sv_v[0..S-1]
+
+
+def state_inputs(spec: InitSpec, n_sv: int) -> int:
+    """Uniforms of the initial states: max_draws x (2 + 2S), or none when every kind is
+    fixed."""
+    return 0 if all(k == "fixed" for k in spec.kinds) else spec.max_draws * (2 + 2 * n_sv)
+
+
+def _ndtr(x):
+    return jax.scipy.special.ndtr(x)
+
+
+def _offset_from_uniform(kind: str, u, row, values, n_values):
+    """The offset whose uniform is ``u`` (the inverse of :func:`_uniform_of`)."""
+    if kind == "fixed":
+        return jnp.zeros_like(u)
+    lo, hi, mean, std = row[0], row[1], row[2], row[3]
+    if kind == "uniform":
+        return lo + (hi - lo) * u
+    if kind == "normal":
+        ca, cb = _ndtr((lo - mean) / std), _ndtr((hi - mean) / std)
+        x = jax.scipy.special.ndtri(jnp.clip(ca + u * (cb - ca), 1e-300, 1.0 - 1e-16))
+        return jnp.clip(mean + std * x, lo, hi)
+    idx = jnp.minimum(jnp.floor(u * n_values).astype(jnp.int32), n_values - 1)
+    return values[idx]
+
+
+def _uniform_of(kind: str, key, row, values, n_values, shape):
+    """The uniform of the offset :func:`_offset` draws from ``key``: the same draw, written
+    as a U(0, 1) (an empirical index i becomes (i + U) / n with a further uniform)."""
+    if kind in ("fixed", "uniform"):
+        return jax.random.uniform(key, shape, dtype=jnp.float64)
+    lo, hi, mean, std = row[0], row[1], row[2], row[3]
+    if kind == "normal":
+        a, b = (lo - mean) / std, (hi - mean) / std
+        x = jax.random.truncated_normal(key, a, b, shape, dtype=jnp.float64)
+        ca, cb = _ndtr(a), _ndtr(b)
+        return jnp.clip((_ndtr(x) - ca) / (cb - ca), 0.0, 1.0 - 1e-16)
+    idx = jax.random.randint(key, shape, 0, n_values)
+    jitter = jax.random.uniform(jax.random.fold_in(key, 1), shape, dtype=jnp.float64)
+    return (idx + jitter) / n_values
+
+
+def state_uniforms(key, spec: InitSpec, p: InitParams):
+    """The uniforms f[max_draws, 2 + 2S] of the initial states :func:`initial_states` draws
+    from ``key`` (f[0, 2 + 2S] when every kind is fixed)."""
+    n_sv = p.sv_x0.shape[0]
+    if all(k == "fixed" for k in spec.kinds):
+        return jnp.zeros((0, 2 + 2 * n_sv))
+    keys = jax.vmap(lambda j: jax.random.fold_in(key, j))(jnp.arange(spec.max_draws))
+
+    def one(k):
+        ks = jax.random.split(k, 4)
+        parts = [_uniform_of(kind, ks[i], p.draw[i], p.values[i], p.n_values[i], shape
+                             ).reshape(-1)
+                 for i, (kind, shape) in enumerate(zip(spec.kinds, [(), (), (n_sv,), (n_sv,)],
+                                                       strict=True))]
+        return jnp.concatenate(parts)
+
+    return jax.vmap(one)(keys)
+
+
+def initial_states_from_uniforms(u, spec: InitSpec, p: InitParams):
+    """:func:`initial_states` with its uniforms ``u`` f[max_draws, 2 + 2S] given."""
+    n_sv = p.sv_x0.shape[0]
+    if all(k == "fixed" for k in spec.kinds):
+        return p.ev0, p.sv_x0, p.sv_v0, jnp.asarray(1), jnp.asarray(True)
+    cuts = [0, 1, 2, 2 + n_sv, 2 + 2 * n_sv]
+
+    def one(row):
+        o = [_offset_from_uniform(kind, row[cuts[i]:cuts[i + 1]], p.draw[i], p.values[i],
+                                  p.n_values[i]) for i, kind in enumerate(spec.kinds)]
+        ev = p.ev0.at[0].add(o[0][0]).at[3].add(o[1][0])
+        return ev, p.sv_x0 + o[2], p.sv_v0 + o[3]
+
+    return _first_possible(*jax.vmap(one)(u), p)
