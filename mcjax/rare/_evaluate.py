@@ -5,6 +5,11 @@ simulation.
 process pool of closed-loop episodes; it is never traced by JAX). Column k is failure mode
 k's continuous score; **failure of mode k is score_k >= threshold_k** (a limit-state g <= 0
 is passed as score = -g, threshold 0). The episode fails if any mode fails.
+
+A callback with the attribute ``takes_log_weight = True`` is called as
+``evaluate(z, log_w)`` with the log-weights f[n] of the draws under the proposal they came
+from (so that it can record them, e.g. beside each closed-loop episode's row); ``log_w`` is
+None where the draws carry no weight (subset simulation).
 """
 
 from __future__ import annotations
@@ -18,10 +23,14 @@ __all__ = ["Evaluate", "call", "thresholds"]
 Evaluate = Callable[[np.ndarray], np.ndarray]
 
 
-def call(evaluate: Evaluate, z: np.ndarray) -> np.ndarray:
+def call(evaluate: Evaluate, z: np.ndarray, log_w: np.ndarray | None = None) -> np.ndarray:
     """Scores f[n, K] of z f[n, d] (a 1-D result is one mode); refuses a wrong shape or NaN."""
     z = np.ascontiguousarray(z, np.float64)
-    s = np.asarray(evaluate(z), np.float64)
+    if getattr(evaluate, "takes_log_weight", False):
+        lw = None if log_w is None else np.asarray(log_w, np.float64).reshape(-1)
+        s = np.asarray(evaluate(z, lw), np.float64)
+    else:
+        s = np.asarray(evaluate(z), np.float64)
     if s.ndim == 1:
         s = s[:, None]
     if s.ndim != 2 or s.shape[0] != z.shape[0]:

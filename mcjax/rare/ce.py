@@ -295,7 +295,7 @@ def cross_entropy_repeats(keys, evaluate: Evaluate, basis: Basis | int,
         # level 0: p itself (theta = 0), shared by every mode's run
         k0 = _fold_keys(keys, 0, 0)
         z0, _, lw0 = _sample_many(k0, n, jnp.zeros((R, d)), alpha)
-        s0 = call(evaluate, np.asarray(z0).reshape(R * n, d))
+        s0 = call(evaluate, np.asarray(z0).reshape(R * n, d), np.asarray(lw0).reshape(-1))
         K = s0.shape[1]
         s0 = s0.reshape(R, n, K)
         thr = thresholds(threshold, K)
@@ -340,7 +340,8 @@ def cross_entropy_repeats(keys, evaluate: Evaluate, basis: Basis | int,
                 idx = np.flatnonzero(active)
                 kk = _fold_keys(keys, 1 + k, 1 + t)
                 z, _, lw = _sample_many(kk, n, jnp.asarray(theta @ basis.matrix().T), alpha)
-                sa = call(evaluate, np.asarray(z)[idx].reshape(len(idx) * n, d))
+                sa = call(evaluate, np.asarray(z)[idx].reshape(len(idx) * n, d),
+                          np.asarray(lw)[idx].reshape(-1))
                 if sa.shape[1] != K:
                     raise ValueError(f"evaluate returned {sa.shape[1]} score columns, the "
                                      f"first batch had {K}")

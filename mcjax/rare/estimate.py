@@ -270,7 +270,7 @@ def estimate(key, proposal: MixtureProposal, evaluate: Evaluate, n: int,
              threshold: float | Sequence[float], *, limits: Limits | None = None) -> Estimate:
     """Draw a fresh batch of n from the frozen ``proposal``, evaluate, summarise."""
     z, lw = proposal.sample(key, n)
-    return summarise(lw, call(evaluate, z), threshold, max_weight=proposal.max_weight,
+    return summarise(lw, call(evaluate, z, lw), threshold, max_weight=proposal.max_weight,
                      limits=limits)
 
 
@@ -338,7 +338,7 @@ def run_until(key, proposal: MixtureProposal, evaluate: Evaluate,
         while len(lws) * batch < upto:
             z, lw = proposal.sample(jax.random.fold_in(key, len(lws)), batch)
             lws.append(lw)
-            scs.append(call(evaluate, z))
+            scs.append(call(evaluate, z, lw))
         i = start // batch
         return summarise(np.concatenate(lws[i:]), np.concatenate(scs[i:]), threshold,
                          max_weight=proposal.max_weight, limits=lim)
@@ -390,7 +390,7 @@ def common_random_numbers(key, proposal: MixtureProposal,
     w = np.exp(lw)
     ests, fails = {}, {}
     for name, ev in evaluators.items():
-        s = call(ev, z)
+        s = call(ev, z, lw)
         ests[name] = summarise(lw, s, threshold, max_weight=proposal.max_weight,
                                limits=limits)
         fails[name] = _fail_modes(s, threshold).any(axis=1)
