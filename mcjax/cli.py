@@ -81,8 +81,9 @@ class _Group(click.Group):
             _fail(str(e))
         except KeyboardInterrupt as e:
             term = isinstance(e, Terminated)
+            cmd = ctx.invoked_subcommand or "run"
             click.echo(f"mcjax: {'terminated' if term else 'interrupted'}; rows written so far "
-                       "are kept (mcjax run --resume continues)", err=True)
+                       f"are kept (mcjax {cmd} --resume continues)", err=True)
             sys.stderr.flush()
             sys.stdout.flush()
             # skip interpreter finalisation: JAX/XLA threads may still be compiling, and
@@ -270,6 +271,82 @@ def run_cmd(sweep_path, out_dir, episodes, executor, workers, scheduler, dask_lo
     click.echo(f"wrote {out_dir}/episodes/ ({len(df)} rows), manifest.json, summary.png")
 
 
+@main.command("estimate")
+@click.argument("sweep_path", type=click.Path(dir_okay=False))
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False))
+@click.option("--event", default=None,
+              help='The failure event: a boolean expression over a row\'s columns, e.g. '
+                   '\'failure_cause == "collision_sv"\' or \'min_d_sv0 < 0.5\'.')
+@click.option("--score", default=None, metavar="COLUMN",
+              help="The continuous score that guides the adaptation (default: the column "
+                   "of an event 'COLUMN < X').")
+@click.option("--threshold", type=float, default=None, help="The score's failure threshold.")
+@click.option("--direction", type=click.Choice(["above", "below"]), default=None,
+              help="Failure-like above or below the threshold (default: from the event).")
+@click.option("--rel-error", type=float, default=None,
+              help="Stop at this relative half-width of the 95 % interval [0.2].")
+@click.option("--budget", type=int, default=None,
+              help="Closed-loop episodes per point and planner, adaptation included [20000].")
+@click.option("--per-level", type=int, default=None, help="Episodes per adaptation level [500].")
+@click.option("--batch", type=int, default=None, help="Episodes per estimation batch [500].")
+@click.option("--alpha", type=float, default=None,
+              help="Defensive weight of the nominal law; weights <= 1/alpha [0.1].")
+@click.option("--block-steps", type=int, default=None,
+              help="Steps per time block of the proposal's shifts [10].")
+@click.option("--method", type=click.Choice(["design", "ice", "ce"]), default=None,
+              help="The adaptation: design points of a local linear fit, improved or plain "
+                   "cross-entropy [design].")
+@click.option("--executor", type=click.Choice(["serial", "process", "dask"]), default="process",
+              show_default=True)
+@click.option("--workers", type=click.IntRange(min=1), default=None)
+@click.option("--scheduler", default=None, help="Address of an existing Dask scheduler.")
+@click.option("--dask-local", type=click.IntRange(min=1), default=None)
+@click.option("--dask-batch", type=click.IntRange(min=1), default=4, show_default=True)
+@click.option("--resume", is_flag=True, help="Continue a killed estimate in --out.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing --out.")
+@click.option("--json", "as_json", is_flag=True,
+              help="End with one JSON object per (point, planner).")
+@click.option("--quiet", is_flag=True)
+@set_option
+def estimate_cmd(sweep_path, out_dir, event, score, threshold, direction, rel_error, budget,
+                 per_level, batch, alpha, block_steps, method, executor, workers, scheduler,
+                 dask_local, dask_batch, resume, overwrite, as_json, quiet, sets):
+    """Estimate a rare failure event's probability (importance sampling adapted by
+    cross-entropy) for every point and planner of SWEEP_PATH, into --out."""
+    import math
+
+    from mcjax.estimation import options_from, run_estimate, summaries
+    from mcjax.sweep import load_sweep
+
+    if scheduler or dask_local:
+        executor = "dask"
+    sw = load_sweep(sweep_path, None, _overrides(sets))
+    opts = options_from(sw.estimate, {
+        "event": event, "score": score, "threshold": threshold, "direction": direction,
+        "rel_error": rel_error, "budget": budget, "per_level": per_level, "batch": batch,
+        "alpha": alpha, "block_steps": block_steps, "method": method})
+    results = run_estimate(sw, out_dir, opts, executor=executor, workers=workers,
+                           scheduler=scheduler, dask_local=dask_local, dask_batch=dask_batch,
+                           resume=resume, overwrite=overwrite, quiet=quiet)
+    from pathlib import Path
+
+    from mcjax.io import load, read_manifest
+    from mcjax.plots import estimate_figure
+
+    man = read_manifest(out_dir)
+    estimate_figure(man, load(out_dir), Path(out_dir) / "estimate.png")
+    from mcjax.estimation import report_lines
+
+    for line in report_lines(man, load(out_dir)):
+        click.echo(line)
+    click.echo(f"wrote {out_dir}/episodes/, manifest.json, estimate.png")
+    if as_json:
+        for obj in summaries(results):
+            clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                     for k, v in obj.items()}
+            click.echo(json.dumps(clean))
+
+
 @main.command("report")
 @click.argument("out_dir", type=click.Path(file_okay=False))
 @click.option("--format", "fmt", type=click.Choice(["markdown", "latex", "csv"]),
@@ -287,6 +364,17 @@ def report_cmd(out_dir, fmt, table, compare):
     for line in leftovers(out_dir):
         click.echo(line)
     status = man.get("status", "unknown")
+    if man.get("kind") == "estimate":  # weighted rows: their own report, never Table III
+        from mcjax.estimation import report_lines
+
+        if compare or table != "3":
+            raise ConfigError(f"{out_dir!r}: an estimate's rows are importance-weighted; "
+                              "--table and --compare are for plain runs (mcjax run)")
+        if status != "complete":
+            click.echo(f"note: this estimate is not complete (status {status})")
+        for line in report_lines(man, df):
+            click.echo(line)
+        return
     if df.empty:
         raise ConfigError(f"{out_dir!r}: no episode rows yet (status {status}); `mcjax run "
                           f"SWEEP --out {out_dir} --resume` continues the run")

@@ -16,7 +16,7 @@ import pandas as pd
 
 from mcjax.config import Config
 
-__all__ = ["plot_episode", "save_figure", "new_figure", "summary_figure"]
+__all__ = ["plot_episode", "save_figure", "new_figure", "summary_figure", "estimate_figure"]
 
 
 def new_figure(**kwargs):
@@ -177,5 +177,69 @@ def summary_figure(df: pd.DataFrame, path: str | Path) -> None:
     rates = ", ".join(f"{p}: {100 * df.loc[df['planner'] == p, 'success'].astype(bool).mean():.0f}%"
                       for p in planners)
     fig.suptitle(f"success rate — {rates}  ({len(df)} episodes)", fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def estimate_figure(manifest: dict, df: pd.DataFrame, path: str | Path) -> None:
+    """An estimate's picture: the adaptation levels (the score's quantiles per level against
+    its threshold), the final proposal's mean shift of each SV's inputs over time, and the
+    estimation episodes (score against weight, the event's episodes marked)."""
+    from mcjax.estimation import estimate_rows
+    from mcjax.rare.event import parse_event
+    from mcjax.rare.proposal import MixtureProposal
+
+    est = manifest.get("estimate") or {}
+    score = est.get("score") or {}
+    sign = -1.0 if score.get("direction") == "below" else 1.0
+    fig = new_figure(figsize=(15, 4.2))
+    ax1, ax2, ax3 = fig.subplots(1, 3)
+    for a in est.get("adaptation", []):
+        hist = a.get("history", [])
+        if not hist:
+            continue
+        lv = np.arange(len(hist))
+        q = np.array([h["quantiles"] for h in hist]) * sign
+        label = f"point {a['point']} {a['planner']}"
+        line, = ax1.plot(lv, q[:, 1], marker="o", label=f"{label}: 0.9-quantile")
+        ax1.plot(lv, q[:, 3], ls=":", color=line.get_color())
+    if score:
+        ax1.axhline(score["threshold"], color="k", lw=1, ls="--", label="threshold")
+    ax1.set(xlabel="adaptation level", ylabel=f"{score.get('score', 'score')} "
+            "(dotted: most critical episode)", title="adaptation")
+    ax1.legend(fontsize=7)
+    points = {p["point"]: p for p in manifest.get("points", [])}
+    seen = set()
+    for r in est.get("results", []):
+        key = r["point"]
+        if key in seen:
+            continue
+        seen.add(key)
+        sc = points.get(key, {}).get("config", {}).get("scenario", {})
+        k, s = int(sc.get("steps", 0)), len(sc.get("sv_x0_m", []))
+        prop = MixtureProposal.from_dict(r["proposal"])
+        for j, mu in enumerate(prop.means()):
+            shift = mu[:k * s].reshape(k, s)
+            for sv in range(s):
+                ax2.plot(np.arange(k), shift[:, sv],
+                         label=f"point {key} {prop.labels[j]} SV{sv}")
+    ax2.axhline(0.0, color="k", lw=0.8)
+    ax2.set(xlabel="step k", ylabel="mean of z (nominal 0)", title="proposal: input shifts")
+    ax2.legend(fontsize=7)
+    rows = estimate_rows(df)
+    if len(rows) and est.get("options", {}).get("event") and score:
+        from mcjax.rare.event import parse_score
+
+        ev = parse_event(est["options"]["event"], rows.columns).evaluate(rows)
+        w = np.exp(rows["log_weight"].to_numpy(float))
+        v = parse_score(score["score"], rows.columns, score["threshold"],
+                        score["direction"]).raw(rows)
+        ax3.scatter(v[~ev], w[~ev], s=6, color="0.6", label="no event")
+        ax3.scatter(v[ev], w[ev], s=10, color="C3", label=f"event ({int(ev.sum())})")
+        ax3.axvline(score["threshold"], color="k", lw=1, ls="--")
+        ax3.set_yscale("log")
+        ax3.legend(fontsize=7)
+    ax3.set(xlabel=score.get("score", "score"), ylabel="weight p/q",
+            title="estimation episodes")
     fig.tight_layout()
     save_figure(fig, path)

@@ -71,6 +71,17 @@ def _groups(df: pd.DataFrame):
         yield dict(zip(cols, keys if isinstance(keys, tuple) else (keys,), strict=True)), g
 
 
+def refuse_weighted(df: pd.DataFrame) -> None:
+    """Plain-run tables count every row once: rows of ``mcjax estimate`` (drawn from a
+    proposal, each with its ``log_weight``) would bias them, so they are refused."""
+    if "log_weight" in df.columns:
+        from mcjax.config import ConfigError
+
+        raise ConfigError("these rows are importance-weighted (an mcjax estimate output, column "
+                          "log_weight): plain-run tables would count them unweighted; use "
+                          "`mcjax report` on the estimate's folder")
+
+
 def with_outcome_columns(df: pd.DataFrame) -> pd.DataFrame:
     """``df`` with the outcome columns present even if no episode produced them (every row
     a failed run): an episode that did not run did not succeed."""
@@ -81,6 +92,7 @@ def with_outcome_columns(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def table3(df: pd.DataFrame) -> pd.DataFrame:
+    refuse_weighted(df)
     rows = []
     df = with_outcome_columns(df)
     for r, g in _groups(df):
@@ -120,6 +132,7 @@ def _pooled(mean: np.ndarray, std: np.ndarray, n: np.ndarray) -> tuple[float, fl
 
 
 def table4(df: pd.DataFrame) -> pd.DataFrame:
+    refuse_weighted(df)
     rows = []
     for r, g in _groups(df):
         g = g[~g["failed"].astype(bool)] if "failed" in g else g
@@ -148,6 +161,7 @@ def table4(df: pd.DataFrame) -> pd.DataFrame:
 def paired(df: pd.DataFrame, a: str, b: str) -> pd.DataFrame:
     """Per-metric paired differences a - b on the same episodes (common random numbers):
     the episodes that both planners ran without a crash (``excluded``: the others)."""
+    refuse_weighted(df)
     rows = []
     df = with_outcome_columns(df)
     for pt, g in df.groupby("point", sort=True):

@@ -49,7 +49,7 @@ from mcjax.planners import get_spec
 from mcjax.sweep import Sweep, SweepPoint, input_files
 
 __all__ = ["run_study", "plan_study", "StudyPlan", "input_hashes", "IncompleteRun",
-           "UserCodeError"]
+           "UserCodeError", "task_traffic", "policies_of", "failed_run"]
 
 log = logging.getLogger("mcjax")
 
@@ -90,7 +90,7 @@ def _tasks(sweep: Sweep, points: list[SweepPoint], done: set[TaskKey], traces: b
     episodes comes from one vmapped call, shared by every planner (common random numbers)."""
     from mcjax.metrics import BUILTIN
     from mcjax.stop import check_stop
-    from mcjax.traffic.phase import POLICIES, traffic_for_episodes
+    from mcjax.traffic.phase import traffic_for_episodes
 
     metrics = tuple(dict.fromkeys([*BUILTIN, *sweep.metric_names]))
     for pt in points:
@@ -101,26 +101,36 @@ def _tasks(sweep: Sweep, points: list[SweepPoint], done: set[TaskKey], traces: b
                 if any((pt.index, p, e) not in done for p in sweep.planners)]
         if not todo:
             continue
-        policies = sorted({get_spec(p).occupancy for p in sweep.planners if get_spec(p).occupancy},
-                          key=POLICIES.index) or ["estimated"]
+        policies = policies_of(sweep.planners)
         for idx, batch in traffic_for_episodes(cfg, todo, policies, chunk, lean=True):
             check_stop()
             for j, e in enumerate(idx):
                 for planner in sweep.planners:
                     if (pt.index, planner, int(e)) in done:
                         continue
-                    pol = get_spec(planner).occupancy
-                    traffic = EpisodeTraffic(
-                        ev_init=batch.ev_init[j], init_draws=int(batch.init_draws[j]),
-                        init_ok=bool(batch.init_ok[j]), sv_x=batch.sv_x[j],
-                        sv_v=batch.sv_v[j], sv_a=batch.sv_a[j],
-                        acc_bounds=batch.acc_bounds[j],
-                        occupancy={pol: batch.occupancy[pol][j]} if pol else {},
-                        occupancy_empty={}, needs_full=bool(batch.needs_full[j]))
+                    traffic = task_traffic(batch, j, get_spec(planner).occupancy)
                     yield Task(point=pt.index, planner=planner, episode=int(e), cfg_key=key,
                                cfg=data, traffic=traffic, trace=traces, metrics=metrics,
                                user_metrics=sweep.metrics, modules=sweep.modules,
                                import_paths=sweep.import_paths)
+
+
+def task_traffic(batch, j: int, policy: str | None) -> EpisodeTraffic:
+    """Episode ``j`` of a traffic batch, with only the occupancy ``policy`` (a planner's)."""
+    return EpisodeTraffic(
+        ev_init=batch.ev_init[j], init_draws=int(batch.init_draws[j]),
+        init_ok=bool(batch.init_ok[j]), sv_x=batch.sv_x[j], sv_v=batch.sv_v[j],
+        sv_a=batch.sv_a[j], acc_bounds=batch.acc_bounds[j],
+        occupancy={policy: batch.occupancy[policy][j]} if policy else {},
+        occupancy_empty={}, needs_full=bool(batch.needs_full[j]))
+
+
+def policies_of(planners) -> list[str]:
+    """The occupancy policies the planners read (the traffic phase computes only those)."""
+    from mcjax.traffic.phase import POLICIES
+
+    return sorted({get_spec(p).occupancy for p in planners if get_spec(p).occupancy},
+                  key=POLICIES.index) or ["estimated"]
 
 
 def _check_resume(old: dict | None, sweep: Sweep, inputs: dict[str, str], options: dict,
@@ -278,6 +288,32 @@ class _Collector:
             self.flush()
 
 
+def failed_run(e: BaseException, out: OutputDir, wrote: bool, manifest: dict,
+               command: str) -> BaseException:
+    """Record a run that stopped on ``e`` (an overwrite's staging folder or a fresh folder
+    without rows is removed; otherwise the manifest says "interrupted") and return the error
+    to raise: an OSError (a full disk, a vanished folder) becomes one line saying what to do.
+    """
+    err = e
+    if isinstance(e, OSError):
+        then = ("the old output is left as it was" if out.work != out.root else
+                f"rows written so far are kept; fix it and `mcjax {command} ... --resume` "
+                "continues" if wrote else "nothing was kept")
+        err = OutputError(f"--out {out.label}: {e.strerror or e} while writing "
+                          f"({getattr(e, 'filename', None) or 'the output'}); {then}")
+    try:
+        if out.work != out.root or not wrote:  # an overwrite, or nothing written yet
+            out.abort(wrote)
+        elif not isinstance(e, IncompleteRun):  # its manifest says so already
+            m = out.read_manifest() or manifest
+            m.update({"status": "interrupted", "error": f"{type(e).__name__}: {e}"[:300],
+                      "stopped": _now()})
+            out.write_manifest(m)
+    except (OSError, OutputError) as e2:  # e.g. the disk still full: the first error wins
+        log.warning("--out %s: could not record the run's status (%s)", out.label, e2)
+    return err
+
+
 def run_study(sweep: Sweep, out_dir: str | Path, *, executor: str = "process",
               workers: int | None = None, scheduler: str | None = None,
               dask_local: int | None = None, dask_batch: int = 4, resume: bool = False,
@@ -363,24 +399,7 @@ def run_study(sweep: Sweep, out_dir: str | Path, *, executor: str = "process",
             with contextlib.suppress(Exception):
                 ex.close(kill=True)
             ex = None
-        wrote = col.wrote if col is not None else False
-        err = e
-        if isinstance(e, OSError):  # a full disk, a vanished folder: one line, what to do
-            then = ("the old output is left as it was" if out.work != out.root else
-                    "rows written so far are kept; fix it and `mcjax run ... --resume` "
-                    "continues" if wrote else "nothing was kept")
-            err = OutputError(f"--out {out.label}: {e.strerror or e} while writing "
-                              f"({getattr(e, 'filename', None) or 'the output'}); {then}")
-        try:
-            if out.work != out.root or not wrote:  # an overwrite, or nothing written yet
-                out.abort(wrote)
-            elif not isinstance(e, IncompleteRun):  # its manifest says so already
-                m = out.read_manifest() or manifest
-                m.update({"status": "interrupted", "error": f"{type(e).__name__}: {e}"[:300],
-                          "stopped": _now()})
-                out.write_manifest(m)
-        except (OSError, OutputError) as e2:  # e.g. the disk still full: the first error wins
-            log.warning("--out %s: could not record the run's status (%s)", out.label, e2)
+        err = failed_run(e, out, col.wrote if col is not None else False, manifest, "run")
         if err is not e:
             raise err from None
         raise

@@ -51,7 +51,7 @@ from mcjax.plugins import import_modules, plugin_keys, resolve_plugins, sv_model
 __all__ = ["Sweep", "SweepPoint", "load_sweep", "input_files"]
 
 _KEYS = {"name", "description", "planners", "episodes", "seed", "base", "grid", "zip",
-         "metrics", "modules"}
+         "metrics", "modules", "estimate"}
 
 
 @dataclass(frozen=True)
@@ -83,6 +83,8 @@ class Sweep:
     modules: tuple[str, ...] = ()
     # the registry names of ``metrics`` (resolved when the sweep loads)
     metric_names: tuple[str, ...] = ()
+    # the ``[estimate]`` table: defaults of ``mcjax estimate`` (checked by mcjax.estimation)
+    estimate: dict[str, Any] = field(default_factory=dict)
 
     def points(self) -> list[SweepPoint]:
         """All sweep points (grid x zip), each with its validated config."""
@@ -103,7 +105,8 @@ class Sweep:
         return {"name": self.name, "description": self.description,
                 "planners": list(self.planners), "episodes": self.episodes, "seed": self.seed,
                 "base": self.base, "grid": self.grid, "zip": self.zip,
-                "metrics": list(self.metrics), "modules": list(self.modules)}
+                "metrics": list(self.metrics), "modules": list(self.modules),
+                **({"estimate": self.estimate} if self.estimate else {})}
 
 
 def _hashable(params: dict[str, Any]) -> dict[str, Any]:
@@ -186,10 +189,13 @@ def from_data(raw: dict[str, Any], source: str = "sweep",
     both = sorted(set(raw.get("grid", {})) & set(z))
     if both:
         raise ConfigError(f"{both[0]} = {z[both[0]]!r}: swept in both grid and zip (choose one)")
+    est = raw.get("estimate", {})
+    if not isinstance(est, dict):
+        raise ConfigError(f"estimate = {est!r}: must be a table (the options of mcjax estimate)")
     sw = Sweep(name=str(raw.get("name", Path(source).stem)), planners=tuple(planners),
                episodes=episodes, seed=seed, base=base, grid=raw.get("grid", {}), zip=z,
                description=str(raw.get("description", "")), metrics=tuple(metrics),
-               import_paths=tuple(import_paths), modules=tuple(modules))
+               import_paths=tuple(import_paths), modules=tuple(modules), estimate=est)
     from mcjax.distribution import load_distribution, read_values
     from mcjax.metrics import add_import_paths, column_clash, resolve_metric
 

@@ -1,0 +1,574 @@
+"""``mcjax estimate``: the probability of a rare failure event with closed-loop episodes
+(docs/design.md §6).
+
+For each sweep point and planner:
+
+1. **Adaptation**: cross-entropy (improved CE by default, :mod:`mcjax.rare.ce`) fits a
+   defensive mean-shift mixture of the episode's standard inputs z (u = Phi(z), the SVs'
+   per-step samples, :func:`mcjax.traffic.phase.input_layout`) so that the *score* (a row's
+   column with a threshold, e.g. ``min_d_sv0 <= 0.5``) is reached often; the shifts live in
+   a time-block basis per SV (``block_steps``).
+2. **Estimation**: a fresh batch from the frozen proposal, the same draws for every planner
+   of the point (common random numbers: the proposal mixes every planner's shifts), each
+   episode weighted by w = p(z)/q(z) <= 1/alpha; the *event* (any boolean expression of the
+   row, :mod:`mcjax.rare.event`) gives the estimate p_hat = mean(w 1_event), its 95 %
+   interval and diagnostics (:func:`mcjax.rare.estimate.run_until`: until the relative
+   half-width or the budget is reached).
+
+Every closed-loop episode, adaptation included, runs on the study's executors (serial,
+process pool, Dask) and is a row of ``episodes/`` with its ``stage`` ("adapt" or
+"estimate"), ``level`` (the adaptation level, or the estimation batch), ``log_weight``
+(log p/q of its inputs under the proposal they were drawn from) and ``z_sha`` (a digest of
+its inputs). Every draw is a deterministic function of the seed and the rows before it, so
+``--resume`` replays the adaptation from the stored rows (checking each row's inputs by
+digest) and computes only the episodes that have no row yet. The manifest (``kind =
+"estimate"``) records the options, every level's proposal and the estimates.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from mcjax.config import ConfigError, config_hash, to_dict
+from mcjax.contracts import Task, TaskResult, WorkerSetup
+from mcjax.io import FORMAT, OutputDir, OutputError, provenance, worker_fingerprint
+from mcjax.planners import get_spec
+from mcjax.study import (
+    IncompleteRun,
+    UserCodeError,
+    _check_resume,
+    _now,
+    failed_run,
+    input_hashes,
+    policies_of,
+    task_traffic,
+)
+from mcjax.sweep import Sweep
+
+__all__ = ["EstimateOptions", "options_from", "run_estimate", "EstimateError",
+           "ESTIMATE_BASE", "summaries", "estimate_rows"]
+
+# estimation episodes are numbered ESTIMATE_BASE + draw: the same draw has the same number
+# (and inputs) for every planner of a point, adaptation episodes count from 0 per planner
+ESTIMATE_BASE = 1_000_000_000
+# the adaptations: design points of a local linear fit (mcjax.rare.design), improved and
+# plain cross-entropy (mcjax.rare.ce)
+METHODS = ("design", "ice", "ce")
+_Z95 = 1.959963984540054
+
+
+class EstimateError(ConfigError):
+    """A bad ``mcjax estimate`` option (one line naming it)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class EstimateOptions:
+    """The options of an estimate (``mcjax estimate`` flags, or the sweep's ``[estimate]``).
+
+    event: the failure event, a boolean expression over a row's columns;
+    score, threshold, direction: the continuous score that guides the adaptation (a column;
+        "below": failure-like when score <= threshold, "above": >=); inferred from an event
+        that is one comparison of a column with a number;
+    rel_error: stop at this relative half-width of the 95 % interval;
+    budget: closed-loop episodes per (point, planner), adaptation included;
+    per_level: episodes per adaptation level; batch: episodes per estimation batch;
+    alpha: defensive weight of the nominal law (every weight <= 1/alpha);
+    block_steps: steps per time block of the shift basis; method: "design" (design points of
+        a local linear fit, the default: it needs few levels where a closed-loop score
+        depends weakly on many inputs), "ice" (improved CE) or "ce" (plain CE);
+    max_levels: adaptation levels at most (and at most half the budget's episodes).
+    """
+
+    event: str
+    score: str | None = None
+    threshold: float | None = None
+    direction: str | None = None
+    rel_error: float = 0.2
+    budget: int = 20_000
+    per_level: int = 500
+    batch: int = 500
+    alpha: float = 0.1
+    block_steps: int = 10
+    method: str = "design"
+    max_levels: int = 10
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+_TYPES = {"event": str, "score": str, "threshold": float, "direction": str, "rel_error": float,
+          "budget": int, "per_level": int, "batch": int, "alpha": float, "block_steps": int,
+          "method": str, "max_levels": int}
+
+
+def _bad(key: str, value: Any, why: str) -> EstimateError:
+    return EstimateError(f"estimate.{key} = {value!r}: {why}")
+
+
+def options_from(table: dict[str, Any], given: dict[str, Any]) -> EstimateOptions:
+    """Options from the sweep's ``[estimate]`` table with the command line's ``given`` (None:
+    not given) on top; every value checked, one line naming the bad one."""
+    known = {f.name for f in fields(EstimateOptions)}
+    for k in table:
+        if k not in known:
+            raise EstimateError(f"estimate.{k}: unknown option (known: {', '.join(sorted(known))})")
+    vals = {**table, **{k: v for k, v in given.items() if v is not None}}
+    if "event" not in vals:
+        raise EstimateError("--event: required (on the command line or as estimate.event in "
+                            "the sweep), e.g. --event 'failure_cause == \"collision_sv\"'")
+    for k, v in vals.items():
+        t = _TYPES[k]
+        if t is float and isinstance(v, int) and not isinstance(v, bool):
+            vals[k] = v = float(v)
+        if not isinstance(v, t) or isinstance(v, bool):
+            raise _bad(k, v, f"must be {'a number' if t is float else 'an integer' if t is int else 'a string'}")
+    o = EstimateOptions(**vals)
+    if o.threshold is not None and not math.isfinite(o.threshold):
+        raise _bad("threshold", o.threshold, "must be finite")
+    if o.direction is not None and o.direction not in ("above", "below"):
+        raise _bad("direction", o.direction, "must be 'above' or 'below'")
+    if not 0.0 < o.rel_error < 1.0:
+        raise _bad("rel_error", o.rel_error, "must be in (0, 1)")
+    if not 0.0 < o.alpha < 1.0:
+        raise _bad("alpha", o.alpha, "must be in (0, 1)")
+    if o.per_level < 50:
+        raise _bad("per_level", o.per_level, "must be >= 50 (10 % of it are the elite)")
+    if o.batch < 50:
+        raise _bad("batch", o.batch, "must be >= 50")
+    if o.budget < o.per_level + o.batch:
+        raise _bad("budget", o.budget, f"must be >= per_level + batch = {o.per_level + o.batch}")
+    if o.block_steps < 1:
+        raise _bad("block_steps", o.block_steps, "must be >= 1")
+    if o.method not in METHODS:
+        raise _bad("method", o.method, f"must be one of {', '.join(METHODS)}")
+    if o.max_levels < 1:
+        raise _bad("max_levels", o.max_levels, "must be >= 1")
+    return o
+
+
+def _columns(sweep: Sweep, n_svs: int) -> list[str]:
+    """The columns an episode's row has (keys, bookkeeping, swept parameters, metrics)."""
+    from mcjax.metrics import BOOKKEEPING_COLUMNS, KEY_COLUMNS, builtin_columns
+
+    per_sv = [f"{m}_sv{s}" for m in sweep.metric_names for s in range(n_svs)]
+    return [*KEY_COLUMNS, *BOOKKEEPING_COLUMNS, *builtin_columns(n_svs), *sweep.grid,
+            *sweep.zip, *sweep.metric_names, *per_sv]
+
+
+def _score(opts: EstimateOptions, event, columns: list[str]):
+    from mcjax.rare.event import parse_score, score_of
+
+    inferred = score_of(event)
+    if opts.score is None and inferred is None:
+        raise EstimateError(f"--score: required, the event {opts.event!r} is not one "
+                            "comparison of an expression with a number (give --score EXPR "
+                            "--threshold X, e.g. --score 'min(min_d_sv0, min_d_sv1)')")
+    text = opts.score or inferred.text
+    same = inferred is not None and (opts.score is None or
+                                     parse_score(opts.score, columns, 0, "above").text ==
+                                     inferred.text)
+    thr = opts.threshold if opts.threshold is not None else (inferred.threshold if same else None)
+    if thr is None:
+        raise EstimateError(f"--threshold: required with --score {text!r}")
+    direction = opts.direction or (inferred.direction if same else None)
+    if direction is None:
+        raise EstimateError(f"--direction: say whether {text} is failure-like above or below "
+                            f"{thr} (--direction above|below)")
+    return parse_score(text, columns, thr, direction)
+
+
+def _digest(z: np.ndarray) -> list[str]:
+    return [hashlib.sha256(np.ascontiguousarray(r, "<f8").tobytes()).hexdigest()[:16] for r in z]
+
+
+def _key(seed: int, *path: int):
+    import jax
+
+    k = jax.random.PRNGKey(seed)
+    for p in path:
+        k = jax.random.fold_in(k, p)
+    return k
+
+
+class _Run:
+    """What every evaluation of one estimate run shares: the executor, the output, the
+    rows already there (a resume), the buffer of new rows."""
+
+    def __init__(self, sweep, out: OutputDir, ex, existing: pd.DataFrame, meta, quiet: bool):
+        self.sweep, self.out, self.ex, self.meta, self.quiet = sweep, out, ex, meta, quiet
+        self.mine = worker_fingerprint()
+        self.existing: dict[tuple, dict] = {}
+        if len(existing):
+            for r in existing.to_dict("records"):
+                self.existing[(int(r["point"]), str(r["planner"]), int(r["episode"]))] = r
+        self.requested: set[tuple] = set()
+        self.wrote = bool(len(existing))
+        self.new_rows = 0
+        self.reused = 0
+        self.started = time.monotonic()
+
+
+class _ClosedLoop:
+    """The ``evaluate(z, log_w)`` callback of one (point, planner, stage): closed-loop
+    episodes of the given inputs on the run's executor, their rows written, their scores
+    (adaptation) or event indicators (estimation) returned."""
+
+    takes_log_weight = True
+
+    def __init__(self, run: _Run, point, planner: str, stage: str, score, event, dist,
+                 first_episode: int):
+        self.run, self.pt, self.planner, self.stage = run, point, planner, stage
+        self.score, self.event, self.dist = score, event, dist
+        self.next_episode = first_episode
+        self.calls = 0
+        self.evaluated = 0
+        self.cfg_key = config_hash(point.config)
+        self.cfg_data = to_dict(point.config)
+        self.policy = get_spec(planner).occupancy
+
+    def __call__(self, z: np.ndarray, log_w: np.ndarray | None) -> np.ndarray:
+        from mcjax.stop import check_stop
+        from mcjax.traffic.phase import traffic_for_inputs
+
+        run, n = self.run, len(z)
+        level = self.calls
+        self.calls += 1
+        eps = range(self.next_episode, self.next_episode + n)
+        self.next_episode += n
+        self.evaluated += n
+        shas = _digest(z)
+        lw = np.zeros(n) if log_w is None else np.asarray(log_w, np.float64)
+        rows: list[dict | None] = [None] * n
+        todo = []
+        for i, e in enumerate(eps):
+            key = (self.pt.index, self.planner, e)
+            run.requested.add(key)
+            old = run.existing.get(key)
+            if old is None:
+                todo.append(i)
+            elif old.get("z_sha") != shas[i] or old.get("stage") != self.stage:
+                raise OutputError(
+                    f"--resume {run.out.label}: {self.planner} episode {e} (point "
+                    f"{self.pt.index}) was computed from other inputs than this run draws "
+                    "(the rows and the options or code disagree); use a new --out or "
+                    "--overwrite")
+            else:
+                rows[i] = old
+                run.reused += 1
+        infra: list[str] = []
+        if todo:
+            meta = {"stage": self.stage, "level": level}
+            zt = z[todo]
+            sv = self.run.sweep
+            metrics = tuple(dict.fromkeys([*_builtin(), *sv.metric_names]))
+            params = self.pt.params
+
+            def tasks():
+                for rows_j, batch in traffic_for_inputs(self.pt.config, zt, [self.policy or
+                                                                              "estimated"],
+                                                        dist=self.dist, lean=True):
+                    check_stop()
+                    for j, r in enumerate(rows_j):
+                        i = todo[int(r)]
+                        yield Task(point=self.pt.index, planner=self.planner, episode=eps[i],
+                                   cfg_key=self.cfg_key, cfg=self.cfg_data,
+                                   traffic=task_traffic(batch, j, self.policy),
+                                   metrics=metrics, user_metrics=sv.metrics, modules=sv.modules,
+                                   import_paths=sv.import_paths)
+
+            index = {eps[i]: i for i in todo}
+            fresh: list[dict] = []
+
+            def on_result(res: TaskResult) -> None:
+                check_stop()
+                where = f"{res.planner} episode {res.episode} (point {res.point})"
+                if res.fatal is not None:
+                    raise UserCodeError(f"{res.fatal} ({where})")
+                why = res.infra
+                if why is None and res.worker != run.mine:
+                    why = "a worker running other mcjax code or dependency versions"
+                if why is not None:
+                    infra.append(f"{where}: {why}")
+                    return
+                i = index[res.episode]
+                row = {**params, **res.row, **meta, "log_weight": float(lw[i]),
+                       "z_sha": shas[i]}
+                rows[i] = row
+                fresh.append(row)
+
+            try:
+                run.ex.run(tasks(), on_result)
+            finally:
+                if fresh:
+                    run.out.write_rows(fresh, run.meta)
+                    run.wrote = True
+                    run.new_rows += len(fresh)
+        if infra:
+            raise IncompleteRun(
+                f"--out {run.out.label}: {len(infra)} of {n} episodes of {self.planner}'s "
+                f"{self.stage} level {level} have no row ({infra[0]}); they are not counted as "
+                "planner failures; `mcjax estimate ... --resume` computes them")
+        df = pd.DataFrame(rows)
+        _say(run.quiet, f"  point {self.pt.index} {self.planner} {self.stage} {level}: {n} "
+             f"episodes ({len(todo)} run, {n - len(todo)} from the rows)")
+        if self.stage == "estimate":
+            return self.event.evaluate(df).astype(np.float64)
+        s = self.score.values(df)
+        bad = ~np.isfinite(s)
+        if bad.all():
+            return np.zeros(n)
+        if bad.any():  # undefined (e.g. never beside that SV): the least critical of the batch
+            fin = s[~bad]
+            s = np.where(bad, fin.min() - (fin.max() - fin.min()) - 1.0, s)
+        return s
+
+
+def _builtin() -> tuple[str, ...]:
+    from mcjax.metrics import BUILTIN
+
+    return BUILTIN
+
+
+def _plain_mc_episodes(p: float, rel: float) -> float:
+    """Plain MC episodes for a relative half-width ``rel`` of the 95 % interval at p."""
+    if not (0 < p < 1 and rel > 0):
+        return math.inf
+    return _Z95 ** 2 * (1 - p) / (p * rel ** 2)
+
+
+def summaries(results: list[dict]) -> list[dict[str, Any]]:
+    """The JSON objects of ``--json`` (one per point and planner)."""
+    out = []
+    for r in results:
+        e = r["estimate"]
+        out.append({
+            "point": r["point"], "params": r["params"], "planner": r["planner"],
+            "event": r["event"], "p_hat": e["p"], "ci_low": e["lo"], "ci_high": e["hi"],
+            "rel_half_width": e["rel_half_width"], "episodes": r["episodes"],
+            "adaptation_episodes": r["adaptation_episodes"],
+            "estimation_episodes": e["n_spent"], "failures": e["failures"], "ess": e["ess"],
+            "max_share": e["max_share"], "k_hat": e["k_hat"], "gain_vs_mc": e["gain"],
+            "plain_mc_episodes": r["plain_mc_episodes"],
+            "episode_ratio_vs_mc": r["episode_ratio_vs_mc"],
+            "trusted": not e["warnings"] and not r["ce_warnings"],
+            "warnings": list(e["warnings"]) + list(r["ce_warnings"]),
+        })
+    return out
+
+
+def estimate_rows(df: pd.DataFrame) -> pd.DataFrame:
+    """The rows of an estimate output that the estimates use (``stage == "estimate"``)."""
+    return df[df["stage"] == "estimate"] if "stage" in df else df.iloc[0:0]
+
+
+def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
+                 executor: str = "process", workers: int | None = None,
+                 scheduler: str | None = None, dask_local: int | None = None,
+                 dask_batch: int = 4, resume: bool = False, overwrite: bool = False,
+                 quiet: bool = False) -> list[dict[str, Any]]:
+    """Estimate P(event) for every point and planner of ``sweep`` into ``out_dir``; returns
+    the result records (the manifest's ``estimate.results``)."""
+    from mcjax.distribution import load_distribution
+    from mcjax.executors import make_executor
+    from mcjax.rare import CEConfig, MixtureProposal, cross_entropy, run_until, time_block_basis
+    from mcjax.rare.design import design_point
+    from mcjax.rare.event import parse_event
+    from mcjax.rare.proposal import combine
+    from mcjax.traffic.phase import TrafficSpec, input_layout
+
+    # step 1: check everything, touch nothing
+    points = sweep.points()
+    columns = _columns(sweep, max(p.config.scenario.n_svs for p in points))
+    event = parse_event(opts.event, columns)
+    score = _score(opts, event, columns)
+    inputs = input_hashes(sweep, points)
+    options = {"traces": False, "format": "parquet"}
+    out = OutputDir(out_dir, resume=resume, overwrite=overwrite)
+    previous = out.check()
+    if previous is not None:
+        if previous.get("kind") != "estimate":
+            raise OutputError(f"--resume {out.label}: holds a plain run (mcjax run), not an "
+                              "estimate")
+        was = previous.get("estimate", {}).get("options")
+        if was != json.loads(json.dumps(opts.to_dict())):
+            raise OutputError(f"--resume {out.label}: the estimate options differ from the "
+                              f"ones it was started with ({was}); resume with the same options "
+                              "(or --overwrite)")
+    _check_resume(previous, sweep, inputs, options, out.label)
+    first = points[0]
+    setup = WorkerSetup(
+        planners=tuple((config_hash(first.config), to_dict(first.config), p,
+                        first.config.scenario.n_svs) for p in sweep.planners),
+        modules=sweep.modules, import_paths=sweep.import_paths, user_metrics=sweep.metrics)
+    alpha = opts.alpha
+    # at most half the budget adapts: the estimate needs fresh episodes
+    levels = max(1, min(opts.max_levels, opts.budget // 2 // opts.per_level))
+    ce_cfg = CEConfig(n_per_level=opts.per_level, alpha=alpha,
+                      method="ce" if opts.method == "design" else opts.method,
+                      max_levels=levels)
+
+    out.open()
+    ex = None
+    manifest: dict = {}
+    run: _Run | None = None
+    try:
+        existing = out.read_episodes() if resume else pd.DataFrame()
+        ex = make_executor(executor, workers, scheduler, dask_local, setup, dask_batch)
+        results: list[dict] = []
+        manifest = {
+            "format": FORMAT, "kind": "estimate", "sweep": sweep.to_dict(),
+            "points": [{"point": p.index, "params": p.params,
+                        "config_hash": config_hash(p.config), "config": to_dict(p.config)}
+                       for p in points],
+            "master_seed": sweep.seed, "executor": executor, "workers": ex.workers,
+            "inputs": inputs, "options": options, "worker_fingerprint": worker_fingerprint(),
+            "started": (previous or {}).get("started", _now()),
+            "resumed": [*((previous or {}).get("resumed") or [])] + ([_now()] if resume else []),
+            "status": "running",
+            "estimate": {"options": opts.to_dict(), "score": score.to_dict(), "results": results,
+                         "adaptation": []},
+            **provenance(),
+        }
+        out.write_manifest(manifest)
+        meta = {"mcjax.provenance": json.dumps(
+            {k: manifest[k] for k in ("sweep", "master_seed", "inputs", "mcjax", "git_commit",
+                                      "python", "jax", "casadi", "numpy", "host")},
+            default=str)}
+        run = _Run(sweep, out, ex, existing, meta, quiet)
+        t0 = time.perf_counter()
+        for pt in points:
+            cfg = pt.config
+            dist = load_distribution(cfg.distribution)
+            lay = input_layout(TrafficSpec.from_config(cfg, policies_of(sweep.planners)))
+            basis = time_block_basis(lay.sv_index(), opts.block_steps, lay.d)
+            adapted = {}
+            for j, planner in enumerate(sweep.planners):
+                ev = _ClosedLoop(run, pt, planner, "adapt", score, event, dist, 0)
+                adapt = design_point if opts.method == "design" else cross_entropy
+                ce = adapt(_key(sweep.seed, pt.index, j), ev, basis, score.oriented_threshold,
+                           ce_cfg)
+                adapted[planner] = (ce, ev.evaluated)
+                manifest["estimate"]["adaptation"].append(
+                    {"point": pt.index, "planner": planner, **ce.to_dict()})
+                out.write_manifest(manifest)
+                _say(quiet, f"point {pt.index} {planner}: adapted in {len(ce.history)} levels, "
+                     f"{ev.evaluated} episodes" + "".join(f"; {w}" for w in ce.warnings))
+            props = [adapted[p][0].proposal for p in sweep.planners]
+            final = props[0] if len(props) == 1 else combine(
+                props, [1.0 / len(props)] * len(props), alpha)
+            if not final.thetas:
+                final = MixtureProposal.nominal(basis)
+            for planner in sweep.planners:
+                ce, used = adapted[planner]
+                ev = _ClosedLoop(run, pt, planner, "estimate", score, event, dist, ESTIMATE_BASE)
+                left = max(opts.batch, (opts.budget - used) // opts.batch * opts.batch)
+                est = run_until(_key(sweep.seed, pt.index, 1_000_003), final, ev, 0.5,
+                                rel_error=opts.rel_error, budget=left, batch=opts.batch)
+                e = est.to_dict()
+                total = used + ev.evaluated
+                mc = _plain_mc_episodes(est.p, est.rel_half_width)
+                results.append({
+                    "point": pt.index, "params": pt.params, "planner": planner,
+                    "event": opts.event, "score": score.to_dict(), "estimate": e,
+                    "proposal": final.to_dict(), "episodes": total,
+                    "adaptation_episodes": used, "adaptation_levels": len(ce.history),
+                    "ce_warnings": list(ce.warnings),
+                    "plain_mc_episodes": mc if math.isfinite(mc) else None,
+                    "episode_ratio_vs_mc": (mc / total) if math.isfinite(mc) else None})
+                out.write_manifest(manifest)
+                _say(quiet, _line(results[-1]))
+        wall = time.perf_counter() - t0
+        df = out.compact(meta, run.requested)
+        missing = run.requested - set(zip(df["point"].astype(int), df["planner"].astype(str),
+                                          df["episode"].astype(int), strict=True))
+        if missing:
+            raise IncompleteRun(f"--out {out.label}: {len(missing)} requested episodes have no "
+                                "row; `mcjax estimate ... --resume` computes them")
+        manifest.update({"status": "complete", "finished": _now(), "wall_s": round(wall, 2),
+                         "counts": {"rows": int(len(df)), "new": run.new_rows,
+                                    "reused": run.reused}})
+        out.write_manifest(manifest)
+        out.finish()
+        return results
+    except BaseException as e:
+        if ex is not None:
+            with contextlib.suppress(Exception):
+                ex.close(kill=True)
+            ex = None
+        if isinstance(e, IncompleteRun) and manifest:
+            with contextlib.suppress(OSError, OutputError):
+                manifest.update({"status": "incomplete", "stopped": _now(),
+                                 "error": str(e)[:300]})
+                out.write_manifest(manifest)
+        err = failed_run(e, out, run.wrote if run is not None else False, manifest, "estimate")
+        if err is not e:
+            raise err from None
+        raise
+    finally:
+        if ex is not None:
+            ex.close()
+        out.close()
+
+
+def _say(quiet: bool, line: str) -> None:
+    if not quiet:
+        import click
+
+        click.echo(line, err=True)
+
+
+def _line(r: dict) -> str:
+    e = r["estimate"]
+    warn = e["warnings"] or r["ce_warnings"]
+    mc = r["plain_mc_episodes"]
+    return (f"point {r['point']} {r['planner']}: p = {e['p']:.3g} [{e['lo']:.3g}, {e['hi']:.3g}]"
+            f" (±{100 * e['rel_half_width']:.0f} %), {e['failures']} failures in "
+            f"{r['episodes']} episodes" + (f", plain MC would need {mc:.3g}" if mc else "")
+            + (f"; not trusted: {warn[0]}" if warn else ""))
+
+
+def report_lines(manifest: dict, df: pd.DataFrame) -> list[str]:
+    """The markdown report of an estimate output: p_hat per planner and point next to what
+    plain MC would need, recomputed from the stored estimation rows (their log-weights and
+    the event), so a row changed after the run cannot hide."""
+    from mcjax.rare.estimate import summarise
+    from mcjax.rare.event import parse_event
+
+    est = manifest.get("estimate") or {}
+    opts = est.get("options") or {}
+    rows = estimate_rows(df)
+    lines = [f"event: {opts.get('event')}", "",
+             "| point | planner | p_hat (95% CI) | ± rel | failures | episodes | ESS | "
+             "max share | k_hat | plain MC would need | trusted |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    if not rows.empty:
+        event = parse_event(opts.get("event", ""), rows.columns)
+    for r in est.get("results", []):
+        g = rows[(rows["point"] == r["point"]) & (rows["planner"] == r["planner"])]
+        if len(g) < 2:
+            continue
+        g = g.sort_values("episode")
+        fail = event.evaluate(g).astype(float)
+        # the estimate is the second (fresh) stage of the stored batches, as it was computed
+        n = int(r["estimate"]["n"])
+        g, fail = g.iloc[-n:], fail[-n:]
+        s = summarise(g["log_weight"].to_numpy(float), fail, 0.5,
+                      max_weight=1.0 / float(opts.get("alpha", 0.1)))
+        mc = _plain_mc_episodes(s.p, s.rel_half_width)
+        warn = list(s.warnings) + list(r.get("ce_warnings", []))
+        lines.append(
+            f"| {r['point']} | {r['planner']} | {s.p:.3g} [{s.lo:.3g}, {s.hi:.3g}] | "
+            f"{100 * s.rel_half_width:.0f} % | {s.failures} | {r['episodes']} | {s.ess:.0f} | "
+            f"{s.max_share:.3f} | {s.k_hat:.2f} | {mc:.3g} | "
+            f"{'yes' if not warn else 'no: ' + warn[0]} |")
+    return lines

@@ -1,0 +1,301 @@
+"""``mcjax estimate`` and the random inputs as data (docs/design.md §6).
+
+References: the plain traffic phase (keys, validated elsewhere) for the z path; pandas and
+numpy for the event expressions and the weighted estimate; an uninterrupted run for a
+resumed one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pandas as pd
+import pytest
+
+from mcjax.config import ConfigError
+from mcjax.estimation import ESTIMATE_BASE, EstimateError, options_from
+from mcjax.io import load, read_manifest
+from mcjax.rare.event import EventError, parse_event, score_of
+from mcjax.sweep import from_data
+from mcjax.traffic.phase import (
+    input_layout,
+    standard_inputs,
+    traffic_batch,
+    traffic_batch_z,
+    TrafficSpec,
+)
+
+MCJAX = [sys.executable, "-m", "mcjax.cli"]
+
+
+def _leaves(t):
+    return [np.asarray(a, float) for a in jax.tree_util.tree_leaves(t)]
+
+
+def _cfg(base):
+    return from_data({"planners": ["dmpc"], "episodes": 1, "base": base}).points()[0].config
+
+
+@pytest.mark.parametrize("base, tol", [
+    ({}, 0.0),                                                     # the default scenario
+    ({"estimation.initial": "sampled", "estimation.initial_size": 7}, 0.0),
+    ({"scenario.random.sv_x_m": {"dist": "uniform", "lo": -6.0, "hi": 6.0},
+      "scenario.random.sv_v_mps": {"dist": "normal", "mean": 0.0, "std": 2.0, "lo": -5.0,
+                                   "hi": 5.0},
+      "scenario.random.min_gap_m": 5.0}, 1e-9),
+])
+def test_traffic_from_standard_inputs_is_the_plain_traffic(base, tol):
+    """z = Phi^-1(u) of plain episodes gives their traffic back: bit for bit for the SV
+    samples and a sampled I_0, to rounding for truncated-normal initial states."""
+    cfg = _cfg(base)
+    idx = np.arange(30)
+    plain = traffic_batch(cfg, idx)
+    z = standard_inputs(cfg, idx)
+    assert z.shape == (30, input_layout(TrafficSpec.from_config(cfg)).d)
+    again = traffic_batch_z(cfg, z)
+    for a, b in zip(_leaves(plain), _leaves(again), strict=True):
+        assert np.max(np.abs(a - b), initial=0.0) <= tol
+
+
+def test_input_layout_and_a_shift_move_the_right_sample():
+    """Raising one SV's input at one step raises that step's sample (the inverse CDF is
+    monotone) and leaves every earlier step as it was."""
+    cfg = _cfg({})
+    lay = input_layout(TrafficSpec.from_config(cfg))
+    assert lay.d == cfg.scenario.steps * cfg.scenario.n_svs and lay.init_set == lay.states == 0
+    z = standard_inputs(cfg, [5])
+    k, s = 30, 1
+    z2 = z.copy()
+    z2[0, lay.sv_index()[k, s]] += 3.0
+    a, b = traffic_batch_z(cfg, z), traffic_batch_z(cfg, z2)
+    np.testing.assert_array_equal(a.sv_a[0, :k], b.sv_a[0, :k])
+    assert b.sv_a[0, k, s] >= a.sv_a[0, k, s]
+    assert not np.array_equal(a.sv_x[0, k + 1:], b.sv_x[0, k + 1:])
+
+
+def test_z_of_the_wrong_size_is_one_line():
+    cfg = _cfg({})
+    with pytest.raises(ConfigError, match=r"z: shape \(2, 3\), expected \[episodes, 102\]"):
+        traffic_batch_z(cfg, np.zeros((2, 3)))
+
+
+# ------------------------------------------------------------------ events
+
+
+ROWS = pd.DataFrame({
+    "failure_cause": ["collision_sv", "", "lane_end", "collision_sv"],
+    "min_d_sv0": [0.1, 2.0, np.nan, 0.7], "min_d_sv1": [5.0, 0.3, 1.0, 0.2],
+    "success": [False, True, False, False]})
+COLS = list(ROWS.columns) + ["planner"]
+
+
+@pytest.mark.parametrize("expr, truth", [
+    ('failure_cause == "collision_sv"', ROWS.failure_cause == "collision_sv"),
+    ("min_d_sv0 < 0.5", ROWS.min_d_sv0 < 0.5),
+    ("min_d_sv0 < 0.5 or min_d_sv1 < 0.5", (ROWS.min_d_sv0 < 0.5) | (ROWS.min_d_sv1 < 0.5)),
+    ("not success and min_d_sv1 <= 1.0", ~ROWS.success & (ROWS.min_d_sv1 <= 1.0)),
+    ('failure_cause in ("collision_sv", "lane_end")',
+     ROWS.failure_cause.isin(["collision_sv", "lane_end"])),
+    ("0.0 < min_d_sv1 - 0.1 < 0.5", (ROWS.min_d_sv1 - 0.1 > 0) & (ROWS.min_d_sv1 - 0.1 < 0.5)),
+    ("abs(min_d_sv0 - 1) > 0.5", (ROWS.min_d_sv0 - 1).abs() > 0.5),
+])
+def test_events_agree_with_pandas(expr, truth):
+    got = parse_event(expr, COLS).evaluate(ROWS)
+    np.testing.assert_array_equal(got, truth.to_numpy(bool))
+
+
+@pytest.mark.parametrize("expr, needle", [
+    ("min_dsv0 < 1", "'min_dsv0' is not a column"),
+    ("__import__('os').system('true')", "the only calls allowed are abs"),
+    ("success.real", "Attribute is not allowed"),
+    ("min_d_sv0 <", "not an expression"),
+    ("failure_cause in failure_cause", "'in' needs a list of constants"),
+    ("", "an expression over the row's columns is required"),
+    ("[x for x in (1,)]", "ListComp is not allowed"),
+])
+def test_bad_events_are_one_line(expr, needle):
+    with pytest.raises(EventError) as e:
+        parse_event(expr, COLS)
+    assert needle in str(e.value) and "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("expr, want", [
+    ("min_d_sv0 < 0.5", ("min_d_sv0", 0.5, "below")),
+    ("0.5 > min_d_sv0", ("min_d_sv0", 0.5, "below")),
+    ("min_d_sv1 >= -2", ("min_d_sv1", -2.0, "above")),
+    ('failure_cause == "collision_sv"', None),
+    ("min(min_d_sv0, min_d_sv1) < 0.2", ("min(min_d_sv0, min_d_sv1)", 0.2, "below")),
+    ("min_d_sv0 < 0.5 or min_d_sv1 < 0.5", None),
+])
+def test_score_inferred_from_a_one_comparison_event(expr, want):
+    s = score_of(parse_event(expr, COLS))
+    assert (None if s is None else (s.text, s.threshold, s.direction)) == want
+
+
+def test_a_score_expression_skips_undefined_values():
+    from mcjax.rare.event import parse_score
+
+    s = parse_score("min(min_d_sv0, min_d_sv1)", COLS, 0.5, "below")
+    np.testing.assert_array_equal(s.raw(ROWS), np.fmin(ROWS.min_d_sv0, ROWS.min_d_sv1))
+    np.testing.assert_array_equal(s.values(ROWS), -np.array([0.1, 0.3, 1.0, 0.2]))
+
+
+@pytest.mark.parametrize("table, given, needle", [
+    ({}, {}, "--event: required"),
+    ({"event": "x", "rel_error": 1.5}, {}, "estimate.rel_error = 1.5: must be in (0, 1)"),
+    ({"event": "x", "bugdet": 10}, {}, "estimate.bugdet: unknown option"),
+    ({"event": "x"}, {"budget": 10}, "estimate.budget = 10: must be >= per_level + batch"),
+    ({"event": "x", "alpha": "0.1"}, {}, "estimate.alpha = '0.1': must be a number"),
+    ({"event": "x", "method": "mc"}, {}, "estimate.method = 'mc'"),
+])
+def test_bad_options_are_one_line(table, given, needle):
+    with pytest.raises(EstimateError) as e:
+        options_from(table, given)
+    assert needle in str(e.value)
+
+
+def test_command_line_options_win_over_the_sweep_table():
+    o = options_from({"event": "a < 1", "budget": 5000, "alpha": 0.2}, {"budget": 3000,
+                                                                        "alpha": None})
+    assert (o.event, o.budget, o.alpha) == ("a < 1", 3000, 0.2)
+
+
+# ------------------------------------------------------------------ end to end
+
+SMALL = """name = "tiny"
+planners = {planners}
+episodes = 1
+seed = 3
+[base]
+"scenario.steps" = 12
+[estimate]
+event = "min_d_sv0 < 4.0"
+per_level = 50
+batch = 50
+budget = 250
+max_levels = 3
+rel_error = 0.5
+"""
+
+
+def _sweep(tmp_path: Path, planners='["dmpc"]') -> Path:
+    p = tmp_path / "tiny.toml"
+    p.write_text(SMALL.format(planners=planners))
+    return p
+
+
+def _estimate(args, **kw):
+    return subprocess.run([*MCJAX, "estimate", *map(str, args)], capture_output=True,
+                          text=True, **kw)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("est")
+    sw = _sweep(d, '["dmpc", "rmpc"]')
+    r = _estimate([sw, "--out", d / "out", "--executor", "serial", "--json"])
+    assert r.returncode == 0, r.stderr[-2000:]
+    return d, sw, r
+
+
+def test_estimate_json_rows_and_manifest(tiny_run):
+    d, _, r = tiny_run
+    objs = [json.loads(line) for line in r.stdout.splitlines() if line.startswith("{")]
+    assert [o["planner"] for o in objs] == ["dmpc", "rmpc"]
+    for o in objs:
+        for k in ("point", "planner", "p_hat", "ci_low", "ci_high", "rel_half_width",
+                  "episodes", "failures", "ess", "gain_vs_mc"):
+            assert k in o
+        assert o["ci_low"] <= o["p_hat"] <= o["ci_high"]
+    df = load(d / "out")
+    assert {"stage", "level", "log_weight", "z_sha"} <= set(df.columns)
+    man = read_manifest(d / "out")
+    assert man["kind"] == "estimate" and man["status"] == "complete"
+    assert (d / "out" / "estimate.png").stat().st_size > 10_000
+    for o, res in zip(objs, man["estimate"]["results"], strict=True):
+        g = df[(df.planner == o["planner"])]
+        assert len(g) == o["episodes"]  # every episode used has its row
+        est = g[g.stage == "estimate"].sort_values("episode").iloc[-res["estimate"]["n"]:]
+        # p_hat recomputed from the rows alone: mean of w 1_event
+        y = np.exp(est.log_weight) * (est.min_d_sv0 < 4.0)
+        assert o["p_hat"] == pytest.approx(float(y.mean()), rel=1e-12)
+        assert (np.exp(g.log_weight) <= 1 / 0.1 * (1 + 1e-12)).all()
+        assert (g[g.stage == "adapt"].episode < ESTIMATE_BASE).all()
+    # common random numbers: the estimation draws are the same for both planners
+    e = df[df.stage == "estimate"]
+    a = e[e.planner == "dmpc"].set_index("episode").z_sha
+    b = e[e.planner == "rmpc"].set_index("episode").z_sha
+    common = a.index.intersection(b.index)
+    assert len(common) >= 50 and (a[common] == b[common]).all()
+
+
+def test_report_weights_estimate_rows_and_plain_tables_refuse_them(tiny_run):
+    d, _, _ = tiny_run
+    r = subprocess.run([*MCJAX, "report", str(d / "out")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "p_hat (95% CI)" in r.stdout and "| 0 | dmpc |" in r.stdout
+    r = subprocess.run([*MCJAX, "report", str(d / "out"), "--table", "4"], capture_output=True,
+                       text=True)
+    assert r.returncode == 2 and "importance-weighted" in r.stderr
+    from mcjax.stats import table3
+
+    with pytest.raises(ConfigError, match="importance-weighted"):
+        table3(load(d / "out"))
+
+
+def test_an_interrupted_estimate_resumes_to_the_uninterrupted_result(tiny_run, tmp_path):
+    """SIGTERM in the middle, then --resume: the stored rows are reused (their inputs checked
+    by digest) and the result is the uninterrupted run's, exactly."""
+    d, sw, _ = tiny_run
+    out = tmp_path / "out"
+    p = subprocess.Popen([*MCJAX, "estimate", str(sw), "--out", str(out), "--executor",
+                          "serial", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline and p.poll() is None:
+        parts = list((out / "episodes").glob("planner=*/part-*.parquet"))
+        if len(parts) >= 3:
+            break
+        time.sleep(0.05)
+    assert p.poll() is None, "the run ended before it could be interrupted"
+    p.send_signal(signal.SIGTERM)
+    assert p.wait(timeout=120) == 143
+    assert read_manifest(out)["status"] == "interrupted"
+    r = _estimate([sw, "--out", out, "--executor", "serial", "--json", "--resume"])
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "from the rows" in r.stderr
+    want = read_manifest(d / "out")["estimate"]["results"]
+    got = read_manifest(out)["estimate"]["results"]
+    assert [g["estimate"] for g in got] == [w["estimate"] for w in want]
+    a, b = load(d / "out"), load(out)
+    cols = ["point", "planner", "episode", "z_sha", "log_weight", "min_d_sv0"]
+    pd.testing.assert_frame_equal(a[cols], b[cols])
+
+
+def test_resume_with_other_options_is_refused(tiny_run, tmp_path):
+    d, sw, _ = tiny_run
+    r = _estimate([sw, "--out", d / "out", "--resume", "--alpha", "0.2"])
+    assert r.returncode == 2 and "estimate options differ" in r.stderr
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--event", "min_d_sv9 < 1"], "'min_d_sv9' is not a column"),
+    (["--event", 'failure_cause == "collision_sv"'], "--score: required"),
+    (["--event", 'failure_cause == "collision_sv"', "--score", "min_d_sv0"],
+     "--threshold: required"),
+    (["--rel-error", "0"], "estimate.rel_error = 0.0"),
+])
+def test_bad_estimate_commands_are_one_line_and_write_nothing(tmp_path, args, needle):
+    sw = _sweep(tmp_path)
+    r = _estimate([sw, "--out", tmp_path / "o", "--executor", "serial", *args])
+    assert r.returncode == 2, r.stderr
+    assert needle in r.stderr and r.stderr.count("\n") == 1
+    assert not (tmp_path / "o").exists()
