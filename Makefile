@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test test-all run bench lint clean reproduction studies mutate
+.PHONY: venv test test-all run bench lint clean reproduction studies rare-events mutate
 
 venv: $(STAMP)
 
@@ -43,6 +43,19 @@ studies: $(STAMP)
 	    > /dev/null || exit 1; done
 	$(BIN)/python analysis/studies.py --section5b $(STUDIES)/section5b \
 	  --default $(STUDIES)/ia_bmpc --dense $(STUDIES)/dense --out docs/studies.md
+
+# docs/rare_events.md: known answers and brute force (in the script), then DMPC's collisions
+# by plain MC (10,000 episodes) against mcjax estimate (<= 1,000), and a rare collision
+RARE := results/rare
+rare-events: $(STAMP)
+	$(BIN)/mcjax run sweeps/dmpc_collisions.toml --out $(RARE)/dmpc_plain --overwrite --quiet \
+	  > /dev/null
+	$(BIN)/mcjax estimate sweeps/dmpc_collisions.toml --out $(RARE)/dmpc_estimate --overwrite \
+	  --quiet > /dev/null
+	$(BIN)/mcjax estimate sweeps/rare_near_miss.toml --out $(RARE)/rare_near_miss --overwrite \
+	  --quiet > /dev/null
+	$(BIN)/python analysis/rare_events.py --plain $(RARE)/dmpc_plain \
+	  --collision $(RARE)/dmpc_estimate --rare $(RARE)/rare_near_miss --out docs/rare_events.md
 
 bench: $(STAMP)
 	$(BIN)/mcjax bench traffic

@@ -131,7 +131,8 @@ def options_from(table: dict[str, Any], given: dict[str, Any]) -> EstimateOption
         if t is float and isinstance(v, int) and not isinstance(v, bool):
             vals[k] = v = float(v)
         if not isinstance(v, t) or isinstance(v, bool):
-            raise _bad(k, v, f"must be {'a number' if t is float else 'an integer' if t is int else 'a string'}")
+            kind = {float: "a number", int: "an integer"}.get(t, "a string")
+            raise _bad(k, v, f"must be {kind}")
     o = EstimateOptions(**vals)
     if o.threshold is not None and not math.isfinite(o.threshold):
         raise _bad("threshold", o.threshold, "must be finite")
@@ -477,6 +478,7 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
                 e = est.to_dict()
                 total = used + ev.evaluated
                 mc = _plain_mc_episodes(est.p, est.rel_half_width)
+                mc = mc if math.isfinite(mc) else math.inf
                 results.append({
                     "point": pt.index, "params": pt.params, "planner": planner,
                     "event": opts.event, "score": score.to_dict(), "estimate": e,
@@ -527,8 +529,14 @@ def _say(quiet: bool, line: str) -> None:
         click.echo(line, err=True)
 
 
+def _f(x) -> float:
+    """A manifest number (NaN is stored as null)."""
+    return math.nan if x is None else float(x)
+
+
 def _line(r: dict) -> str:
-    e = r["estimate"]
+    e = {k: (_f(v) if k in ("p", "lo", "hi", "rel_half_width") else v)
+         for k, v in r["estimate"].items()}
     warn = e["warnings"] or r["ce_warnings"]
     mc = r["plain_mc_episodes"]
     return (f"point {r['point']} {r['planner']}: p = {e['p']:.3g} [{e['lo']:.3g}, {e['hi']:.3g}]"

@@ -8,7 +8,6 @@ resumed one.
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -26,11 +25,11 @@ from mcjax.io import load, read_manifest
 from mcjax.rare.event import EventError, parse_event, score_of
 from mcjax.sweep import from_data
 from mcjax.traffic.phase import (
+    TrafficSpec,
     input_layout,
     standard_inputs,
     traffic_batch,
     traffic_batch_z,
-    TrafficSpec,
 )
 
 MCJAX = [sys.executable, "-m", "mcjax.cli"]

@@ -5,8 +5,8 @@ restricted to what a condition needs: column names, numbers, strings, True/False
 comparisons (``< <= > >= == !=``, ``in`` / ``not in`` a list or tuple of constants,
 chains like ``0 < min_d_sv0 < 0.5``), ``and`` / ``or`` / ``not``, arithmetic
 (``+ - * /``) and ``abs(x)``, ``min(x, y, ...)``, ``max(x, y, ...)`` (per row; NaN, an
-undefined value, is skipped by min and max). Nothing else is evaluated (no attribute access, no other
-call): an expression is data, not code. Examples::
+undefined value, is skipped by min and max). Nothing else is evaluated (no attribute
+access, no other call): an expression is data, not code. Examples::
 
     failure_cause == "collision_sv"
     min_d_sv0 < 0.5 or min_d_sv1 < 0.5
@@ -30,10 +30,12 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from mcjax.config import ConfigError
+
 __all__ = ["Event", "EventError", "parse_event", "Score", "parse_score", "score_of"]
 
 
-class EventError(ValueError):
+class EventError(ConfigError):
     """An event or score expression that cannot be evaluated (one line)."""
 
 

@@ -1,0 +1,326 @@
+"""docs/rare_events.md: the validation of mcjax's rare-event estimation, from runs.
+
+`python analysis/rare_events.py --plain DIR --collision DIR --rare DIR [--out FILE]`:
+
+- known answers in the traffic's own dimension: a linear limit state in the standard space
+  of the default scenario's inputs (d = K S), exact p = 1e-3, 1e-5, 1e-7, the whole
+  pipeline (iCE adaptation in the time-block basis, fresh-batch estimate) repeated;
+- traffic only, brute force: an event of the SVs alone at p ~ 1e-5, counted in >= 1e7
+  plain episodes of the vmapped traffic phase (keys, not z) against the estimate (z path),
+  and subset simulation (no weights) on the same event;
+- planners in the loop, from `mcjax` outputs: `--plain`, a plain `mcjax run` of DMPC
+  (10,000 episodes), against `--collision`, `mcjax estimate` of the same event from <= 1,000
+  episodes; `--rare`, `mcjax estimate` of a rarer DMPC event.
+
+`make rare-events` runs the three mcjax commands and this script. Every number on the page
+is computed here or read from those outputs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import math
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from common import read_complete
+
+from mcjax.config import Config
+from mcjax.distribution import load_distribution
+from mcjax.io import atomic_write
+from mcjax.rare import (
+    CEConfig,
+    SubsetConfig,
+    cross_entropy,
+    cross_entropy_repeats,
+    estimate_repeats,
+    run_until,
+    subset_simulation,
+    time_block_basis,
+)
+from mcjax.stats import wilson
+from mcjax.traffic._jax import x64
+from mcjax.traffic.models import SVState, rollout, rollout_from_uniforms
+from mcjax.traffic.phase import TrafficSpec, input_layout, phase_params
+
+Z95 = 1.959963984540054
+
+
+def _mc_episodes(p: float, rel: float) -> float:
+    """Plain MC episodes for a relative half-width ``rel`` of the 95 % interval."""
+    return Z95 ** 2 * (1 - p) / (p * rel ** 2)
+
+
+def _nan(d: dict) -> dict:
+    """A stored estimate with its nulls (NaN in JSON) as NaN."""
+    return {k: (math.nan if v is None else v) for k, v in d.items()}
+
+
+def _warnings(ws: list[str]) -> str:
+    return "; warnings: " + "; ".join(ws) if ws else ""
+
+
+def _g(x: float) -> str:
+    return f"{x:.3g}"
+
+
+# ----------------------------------------------------------------- known answers
+
+
+def known_answers(repeats: int, seed: int = 0, methods=("ice", "ce")) -> list[dict]:
+    """The linear limit state a^T z >= beta, ||a|| = 1, a in the span of the default
+    scenario's time-block basis, P = Phi(-beta) exactly; each repeat is a full pipeline."""
+    from scipy.stats import norm
+
+    cfg = Config()
+    lay = input_layout(TrafficSpec.from_config(cfg))
+    basis = time_block_basis(lay.sv_index(), 10, lay.d)
+    rng = np.random.default_rng(seed)
+    c = rng.standard_normal(basis.m)
+    a = basis.matrix() @ (c / np.linalg.norm(c))
+    out = []
+    for j, (method, p) in enumerate((m, p) for m in methods for p in (1e-3, 1e-5, 1e-7)):
+        beta = float(norm.isf(p))
+        t0 = time.perf_counter()
+        keys = jax.random.split(jax.random.PRNGKey(seed * 100 + j), 2 * repeats)
+
+        def evaluate(z):
+            return z @ a
+
+        ces = cross_entropy_repeats(keys[:repeats], evaluate, basis, beta,
+                                    CEConfig(method=method))
+        ests = estimate_repeats(keys[repeats:], [r.proposal for r in ces], evaluate, 2000, beta)
+        ph = np.array([e.p for e in ests])
+        cover = np.array([e.lo <= p <= e.hi for e in ests])
+        k = int(cover.sum())
+        lo, hi = wilson(k, repeats)
+        rel = np.array([e.rel_half_width for e in ests])
+        used = np.array([r.n_evaluated + e.n for r, e in zip(ces, ests, strict=True)])
+        mc = _mc_episodes(p, float(np.median(rel)))
+        out.append({"method": method, "p": p, "d": lay.d, "m": basis.m, "repeats": repeats,
+                    "mean_ratio": float(ph.mean() / p),
+                    "mean_se": float(ph.std(ddof=1) / math.sqrt(repeats) / p),
+                    "coverage": k / repeats, "cov_lo": lo, "cov_hi": hi,
+                    "rel_median": float(np.median(rel)), "episodes": float(used.mean()),
+                    "mc_episodes": mc, "ratio": mc / float(used.mean()),
+                    "warned": int(sum(bool(e.warnings) for e in ests)),
+                    "wall_s": time.perf_counter() - t0})
+    return out
+
+
+# ----------------------------------------------------------------- traffic only
+
+
+def _traffic_fns(cfg: Config):
+    """(score of plain episodes by key, score of episodes by z): SV 0's speed at the end of
+    the episode."""
+    dist = load_distribution(cfg.distribution)
+    spec = TrafficSpec.from_config(cfg)
+    with x64():
+        params = phase_params(cfg, dist)
+        init = SVState(jnp.asarray(cfg.scenario.sv_x0_m, jnp.float64),
+                       jnp.asarray(cfg.scenario.sv_v0_mps, jnp.float64))
+    k, s = spec.steps, spec.n_svs
+
+    def score(states):
+        return states.v[-1, 0]
+
+    @jax.jit
+    def by_key(seed, idx):
+        master = jax.random.PRNGKey(seed)
+
+        def one(i):
+            key = jax.random.fold_in(jax.random.fold_in(master, i), 0)
+            st, _ = rollout(init, key, params.traffic, k, spec.models, spec.sampling)
+            return score(st)
+
+        return jax.vmap(one)(idx)
+
+    @jax.jit
+    def by_z(z):
+        u = jnp.clip(jax.scipy.special.ndtr(z), 0.0, 1.0 - 2.0 ** -53)
+
+        def one(ui):
+            st, _ = rollout_from_uniforms(init, ui[:k * s].reshape(k, s), params.traffic,
+                                          spec.models, spec.sampling)
+            return score(st)
+
+        return jax.vmap(one)(u)
+
+    return by_key, by_z, input_layout(spec)
+
+
+TRAFFIC_CASE = {"traffic.lead_acc_window_mps2": (-3.43, 2.27)}
+
+
+def traffic_only(n_brute: int, chunk: int = 200_000) -> dict:
+    cfg = Config().replace(**TRAFFIC_CASE)
+    by_key, by_z, lay = _traffic_fns(cfg)
+    with x64():
+        t0 = time.perf_counter()
+        # the threshold: the 1e-5 upper quantile of a first brute-force run (seed 1) ...
+        first = np.concatenate([np.asarray(by_key(1, jnp.arange(i, min(i + chunk, n_brute))))
+                                for i in range(0, n_brute, chunk)])
+        thr = float(np.sort(first)[-int(round(1e-5 * n_brute))])
+        # ... and the probability counted in a second, independent one (seed 2)
+        count = 0
+        for i in range(0, n_brute, chunk):
+            count += int(np.sum(np.asarray(by_key(2, jnp.arange(i, min(i + chunk, n_brute))))
+                                >= thr))
+        brute_s = time.perf_counter() - t0
+    lo, hi = wilson(count, n_brute)
+
+    def evaluate(z):
+        with x64():
+            return np.asarray(by_z(jnp.asarray(z)))
+
+    basis = time_block_basis(lay.sv_index(), 10, lay.d)
+    t0 = time.perf_counter()
+    ce = cross_entropy(jax.random.PRNGKey(11), evaluate, basis, thr, CEConfig(method="ce"))
+    est = run_until(jax.random.PRNGKey(12), ce.proposal, evaluate, thr, rel_error=0.1,
+                    budget=200_000, batch=1000)
+    is_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ss = subset_simulation(jax.random.PRNGKey(13), evaluate, lay.d, thr,
+                           SubsetConfig(n_per_level=2000))
+    ss_s = time.perf_counter() - t0
+    used = ce.n_evaluated + est.n_spent
+    return {"n_brute": n_brute, "threshold": thr, "count": count, "p_brute": count / n_brute,
+            "brute_lo": lo, "brute_hi": hi, "brute_s": brute_s, "d": lay.d, "m": basis.m,
+            "is": est.to_dict(), "is_episodes": used, "ce_levels": len(ce.history),
+            "is_s": is_s, "ce_warnings": list(ce.warnings),
+            "mc_episodes": _mc_episodes(est.p, est.rel_half_width),
+            "ss": {"p": ss.p, "lo": ss.lo, "hi": ss.hi, "cov": ss.cov,
+                   "episodes": ss.n_evaluated, "levels": len(ss.levels)}, "ss_s": ss_s}
+
+
+# ----------------------------------------------------------------- planners in the loop
+
+
+def _estimate(d: str) -> tuple[dict, dict]:
+    df, man = read_complete(d)
+    res = man["estimate"]["results"]
+    assert len(res) == 1, f"{d}: one (point, planner) expected"
+    return res[0], man
+
+
+def page(ka: list[dict], tr: dict, plain_dir: str, coll_dir: str, rare_dir: str) -> str:
+    out = io.StringIO()
+    w = out.write
+    w("# Rare events: validation\n\n")
+    w("Generated by `make rare-events` (`analysis/rare_events.py`) from the runs it names; "
+      "do not edit by hand. The method is in [`design.md`](design.md) §6.\n\n")
+    w("## 1 Known answers in the traffic's own dimension\n\n")
+    k0 = ka[0]
+    w(f"A linear limit state a^T z >= beta in the standard space of the default scenario's "
+      f"inputs (d = {k0['d']}: K = 51 steps x S = 2 SVs), with a in the span of the "
+      f"time-block basis the estimator uses (m = {k0['m']} shifts, blocks of 10 steps), "
+      f"so P = Phi(-beta) exactly. Each repeat is the whole pipeline: cross-entropy from the "
+      f"nominal law (improved CE, `ice`, or plain multilevel CE, `ce`; 500 episodes a level), "
+      f"then a fresh batch of 2,000 from the frozen proposal. Coverage: the share of repeats "
+      f"whose 95 % interval holds the exact p (with its Wilson interval over the repeats)."
+      f"\n\n")
+    w("| method | exact p | repeats | mean p_hat / p | 95 % coverage | median ± rel | episodes "
+      "(mean) | plain MC for that ± | ratio | repeats warned |\n" + "|---" * 10 + "|\n")
+    for r in ka:
+        w(f"| `{r['method']}` | {r['p']:.0e} | {r['repeats']} | "
+          f"{r['mean_ratio']:.3f} ± {r['mean_se']:.3f} | "
+          f"{100 * r['coverage']:.1f} % [{100 * r['cov_lo']:.1f}, {100 * r['cov_hi']:.1f}] | "
+          f"{100 * r['rel_median']:.1f} % | {r['episodes']:,.0f} | {r['mc_episodes']:.3g} | "
+          f"{r['ratio']:,.0f}x | {r['warned']} |\n")
+    w("\n## 2 Traffic only, against brute force\n\n")
+    e = _nan(tr["is"])
+    w(f"The event: SV 0's speed at the end of an episode is at least {tr['threshold']:.3f} "
+      f"m/s (no planner), with SV 0 sampling the full acceleration distribution at every step "
+      f"(`traffic.lead_acc_window_mps2 = [-3.43, 2.27]`, as in `sweeps/rare_near_miss.toml`). "
+      f"The threshold is the "
+      f"1e-5 upper quantile of the score in a first brute-force run of {tr['n_brute']:,} plain "
+      f"episodes (seed 1, the traffic phase's own keys); the probability is counted in a "
+      f"second, independent one of {tr['n_brute']:,} (seed 2): **{tr['count']} events, p = "
+      f"{_g(tr['p_brute'])} [{_g(tr['brute_lo'])}, {_g(tr['brute_hi'])}]** (Wilson, 95 %; "
+      f"{tr['brute_s']:.0f} s for both runs).\n\n")
+    w("| method | p_hat | 95 % interval | episodes | diagnostics |\n|---|---|---|---|---|\n")
+    inside = tr["brute_lo"] <= e["p"] <= tr["brute_hi"] or e["lo"] <= tr["p_brute"] <= e["hi"]
+    w(f"| importance sampling (CE, d = {tr['d']}, m = {tr['m']}) | {_g(e['p'])} | "
+      f"[{_g(e['lo'])}, {_g(e['hi'])}] | {tr['is_episodes']:,} ({tr['ce_levels']} levels + "
+      f"{e['n_spent']:,}) | ESS {e['ess']:.0f}, max share {e['max_share']:.3f}, k-hat "
+      f"{e['k_hat']:.2f}{'; ' + '; '.join(e['warnings']) if e['warnings'] else ''} |\n")
+    ss = tr["ss"]
+    w(f"| subset simulation (no weights) | {_g(ss['p'])} | [{_g(ss['lo'])}, {_g(ss['hi'])}] | "
+      f"{ss['episodes']:,} ({ss['levels']} levels) | c.o.v. {ss['cov']:.2f} |\n\n")
+    ss_agree = ss["lo"] <= e["hi"] and e["lo"] <= ss["hi"]
+    w(f"The estimate {'agrees' if inside else 'does NOT agree'} with the brute-force count "
+      f"within the intervals; subset simulation {'agrees' if ss_agree else 'does NOT agree'} "
+      f"with it. Plain MC would need {tr['mc_episodes']:.3g} episodes for the estimate's "
+      f"± {100 * e['rel_half_width']:.1f} %: **{tr['mc_episodes'] / tr['is_episodes']:,.0f}x "
+      f"more** than the {tr['is_episodes']:,} used.\n\n")
+    w("## 3 Planners in the loop\n\n")
+    plain, pman = read_complete(plain_dir)
+    n = len(plain)
+    k = int((plain["failure_cause"] == "collision_sv").sum())
+    lo, hi = wilson(k, n)
+    c, cman = _estimate(coll_dir)
+    ce = _nan(c["estimate"])
+    opts = cman["estimate"]["options"]
+    w(f"**DMPC's collisions** in the `code` variant, default scenario (`{plain_dir}`, "
+      f"`{coll_dir}`). Plain Monte Carlo, {n:,} episodes: {k} collisions, p = {_g(k / n)} "
+      f"[{_g(lo)}, {_g(hi)}] (Wilson). `mcjax estimate` of `{opts['event']}` guided by "
+      f"`{c['score']['score']}` ({c['score']['direction']} {c['score']['threshold']}), "
+      f"{c['episodes']:,} closed-loop episodes in all ({c['adaptation_episodes']:,} for "
+      f"{c['adaptation_levels']} adaptation levels): p = **{_g(ce['p'])} [{_g(ce['lo'])}, "
+      f"{_g(ce['hi'])}]**, {ce['failures']} collisions seen, ESS {ce['ess']:.0f}, max share "
+      f"{ce['max_share']:.3f}, k-hat {ce['k_hat']:.2f}"
+      f"{'; warnings: ' + '; '.join(ce['warnings']) if ce['warnings'] else ''}. "
+      f"The intervals {'overlap' if ce['lo'] <= hi and lo <= ce['hi'] else 'do NOT overlap'}"
+      f"; plain MC's ± {100 * (hi - lo) / (2 * k / n):.0f} % took {n:,} episodes, the "
+      f"estimate's ± {100 * ce['rel_half_width']:.0f} % {c['episodes']:,}.\n\n")
+    dres, dman = _estimate(rare_dir)
+    de = _nan(dres["estimate"])
+    dopts = dman["estimate"]["options"]
+    mc = _mc_episodes(de["p"], de["rel_half_width"]) if 0 < de["p"] < 1 else math.inf
+    w(f"**A rare planner event** (`{rare_dir}`, {dman['sweep']['description']}): "
+      f"`{dopts['event']}`. p = "
+      f"**{_g(de['p'])} [{_g(de['lo'])}, {_g(de['hi'])}]** (± {100 * de['rel_half_width']:.0f}"
+      f" %), {de['failures']} events seen in {dres['episodes']:,} closed-loop episodes "
+      f"({dres['adaptation_episodes']:,} adapting, {dres['adaptation_levels']} levels), ESS "
+      f"{de['ess']:.0f}, max share {de['max_share']:.3f}, k-hat {de['k_hat']:.2f}"
+      f"{_warnings(de['warnings'] + dres['ce_warnings'])}"
+      f". Plain MC would need {mc:.3g} episodes for the same ± : "
+      f"**{mc / dres['episodes']:,.0f}x more**; the estimate took {dman.get('wall_s', 0) / 60:.1f}"
+      f" minutes on {dman.get('workers', '?')} workers ({dman.get('host', '?')}).\n\n")
+    w("## Provenance\n\n")
+    for name, m in (("plain", pman), ("collision", cman), ("rare", dman)):
+        w(f"- `{name}`: {m['sweep']['name']}, mcjax commit `{(m.get('git_commit') or '?')[:7]}`, "
+          f"{m['counts']['rows']} rows, wall {m.get('wall_s', '?')} s\n")
+    spent = sum(r["wall_s"] for r in ka) + tr["brute_s"] + tr["is_s"] + tr["ss_s"]
+    w(f"- sections 1-2: computed by this script in {spent:.0f} s\n")
+    return out.getvalue()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--plain", required=True)
+    ap.add_argument("--collision", required=True)
+    ap.add_argument("--rare", required=True)
+    ap.add_argument("--repeats", type=int, default=300)
+    ap.add_argument("--brute", type=int, default=10_000_000)
+    ap.add_argument("--out", default="docs/rare_events.md")
+    ap.add_argument("--json", default=None, help="Also write the computed figures as JSON.")
+    a = ap.parse_args()
+    ka = known_answers(a.repeats)
+    tr = traffic_only(a.brute)
+    text = page(ka, tr, a.plain, a.collision, a.rare)
+    atomic_write(Path(a.out), lambda t: Path(t).write_text(text))
+    if a.json:
+        atomic_write(Path(a.json), lambda t: Path(t).write_text(json.dumps(
+            {"known_answers": ka, "traffic_only": tr}, indent=1, default=float)))
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()
