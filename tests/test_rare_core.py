@@ -516,3 +516,67 @@ def test_interval_kinds():
     assert (lo, hi) == pytest.approx((1 - 0.392, 1 + 0.392), abs=1e-3)
     lo, hi = interval(1.0, 2.0, 5.0, 100)
     assert hi - 1.0 > 1.0 - lo
+
+
+# --------------------------------------------------------------------------- design points
+
+
+def test_design_point_finds_the_linear_design_point_in_one_step():
+    """On a linear score the fitted design point (D2) is beta a exactly, so the iteration
+    settles after its first shifted level (beta = 3.09 < the step cap of 4)."""
+    from scipy.stats import norm
+
+    from mcjax.rare.design import design_point
+
+    basis, a = _block_case(3)
+    beta = float(norm.isf(1e-3))
+    r = design_point(jax.random.PRNGKey(0), lambda z: z @ a, basis, beta, CEConfig())
+    assert r.reached == (True,) and len(r.history) == 2 and r.n_evaluated == 1000
+    theta = np.array(r.proposal.thetas[0])
+    np.testing.assert_allclose(basis.lift(theta[None])[0], beta * a, atol=1e-8)
+
+
+def test_design_point_shrinks_the_shift_by_the_unexplained_variance():
+    """score = rho a^T z + sqrt(1 - rho^2) e: the optimal mean shift of a^T z for the event
+    score >= t is rho t (the design point of the linear state in (z, e)); without the
+    residual term (D2) would overshoot to t / rho."""
+    from mcjax.rare.design import design_point
+
+    basis, a = _block_case(4)
+    rho, t = 0.5, 3.5
+    other = basis.matrix()[:, 0] - (basis.matrix()[:, 0] @ a) * a  # in span(B), orthogonal to a
+    other /= np.linalg.norm(other)
+    rng = np.random.default_rng(0)
+
+    def evaluate(z):  # the noise is an input the basis does not span
+        e = z[:, -1] if z.shape[1] > 255 else rng.standard_normal(len(z))
+        return rho * (z @ a) + np.sqrt(1 - rho ** 2) * e
+
+    r = design_point(jax.random.PRNGKey(1), evaluate, basis, t,
+                     CEConfig(n_per_level=4000, max_levels=6))
+    shift = basis.lift(np.array(r.proposal.thetas)[:1])[0]
+    assert shift @ a == pytest.approx(rho * t, abs=0.15)
+    assert abs(shift @ other) < 0.15
+
+
+@pytest.mark.parametrize("p", [pytest.param(1e-3, marks=pytest.mark.slow), 1e-5,
+                               pytest.param(1e-7, marks=pytest.mark.slow)])
+def test_design_point_estimates_cover_the_exact_answer(p):
+    """The whole design-point pipeline (adaptation, fresh two-stage estimate at +-10 %) on
+    the linear limit state of d = 255: 95 % coverage over 200 repeats within the binomial
+    range of 0.95 (0.91-0.98 holds 99.6 % of the binomial law)."""
+    from scipy.stats import norm
+
+    from mcjax.rare.design import design_point
+
+    basis, a = _block_case(5)
+    beta = float(norm.isf(p))
+    hits, ratio = 0, []
+    for r in range(200):
+        ce = design_point(jax.random.PRNGKey(r), lambda z: z @ a, basis, beta, CEConfig())
+        est = run_until(jax.random.PRNGKey(10_000 + r), ce.proposal, lambda z: z @ a, beta,
+                        rel_error=0.1, budget=40_000, batch=500)
+        hits += est.lo <= p <= est.hi
+        ratio.append(est.p / p)
+    assert 0.91 <= hits / 200 <= 0.98
+    assert abs(np.mean(ratio) - 1) < 3 * np.std(ratio) / np.sqrt(200)
