@@ -56,6 +56,10 @@ def _mc_episodes(p: float, rel: float) -> float:
     return Z95 ** 2 * (1 - p) / (p * rel ** 2)
 
 
+def _pct(x: float) -> str:
+    return f"{100 * x:.0f} %" if math.isfinite(x) else "unbounded (no events)"
+
+
 def _nan(d: dict) -> dict:
     """A stored estimate with its nulls (NaN in JSON) as NaN."""
     return {k: (math.nan if v is None else v) for k, v in d.items()}
@@ -277,8 +281,9 @@ def page(ka: list[dict], tr: dict, plain_dir: str, coll_dir: str, rare_dir: str)
       f"{ce['max_share']:.3f}, k-hat {ce['k_hat']:.2f}"
       f"{'; warnings: ' + '; '.join(ce['warnings']) if ce['warnings'] else ''}. "
       f"The intervals {'overlap' if ce['lo'] <= hi and lo <= ce['hi'] else 'do NOT overlap'}"
-      f"; plain MC's ± {100 * (hi - lo) / (2 * k / n):.0f} % took {n:,} episodes, the "
-      f"estimate's ± {100 * ce['rel_half_width']:.0f} % {c['episodes']:,}.\n\n")
+      f"; plain MC's ± {_pct((hi - lo) / (2 * k / n) if k else math.inf)} took {n:,} "
+      f"episodes, the "
+      f"estimate's ± {_pct(ce['rel_half_width'])} {c['episodes']:,}.\n\n")
     dres, dman = _estimate(rare_dir)
     de = _nan(dres["estimate"])
     dopts = dman["estimate"]["options"]
@@ -312,6 +317,8 @@ def main() -> None:
     ap.add_argument("--out", default="docs/rare_events.md")
     ap.add_argument("--json", default=None, help="Also write the computed figures as JSON.")
     a = ap.parse_args()
+    for d in (a.plain, a.collision, a.rare):  # refuse an unfinished output before any work
+        read_complete(d)
     ka = known_answers(a.repeats)
     tr = traffic_only(a.brute)
     text = page(ka, tr, a.plain, a.collision, a.rare)

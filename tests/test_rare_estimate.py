@@ -251,8 +251,9 @@ def test_report_weights_estimate_rows_and_plain_tables_refuse_them(tiny_run):
 
 
 def test_an_interrupted_estimate_resumes_to_the_uninterrupted_result(tiny_run, tmp_path):
-    """SIGTERM in the middle, then --resume: the stored rows are reused (their inputs checked
-    by digest) and the result is the uninterrupted run's, exactly."""
+    """SIGTERM in the middle, then --resume on the process pool: the stored rows are reused
+    (their inputs checked by digest) and the result is the uninterrupted serial run's,
+    exactly."""
     d, sw, _ = tiny_run
     out = tmp_path / "out"
     p = subprocess.Popen([*MCJAX, "estimate", str(sw), "--out", str(out), "--executor",
@@ -268,7 +269,8 @@ def test_an_interrupted_estimate_resumes_to_the_uninterrupted_result(tiny_run, t
     p.send_signal(signal.SIGTERM)
     assert p.wait(timeout=120) == 143
     assert read_manifest(out)["status"] == "interrupted"
-    r = _estimate([sw, "--out", out, "--executor", "serial", "--json", "--resume"])
+    r = _estimate([sw, "--out", out, "--executor", "process", "--workers", "2", "--json",
+                   "--resume"])
     assert r.returncode == 0, r.stderr[-2000:]
     assert "from the rows" in r.stderr
     want = read_manifest(d / "out")["estimate"]["results"]

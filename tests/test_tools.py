@@ -209,3 +209,37 @@ def test_studies_page_from_tiny_runs(tmp_path):
              tmp_path / "x.md")
     assert r.returncode != 0 and "not complete" in r.stderr
     assert not (tmp_path / "x.md").exists()
+
+
+def test_rare_events_page_from_tiny_runs(tmp_path):
+    """analysis/rare_events.py on a tiny plain run and two tiny estimates: the page's
+    sections come out with the numbers of those outputs (the plain count recounted here),
+    and an unfinished estimate is refused without writing the page."""
+    sw = tmp_path / "s.toml"
+    sw.write_text('name = "s"\nplanners = ["dmpc"]\nepisodes = 30\nseed = 0\n'
+                  '[base]\n"scenario.steps" = 12\n[estimate]\nevent = "min_d_sv0 < 4.0"\n'
+                  'per_level = 50\nbatch = 50\nbudget = 200\nrel_error = 0.5\n')
+    plain, est = tmp_path / "plain", tmp_path / "est"
+    for cmd, d in (("run", plain), ("estimate", est)):
+        r = _mcjax(cmd, sw, "--out", d, "--executor", "serial", "--quiet")
+        assert r.returncode == 0, r.stderr[-2000:]
+    page = tmp_path / "rare.md"
+    args = ["analysis/rare_events.py", "--plain", plain, "--collision", est, "--rare", est,
+            "--repeats", "20", "--brute", "300000", "--out", page]
+    r = _run(*args, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    text = page.read_text()
+    assert text.startswith("# Rare events: validation")
+    for head in ("## 1 Known answers", "## 2 Traffic only, against brute force",
+                 "## 3 Planners in the loop"):
+        assert head in text
+    df = mcjax.load(plain)
+    k = int((df["failure_cause"] == "collision_sv").sum())
+    assert f"Plain Monte Carlo, {len(df):,} episodes: {k} collisions" in text
+    assert text.count("| `ice` |") == 3 and text.count("| `ce` |") == 3
+    m = json.loads((est / "manifest.json").read_text())
+    m["status"] = "interrupted"
+    (est / "manifest.json").write_text(json.dumps(m))
+    r = _run(*args[:-1], tmp_path / "x.md", timeout=900)
+    assert r.returncode != 0 and "not complete" in r.stderr
+    assert not (tmp_path / "x.md").exists()
