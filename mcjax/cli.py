@@ -330,14 +330,13 @@ def estimate_cmd(sweep_path, out_dir, event, score, threshold, direction, rel_er
                            resume=resume, overwrite=overwrite, quiet=quiet)
     from pathlib import Path
 
+    from mcjax.estimation import report_lines
     from mcjax.io import load, read_manifest
     from mcjax.plots import estimate_figure
 
-    man = read_manifest(out_dir)
-    estimate_figure(man, load(out_dir), Path(out_dir) / "estimate.png")
-    from mcjax.estimation import report_lines
-
-    for line in report_lines(man, load(out_dir)):
+    man, df = read_manifest(out_dir), load(out_dir)  # read and verified once
+    estimate_figure(man, df, Path(out_dir) / "estimate.png")
+    for line in report_lines(man, df):
         click.echo(line)
     click.echo(f"wrote {out_dir}/episodes/, manifest.json, estimate.png")
     if as_json:
