@@ -293,9 +293,10 @@ def run_cmd(sweep_path, out_dir, episodes, executor, workers, scheduler, dask_lo
               help="Defensive weight of the nominal law; weights <= 1/alpha [0.1].")
 @click.option("--block-steps", type=int, default=None,
               help="Steps per time block of the proposal's shifts [10].")
-@click.option("--method", type=click.Choice(["design", "ice", "ce"]), default=None,
-              help="The adaptation: design points of a local linear fit, improved or plain "
-                   "cross-entropy [design].")
+@click.option("--method", type=click.Choice(["design", "ice", "ce", "subset"]), default=None,
+              help="Importance sampling adapted by design points of a local linear fit, "
+                   "improved or plain cross-entropy, or subset simulation (no weights) "
+                   "[design].")
 @click.option("--executor", type=click.Choice(["serial", "process", "dask"]), default="process",
               show_default=True)
 @click.option("--workers", type=click.IntRange(min=1), default=None)
@@ -312,7 +313,8 @@ def estimate_cmd(sweep_path, out_dir, event, score, threshold, direction, rel_er
                  per_level, batch, alpha, block_steps, method, executor, workers, scheduler,
                  dask_local, dask_batch, resume, overwrite, as_json, quiet, sets):
     """Estimate a rare failure event's probability (importance sampling adapted by
-    cross-entropy) for every point and planner of SWEEP_PATH, into --out."""
+    cross-entropy or design points, or subset simulation) for every point and planner of
+    SWEEP_PATH, into --out."""
     import math
 
     from mcjax.estimation import options_from, run_estimate, summaries

@@ -61,9 +61,17 @@ __all__ = ["EstimateOptions", "options_from", "run_estimate", "EstimateError",
 # estimation episodes are numbered ESTIMATE_BASE + draw: the same draw has the same number
 # (and inputs) for every planner of a point, adaptation episodes count from 0 per planner
 ESTIMATE_BASE = 1_000_000_000
-# the adaptations: design points of a local linear fit (mcjax.rare.design), improved and
-# plain cross-entropy (mcjax.rare.ce)
-METHODS = ("design", "ice", "ce")
+# the adaptations of importance sampling: design points of a local linear fit
+# (mcjax.rare.design), improved and plain cross-entropy (mcjax.rare.ce); and subset
+# simulation (mcjax.rare.subset), which needs no proposal and no weights
+METHODS = ("design", "ice", "ce", "subset")
+# subset simulation's level probability: per_level / 10 chains of 10 states per level
+SUBSET_P0 = 0.1
+# subset simulation's diagnostics: below this MCMC acceptance the chains barely move and the
+# c.o.v. formula understates the error; below this many distinct failure episodes the last
+# level's fraction rests on too few independent failures
+SUBSET_MIN_ACCEPT = 0.1
+SUBSET_MIN_FAILURES = 20
 _Z95 = 1.959963984540054
 
 
@@ -85,8 +93,12 @@ class EstimateOptions:
     alpha: defensive weight of the nominal law (every weight <= 1/alpha);
     block_steps: steps per time block of the shift basis; method: "design" (design points of
         a local linear fit, the default: it needs few levels where a closed-loop score
-        depends weakly on many inputs), "ice" (improved CE) or "ce" (plain CE);
-    max_levels: adaptation levels at most (and at most half the budget's episodes).
+        depends weakly on many inputs), "ice" (improved CE), "ce" (plain CE), or "subset"
+        (subset simulation: no proposal and no weights, levels of ``per_level`` episodes by
+        MCMC in the inputs, independent replicates until ``rel_error`` or the budget; robust
+        where the failure domain is no shifted half-space, docs/design.md §6.6);
+    max_levels: adaptation levels at most (and at most half the budget's episodes); with
+        "subset", its levels at most (each a factor 10 in probability).
     """
 
     event: str
@@ -144,6 +156,9 @@ def options_from(table: dict[str, Any], given: dict[str, Any]) -> EstimateOption
         raise _bad("alpha", o.alpha, "must be in (0, 1)")
     if o.per_level < 50:
         raise _bad("per_level", o.per_level, "must be >= 50 (10 % of it are the elite)")
+    if o.method == "subset" and o.per_level % round(1 / SUBSET_P0):
+        raise _bad("per_level", o.per_level, "must be a multiple of 10 with method subset "
+                   "(per_level / 10 chains of 10 states)")
     if o.batch < 50:
         raise _bad("batch", o.batch, "must be >= 50")
     if o.budget < o.per_level + o.batch:
@@ -236,19 +251,22 @@ class _ClosedLoop:
         self.cfg_key = config_hash(point.config)
         self.cfg_data = to_dict(point.config)
         self.policy = get_spec(planner).occupancy
+        self.level: int | None = None  # the row's level, if not the call's number
 
     def __call__(self, z: np.ndarray, log_w: np.ndarray | None) -> np.ndarray:
         from mcjax.stop import check_stop
         from mcjax.traffic.phase import traffic_for_inputs
 
         run, n = self.run, len(z)
-        level = self.calls
+        level = self.calls if self.level is None else self.level
         self.calls += 1
         eps = range(self.next_episode, self.next_episode + n)
         self.next_episode += n
         self.evaluated += n
         shas = _digest(z)
-        lw = np.zeros(n) if log_w is None else np.asarray(log_w, np.float64)
+        # a subset-simulation episode has no importance weight: NaN, never a weight of 1
+        lw = np.full(n, np.nan) if self.stage == "subset" else \
+            np.zeros(n) if log_w is None else np.asarray(log_w, np.float64)
         rows: list[dict | None] = [None] * n
         todo = []
         for i, e in enumerate(eps):
@@ -324,6 +342,8 @@ class _ClosedLoop:
              f"episodes ({len(todo)} run, {n - len(todo)} from the rows)")
         if self.stage == "estimate":
             return self.event.evaluate(df).astype(np.float64)
+        if self.stage == "subset":
+            return subset_margin(self.score, self.event, df)
         s = self.score.values(df)
         bad = ~np.isfinite(s)
         if bad.all():
@@ -332,6 +352,176 @@ class _ClosedLoop:
             fin = s[~bad]
             s = np.where(bad, fin.min() - (fin.max() - fin.min()) - 1.0, s)
         return s
+
+
+def subset_margin(score, event, df: pd.DataFrame) -> np.ndarray:
+    """Subset simulation's level function of rows: the oriented score, made consistent with
+    the event, so that ``margin >= threshold`` is exactly the event. Event rows sit at or
+    above the threshold, other rows strictly below it; an undefined score (NaN) counts as
+    the least critical value seen. The levels below the threshold follow the score, the
+    last level counts the event itself."""
+    thr = score.oriented_threshold
+    s = score.values(df)
+    bad = ~np.isfinite(s)
+    if bad.any():
+        fin = s[~bad]
+        low = (fin.min() - (fin.max() - fin.min()) - 1.0) if len(fin) else thr - 1.0
+        s = np.where(bad, min(low, thr - 1.0), s)
+    ev = np.asarray(event.evaluate(df), bool)
+    return np.where(ev, np.maximum(s, thr), np.minimum(s, np.nextafter(thr, -np.inf)))
+
+
+class _SubsetLevels:
+    """Subset simulation's ``evaluate``: the closed-loop callback with each row's level set
+    (0: the plain draws, then one level per ``ns - 1`` MCMC steps of all chains), counting
+    the failure episodes it ran (an accepted state is the episode that produced it, so
+    every evaluated candidate is one episode)."""
+
+    takes_log_weight = False
+
+    def __init__(self, ev: _ClosedLoop, ns: int, threshold: float):
+        self.ev, self.ns, self.thr = ev, ns, threshold
+        self.calls = 0
+        self.failures = 0
+
+    def __call__(self, z: np.ndarray) -> np.ndarray:
+        c = self.calls
+        self.calls += 1
+        self.ev.level = 0 if c == 0 else 1 + (c - 1) // (self.ns - 1)
+        m = self.ev(z, None)
+        self.failures += int(np.sum(m >= self.thr))
+        return m
+
+
+def subset_key(seed: int, point: int, replicate: int):
+    """The key of a subset-simulation replicate: the same for every planner of a point, so
+    they start from the same plain draws and MCMC noise (common random numbers)."""
+    return _key(seed, point, 2_000_003, replicate)
+
+
+def combine_subset(runs: list[dict], failures: int, episodes: int) -> dict[str, Any]:
+    """The estimate of independent subset-simulation replicates (``SubsetResult.to_dict``
+    each): their mean, its c.o.v. sqrt(sum cov_r^2) / R, the log-normal 95 % interval, and
+    the keys of an importance-sampling estimate (ESS: the last levels' failures over their
+    chain factors 1 + g; no weights, so no largest share and no k-hat)."""
+    r = len(runs)
+    ps = np.array([_f(x["p"]) for x in runs])
+    covs = np.array([_f(x["cov"]) for x in runs])
+    p = float(ps.mean())
+    cov = float(np.sqrt(np.sum(covs ** 2)) / r) if np.all(np.isfinite(covs)) else math.inf
+    if p > 0 and math.isfinite(cov):
+        sl = math.sqrt(math.log1p(cov * cov))
+        lo, hi = p * math.exp(-_Z95 * sl), p * math.exp(_Z95 * sl)
+    else:
+        lo, hi = 0.0, math.inf
+    var = (cov * p) ** 2
+    gain = p * (1 - p) / (var * episodes) if var > 0 and episodes else math.nan
+    ess = 0.0
+    for x in runs:
+        last = x["levels"][-1]
+        ess += _f(x["n_per_level"]) * _f(last["p_level"]) / (1.0 + _f(last["chain_factor"]))
+    warns: list[str] = []
+    for i, x in enumerate(runs):
+        pre = f"replicate {i}: " if r > 1 else ""
+        warns += [pre + w for w in x["warnings"]]
+        for lv in x["levels"][1:]:
+            a = _f(lv["accept"])
+            if math.isfinite(a) and a < SUBSET_MIN_ACCEPT:
+                warns.append(f"{pre}level {lv['level']}: MCMC acceptance {a:.2f} < "
+                             f"{SUBSET_MIN_ACCEPT}: the chains barely move, the interval "
+                             "understates the error")
+    if failures < SUBSET_MIN_FAILURES:
+        warns.append(f"only {failures} failure episodes (< {SUBSET_MIN_FAILURES}): the last "
+                     "level's fraction rests on too few")
+    rel = (hi - lo) / (2 * p) if p > 0 and math.isfinite(hi) else math.inf
+    return {"p": p, "lo": lo, "hi": hi, "rel_half_width": rel, "cov": cov, "n": episodes,
+            "n_spent": episodes, "failures": failures, "ess": ess, "max_share": None,
+            "k_hat": None, "gain": gain, "replicates": r, "warnings": warns}
+
+
+def _subset_one(run: _Run, pt, planner: str, score, event, dist, d: int,
+                opts: EstimateOptions, seed: int, quiet: bool) -> dict:
+    """Subset simulation of one (point, planner): replicates until the relative half-width
+    reaches ``rel_error`` or the next one would pass the budget."""
+    from mcjax.rare.subset import SubsetConfig, subset_simulation
+
+    n = opts.per_level
+    nc = round(n * SUBSET_P0)
+    ns = n // nc
+    ev = _ClosedLoop(run, pt, planner, "subset", score, event, dist, 0)
+    counter = _SubsetLevels(ev, ns, score.oriented_threshold)
+    runs: list[dict] = []
+    e: dict[str, Any] = {}
+    for rep in range(10_000):
+        left = opts.budget - ev.evaluated
+        levels = min(opts.max_levels, (left - n) // (n - nc))
+        if levels < 1 or (runs and left < runs[-1]["n_evaluated"]):
+            break
+        means: list[list[float]] = []
+        counter.calls = 0  # the rows' levels count from 0 in every replicate
+
+        def on_level(lev, z, _m, means=means):
+            means.append([round(float(v), 5) for v in np.mean(z, axis=0)])
+
+        res = subset_simulation(subset_key(seed, pt.index, rep), counter, d,
+                                score.oriented_threshold,
+                                SubsetConfig(n_per_level=n, p0=SUBSET_P0, max_levels=levels),
+                                on_level=on_level)
+        runs.append({**res.to_dict(), "n_per_level": n, "max_levels": levels,
+                     "level_means": means})
+        e = combine_subset(runs, counter.failures, ev.evaluated)
+        _say(quiet, f"  point {pt.index} {planner} subset replicate {rep}: p = {res.p:.3g} "
+             f"in {len(res.levels)} levels; combined ±{100 * e['rel_half_width']:.0f} %")
+        if e["rel_half_width"] <= opts.rel_error:
+            break
+    mc = _plain_mc_episodes(e["p"], e["rel_half_width"])
+    return {"point": pt.index, "params": pt.params, "planner": planner, "method": "subset",
+            "event": opts.event, "score": score.to_dict(), "estimate": e, "subset": runs,
+            "proposal": None, "episodes": ev.evaluated, "adaptation_episodes": 0,
+            "adaptation_levels": max(len(x["levels"]) for x in runs) if runs else 0,
+            "ce_warnings": [],
+            "plain_mc_episodes": mc if math.isfinite(mc) else None,
+            "episode_ratio_vs_mc": (mc / ev.evaluated) if math.isfinite(mc) else None}
+
+
+def subset_from_rows(manifest: dict, df: pd.DataFrame, r: dict) -> dict[str, Any]:
+    """Recompute a subset-simulation result ``r`` (of the manifest) from the stored rows:
+    every replicate is replayed with the rows' margins in place of the episodes (the draws
+    are a function of the seed and the margins before them), so a changed or missing row
+    changes the answer or stops the replay (OutputError naming it)."""
+    from mcjax.rare.event import parse_event, parse_score
+    from mcjax.rare.subset import SubsetConfig, subset_simulation
+
+    est = manifest.get("estimate") or {}
+    sc = est.get("score") or {}
+    g = df[(df["point"] == r["point"]) & (df["planner"] == r["planner"])]
+    g = g[g["stage"] == "subset"] if "stage" in g else g.iloc[0:0]
+    event = parse_event(est["options"]["event"], g.columns)
+    score = parse_score(sc["score"], g.columns, float(sc["threshold"]), sc["direction"])
+    marg = subset_margin(score, event, g) if len(g) else np.zeros(0)
+    where = {sha: i for i, sha in enumerate(g["z_sha"])} if len(g) else {}
+    thr = score.oriented_threshold
+    seen = {"episodes": 0, "failures": 0}
+
+    def evaluate(z):
+        idx = [where.get(h) for h in _digest(z)]
+        if any(i is None for i in idx):
+            raise OutputError(f"{r['planner']} (point {r['point']}): a subset-simulation "
+                              "episode of the recorded run has no row")
+        m = marg[np.asarray(idx, int)]
+        seen["episodes"] += len(m)
+        seen["failures"] += int(np.sum(m >= thr))
+        return m
+
+    runs = []
+    for rep, x in enumerate(r.get("subset") or []):
+        d = len(x["level_means"][0])
+        res = subset_simulation(subset_key(int(manifest["master_seed"]), int(r["point"]), rep),
+                                evaluate, d, thr,
+                                SubsetConfig(n_per_level=int(x["n_per_level"]), p0=SUBSET_P0,
+                                             max_levels=int(x["max_levels"])))
+        runs.append({**res.to_dict(), "n_per_level": int(x["n_per_level"])})
+    return combine_subset(runs, seen["failures"], seen["episodes"])
 
 
 def _builtin() -> tuple[str, ...]:
@@ -415,7 +605,7 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
     # at most half the budget adapts: the estimate needs fresh episodes
     levels = max(1, min(opts.max_levels, opts.budget // 2 // opts.per_level))
     ce_cfg = CEConfig(n_per_level=opts.per_level, alpha=alpha,
-                      method="ce" if opts.method == "design" else opts.method,
+                      method=opts.method if opts.method in ("ce", "ice") else "ce",
                       max_levels=levels)
 
     out.open()
@@ -451,6 +641,13 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
             cfg = pt.config
             dist = load_distribution(cfg.distribution)
             lay = input_layout(TrafficSpec.from_config(cfg, policies_of(sweep.planners)))
+            if opts.method == "subset":
+                for planner in sweep.planners:
+                    results.append(_subset_one(run, pt, planner, score, event, dist, lay.d,
+                                               opts, sweep.seed, quiet))
+                    out.write_manifest(manifest)
+                    _say(quiet, _line(results[-1]))
+                continue
             basis = time_block_basis(lay.sv_index(), opts.block_steps, lay.d)
             adapted = {}
             for j, planner in enumerate(sweep.planners):
@@ -562,6 +759,16 @@ def report_lines(manifest: dict, df: pd.DataFrame) -> list[str]:
     if not rows.empty:
         event = parse_event(opts.get("event", ""), rows.columns)
     for r in est.get("results", []):
+        if r.get("method") == "subset":
+            s = subset_from_rows(manifest, df, r)
+            mc = _plain_mc_episodes(s["p"], s["rel_half_width"])
+            warn = s["warnings"]
+            lines.append(
+                f"| {r['point']} | {r['planner']} | {s['p']:.3g} [{s['lo']:.3g}, "
+                f"{s['hi']:.3g}] | {100 * s['rel_half_width']:.0f} % | {s['failures']} | "
+                f"{s['n']} | {s['ess']:.0f} | – (no weights) | – | {mc:.3g} | "
+                f"{'yes' if not warn else 'no: ' + warn[0]} |")
+            continue
         g = rows[(rows["point"] == r["point"]) & (rows["planner"] == r["planner"])]
         if len(g) < 2:
             continue

@@ -181,6 +181,56 @@ def summary_figure(df: pd.DataFrame, path: str | Path) -> None:
     save_figure(fig, path)
 
 
+def _subset_figure(manifest: dict, df: pd.DataFrame, path: str | Path) -> None:
+    """A subset-simulation estimate's picture: each level's threshold on the score, the mean
+    of each SV's inputs over time in every level's population (how the conditional law
+    moves towards the failures), and every episode's score by level, the event's marked."""
+    from mcjax.rare.event import parse_event, parse_score
+
+    est = manifest.get("estimate") or {}
+    score = est.get("score") or {}
+    sign = 1.0 if score.get("direction") == "above" else -1.0
+    thr = float(score.get("threshold", 0.0))
+    points = {p["point"]: p for p in manifest.get("points", [])}
+    fig = new_figure(figsize=(15, 4.2))
+    ax1, ax2, ax3 = fig.subplots(1, 3)
+    for r in est.get("results", []):
+        sc = points.get(r["point"], {}).get("config", {}).get("scenario", {})
+        k, n_sv = int(sc.get("steps", 0)), len(sc.get("sv_x0_m", []))
+        for i, x in enumerate(r.get("subset") or []):
+            g = [thr + sign * lv["gamma"] for lv in x["levels"]]
+            ax1.plot(np.arange(len(g)), g, marker="o",
+                     label=f"point {r['point']} {r['planner']} replicate {i}")
+            if i == 0:
+                for lev, mu in enumerate(x.get("level_means") or []):
+                    m = np.asarray(mu)[:k * n_sv].reshape(k, n_sv)
+                    for sv in range(n_sv):
+                        ax2.plot(np.arange(k), m[:, sv], color=f"C{sv}",
+                                 alpha=0.25 + 0.75 * lev / max(1, len(x["levels"]) - 1),
+                                 label=f"SV{sv}" if lev == len(x["levels"]) - 1 else None)
+    ax1.axhline(thr, color="k", lw=1, ls="--", label="threshold")
+    ax1.set(xlabel="level", ylabel=f"{score.get('score', 'score')}: level threshold",
+            title="subset simulation: levels")
+    ax1.legend(fontsize=7)
+    ax2.axhline(0.0, color="k", lw=0.8)
+    ax2.set(xlabel="step k", ylabel="mean of z in the level (nominal 0)",
+            title="inputs of each level's population (darker: later)")
+    ax2.legend(fontsize=7)
+    rows = df[df["stage"] == "subset"] if "stage" in df else df.iloc[0:0]
+    if len(rows) and est.get("options", {}).get("event") and score:
+        ev = parse_event(est["options"]["event"], rows.columns).evaluate(rows)
+        v = parse_score(score["score"], rows.columns, thr, score["direction"]).raw(rows)
+        lv = rows["level"].to_numpy(float)
+        jit = (np.arange(len(rows)) % 7 - 3) * 0.04
+        ax3.scatter(lv[~ev] + jit[~ev], v[~ev], s=5, color="0.6", label="no event")
+        ax3.scatter(lv[ev] + jit[ev], v[ev], s=9, color="C3", label=f"event ({int(ev.sum())})")
+        ax3.axhline(thr, color="k", lw=1, ls="--")
+        ax3.legend(fontsize=7)
+    ax3.set(xlabel="level", ylabel=score.get("score", "score"), title="episodes")
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
 def estimate_figure(manifest: dict, df: pd.DataFrame, path: str | Path) -> None:
     """An estimate's picture: the adaptation levels (the score's quantiles per level against
     its threshold), the final proposal's mean shift of each SV's inputs over time, and the
@@ -190,6 +240,9 @@ def estimate_figure(manifest: dict, df: pd.DataFrame, path: str | Path) -> None:
     from mcjax.rare.proposal import MixtureProposal
 
     est = manifest.get("estimate") or {}
+    if any(r.get("method") == "subset" for r in est.get("results", [])):
+        _subset_figure(manifest, df, path)
+        return
     score = est.get("score") or {}
     sign = -1.0 if score.get("direction") == "below" else 1.0
     fig = new_figure(figsize=(15, 4.2))

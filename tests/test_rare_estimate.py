@@ -300,3 +300,147 @@ def test_bad_estimate_commands_are_one_line_and_write_nothing(tmp_path, args, ne
     assert r.returncode == 2, r.stderr
     assert needle in r.stderr and r.stderr.count("\n") == 1
     assert not (tmp_path / "o").exists()
+
+
+# ------------------------------------------------------------------ subset simulation
+
+SUBSET = """name = "tiny_subset"
+planners = ["dmpc"]
+episodes = 1
+seed = 3
+[base]
+"scenario.steps" = 12
+[estimate]
+event = "min_d_sv0 < 4.34"
+method = "subset"
+per_level = 50
+batch = 50
+budget = 200
+max_levels = 3
+rel_error = 0.5
+"""
+
+
+@pytest.fixture(scope="module")
+def subset_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sus")
+    sw = d / "tiny_subset.toml"
+    sw.write_text(SUBSET)
+    r = _estimate([sw, "--out", d / "out", "--executor", "serial", "--json"])
+    assert r.returncode == 0, r.stderr[-2000:]
+    return d, sw, r
+
+
+def _subset_by_hand(m: np.ndarray, ev: np.ndarray, n: int, max_levels: int):
+    """Subset simulation's bookkeeping redone from one replicate's rows in episode order
+    (margins m: the score's distance past its threshold, > 0 in the event ev): level 0 is
+    the first n rows; every level's seeds are its population's n/10 most critical states;
+    each later call of n/10 rows holds one candidate per chain, which replaces the chain's
+    state iff its margin reaches the level's threshold (the midpoint of the n/10-th and
+    n/10+1-th largest margins); the last level is the one whose threshold reaches the
+    event. Returns (p, level of each row, rows used)."""
+    nc, ns = n // 10, 10
+    pop_m, pop_e = m[:n], ev[:n]
+    level = np.zeros(len(m), int)
+    at, log_p = n, 0.0
+    for lev in range(max_levels + 1):
+        order = np.argsort(-pop_m, kind="stable")
+        gamma = 0.5 * (pop_m[order[nc - 1]] + pop_m[order[nc]])
+        if gamma >= 0 or lev == max_levels:  # the level's quantile reaches the event
+            return np.exp(log_p) * pop_e.mean(), level, at
+        log_p += np.log(0.1)
+        cur_m, cur_e = pop_m[order[:nc]].copy(), pop_e[order[:nc]].copy()
+        states_m, states_e = [cur_m.copy()], [cur_e.copy()]
+        for _ in range(1, ns):
+            cm, ce = m[at:at + nc], ev[at:at + nc]
+            level[at:at + nc] = lev + 1
+            ok = cm >= gamma
+            cur_m, cur_e = np.where(ok, cm, cur_m), np.where(ok, ce, cur_e)
+            states_m.append(cur_m.copy())
+            states_e.append(cur_e.copy())
+            at += nc
+        pop_m, pop_e = np.concatenate(states_m), np.concatenate(states_e)
+    raise AssertionError("unreachable")
+
+
+def test_subset_estimate_is_subset_simulation_of_its_rows(subset_run):
+    """The estimate, its levels and its failure count redone by hand from the rows: level 0
+    is plain, the chains move by the level thresholds, p = 0.1^levels x the event's share of
+    the last population, replicates averaged."""
+    d, _, r = subset_run
+    objs = [json.loads(line) for line in r.stdout.splitlines() if line.startswith("{")]
+    (o,) = objs
+    for k in ("point", "planner", "p_hat", "ci_low", "ci_high", "rel_half_width",
+              "episodes", "failures", "ess", "gain_vs_mc"):
+        assert k in o
+    assert o["ci_low"] < o["p_hat"] < o["ci_high"] and o["p_hat"] > 0
+    df = load(d / "out").sort_values("episode")
+    assert (df.stage == "subset").all() and df.log_weight.isna().all()
+    assert len(df) == o["episodes"] and df.episode.tolist() == list(range(len(df)))
+    man = read_manifest(d / "out")
+    (res,) = man["estimate"]["results"]
+    m = 4.34 - df.min_d_sv0.to_numpy(float)
+    ev = m > 0
+    at, ps = 0, []
+    for x in res["subset"]:
+        p, level, used = _subset_by_hand(m[at:], ev[at:], 50, x["max_levels"])
+        assert df.level.to_numpy()[at:at + used].tolist() == level[:used].tolist()
+        assert x["p"] == pytest.approx(p, rel=1e-12)
+        ps.append(p)
+        at += used
+    assert at == len(df)
+    assert o["p_hat"] == pytest.approx(np.mean(ps), rel=1e-12)
+    assert o["failures"] == int(ev.sum())
+    assert len(res["subset"]) >= 1 and len(res["subset"][0]["levels"]) >= 2  # MCMC ran
+
+
+def test_subset_report_replays_the_rows(subset_run):
+    d, _, r = subset_run
+    o = next(json.loads(line) for line in r.stdout.splitlines() if line.startswith("{"))
+    rep = subprocess.run([*MCJAX, "report", str(d / "out")], capture_output=True, text=True)
+    assert rep.returncode == 0, rep.stderr
+    line = next(x for x in rep.stdout.splitlines() if x.startswith("| 0 | dmpc |"))
+    assert f"{o['p_hat']:.3g} [{o['ci_low']:.3g}, {o['ci_high']:.3g}]" in line
+    assert "no weights" in line
+    assert (d / "out" / "estimate.png").stat().st_size > 10_000
+
+
+def test_subset_margin_is_exactly_the_event():
+    """Subset simulation's level function: the event's rows at or above the threshold,
+    every other row strictly below, undefined scores the least critical."""
+    from mcjax.estimation import subset_margin
+    from mcjax.rare.event import parse_score
+
+    df = pd.DataFrame({"a": [0.1, 0.6, np.nan, 0.4, 0.5], "b": [1, 0, 0, 1, 0]})
+    ev = parse_event("b == 1", df.columns)
+    sc = parse_score("a", df.columns, 0.5, "below")
+    m = subset_margin(sc, ev, df)
+    thr = sc.oriented_threshold
+    assert (m[[0, 3]] >= thr).all() and (m[[1, 2, 4]] < thr).all()
+    assert m[2] == m.min()
+    assert m[1] == pytest.approx(-0.6) and m[0] == pytest.approx(-0.1)
+
+
+def test_an_interrupted_subset_estimate_resumes_to_the_uninterrupted_result(subset_run,
+                                                                          tmp_path):
+    d, sw, _ = subset_run
+    out = tmp_path / "out"
+    p = subprocess.Popen([*MCJAX, "estimate", str(sw), "--out", str(out), "--executor",
+                          "serial"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline and p.poll() is None:
+        if len(list((out / "episodes").glob("planner=*/part-*.parquet"))) >= 3:
+            break
+        time.sleep(0.05)
+    assert p.poll() is None, "the run ended before it could be interrupted"
+    p.send_signal(signal.SIGTERM)
+    assert p.wait(timeout=120) == 143
+    r = _estimate([sw, "--out", out, "--executor", "process", "--workers", "2", "--resume"])
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "from the rows" in r.stderr
+    want = read_manifest(d / "out")["estimate"]["results"]
+    got = read_manifest(out)["estimate"]["results"]
+    assert [g["estimate"] for g in got] == [w["estimate"] for w in want]
+    cols = ["episode", "z_sha", "level", "min_d_sv0"]
+    pd.testing.assert_frame_equal(load(d / "out")[cols].sort_values("episode").reset_index(
+        drop=True), load(out)[cols].sort_values("episode").reset_index(drop=True))

@@ -149,11 +149,13 @@ def _chain_factor(ind: np.ndarray, p: float) -> float:
 
 
 def subset_simulation(key, evaluate: Evaluate, d: int, threshold: float | list[float],
-                      config: SubsetConfig | None = None) -> SubsetResult:
+                      config: SubsetConfig | None = None, on_level=None) -> SubsetResult:
     """Estimate P(any score_k >= threshold_k) for z ~ N(0, I_d) by subset simulation.
 
     evaluate: ``z f[n, d] -> scores f[n] or f[n, K]``, called on n (level 0) then n p0
     (every MCMC step) episodes at a time. Episodes used: n + (levels) n (1 - p0).
+    on_level: optional ``(level, z f[n, d], margins f[n]) -> None``, told every level's
+    population (level 0: the plain draws) before its threshold is set.
     """
     cfg = config or SubsetConfig()
     if not isinstance(d, int) or d < 1:
@@ -182,6 +184,8 @@ def subset_simulation(key, evaluate: Evaluate, d: int, threshold: float | list[f
         prev_gamma = -math.inf
         level_used = n
         for lev in range(cfg.max_levels + 1):
+            if on_level is not None:
+                on_level(lev, z, s)
             order = np.argsort(-s, kind="stable")
             gamma = 0.5 * (s[order[nc - 1]] + s[order[nc]])
             final = gamma >= 0 or lev == cfg.max_levels
@@ -231,7 +235,7 @@ def subset_simulation(key, evaluate: Evaluate, d: int, threshold: float | list[f
     p = math.exp(log_p) if math.isfinite(log_p) else 0.0
     if not reached:
         warns.append(f"subset simulation stopped after {cfg.max_levels} levels below the "
-                     f"threshold (last gamma {levels[-1].gamma:.4g} < 0)")
+                     f"threshold (the last level's margin quantile {gamma:.4g} < 0)")
     cov = math.sqrt(var) if math.isfinite(var) else math.inf
     if p > 0 and math.isfinite(cov):
         sl = math.sqrt(math.log1p(cov * cov))
