@@ -43,6 +43,7 @@ from mcjax.rare import (
     subset_simulation,
     time_block_basis,
 )
+from mcjax.rare.subset import subset_proposal
 from mcjax.stats import wilson
 from mcjax.traffic._jax import x64
 from mcjax.traffic.models import SVState, rollout, rollout_from_uniforms
@@ -76,7 +77,26 @@ def _g(x: float) -> str:
 # ----------------------------------------------------------------- known answers
 
 
-def known_answers(repeats: int, seed: int = 0, methods=("ice", "ce")) -> list[dict]:
+def _subset_repeats(keys, evaluate, d: int, beta: float, basis, with_is: bool):
+    """Subset simulation (n = 500 a level) per key; with ``with_is`` its last level's
+    failures fit the proposal of a fresh importance-sampling batch of 2,000 (subset-is)."""
+    out = []
+    for i, k in enumerate(keys):
+        if with_is:
+            ad = subset_proposal(k, evaluate, basis, beta, CEConfig(n_per_level=500))
+            e = estimate_repeats(keys[i:i + 1], [ad.proposal], evaluate, 2000, beta)[0]
+            out.append({"p": e.p, "lo": e.lo, "hi": e.hi, "rel": e.rel_half_width,
+                        "used": ad.n_evaluated + e.n, "warned": bool(e.warnings)})
+        else:
+            r = subset_simulation(k, evaluate, d, beta, SubsetConfig(n_per_level=500))
+            out.append({"p": r.p, "lo": r.lo, "hi": r.hi,
+                        "rel": (r.hi - r.lo) / (2 * r.p) if r.p > 0 else math.inf,
+                        "used": r.n_evaluated, "warned": bool(r.warnings)})
+    return out
+
+
+def known_answers(repeats: int, seed: int = 0,
+                  methods=("ice", "ce", "subset-is", "subset")) -> list[dict]:
     """The linear limit state a^T z >= beta, ||a|| = 1, a in the span of the default
     scenario's time-block basis, P = Phi(-beta) exactly; each repeat is a full pipeline."""
     from scipy.stats import norm
@@ -96,15 +116,23 @@ def known_answers(repeats: int, seed: int = 0, methods=("ice", "ce")) -> list[di
         def evaluate(z):
             return z @ a
 
-        ces = cross_entropy_repeats(keys[:repeats], evaluate, basis, beta,
-                                    CEConfig(method=method))
-        ests = estimate_repeats(keys[repeats:], [r.proposal for r in ces], evaluate, 2000, beta)
-        ph = np.array([e.p for e in ests])
-        cover = np.array([e.lo <= p <= e.hi for e in ests])
+        if method in ("subset", "subset-is"):
+            runs = _subset_repeats(keys[:repeats], evaluate, lay.d, beta, basis,
+                                   method == "subset-is")
+        else:
+            ces = cross_entropy_repeats(keys[:repeats], evaluate, basis, beta,
+                                        CEConfig(method=method))
+            ests = estimate_repeats(keys[repeats:], [r.proposal for r in ces], evaluate, 2000,
+                                    beta)
+            runs = [{"p": e.p, "lo": e.lo, "hi": e.hi, "rel": e.rel_half_width,
+                     "used": r.n_evaluated + e.n, "warned": bool(e.warnings)}
+                    for r, e in zip(ces, ests, strict=True)]
+        ph = np.array([x["p"] for x in runs])
+        cover = np.array([x["lo"] <= p <= x["hi"] for x in runs])
         k = int(cover.sum())
         lo, hi = wilson(k, repeats)
-        rel = np.array([e.rel_half_width for e in ests])
-        used = np.array([r.n_evaluated + e.n for r, e in zip(ces, ests, strict=True)])
+        rel = np.array([x["rel"] for x in runs])
+        used = np.array([x["used"] for x in runs])
         mc = _mc_episodes(p, float(np.median(rel)))
         out.append({"method": method, "p": p, "d": lay.d, "m": basis.m, "repeats": repeats,
                     "mean_ratio": float(ph.mean() / p),
@@ -112,7 +140,7 @@ def known_answers(repeats: int, seed: int = 0, methods=("ice", "ce")) -> list[di
                     "coverage": k / repeats, "cov_lo": lo, "cov_hi": hi,
                     "rel_median": float(np.median(rel)), "episodes": float(used.mean()),
                     "mc_episodes": mc, "ratio": mc / float(used.mean()),
-                    "warned": int(sum(bool(e.warnings) for e in ests)),
+                    "warned": int(sum(x["warned"] for x in runs)),
                     "wall_s": time.perf_counter() - t0})
     return out
 

@@ -64,7 +64,7 @@ ESTIMATE_BASE = 1_000_000_000
 # the adaptations of importance sampling: design points of a local linear fit
 # (mcjax.rare.design), improved and plain cross-entropy (mcjax.rare.ce); and subset
 # simulation (mcjax.rare.subset), which needs no proposal and no weights
-METHODS = ("design", "ice", "ce", "subset")
+METHODS = ("design", "ice", "ce", "subset-is", "subset")
 # subset simulation's level probability: per_level / 10 chains of 10 states per level
 SUBSET_P0 = 0.1
 # subset simulation's diagnostics: below this MCMC acceptance the chains barely move and the
@@ -156,9 +156,9 @@ def options_from(table: dict[str, Any], given: dict[str, Any]) -> EstimateOption
         raise _bad("alpha", o.alpha, "must be in (0, 1)")
     if o.per_level < 50:
         raise _bad("per_level", o.per_level, "must be >= 50 (10 % of it are the elite)")
-    if o.method == "subset" and o.per_level % round(1 / SUBSET_P0):
-        raise _bad("per_level", o.per_level, "must be a multiple of 10 with method subset "
-                   "(per_level / 10 chains of 10 states)")
+    if o.method in ("subset", "subset-is") and o.per_level % round(1 / SUBSET_P0):
+        raise _bad("per_level", o.per_level, f"must be a multiple of 10 with method "
+                   f"{o.method} (per_level / 10 chains of 10 states)")
     if o.batch < 50:
         raise _bad("batch", o.batch, "must be >= 50")
     if o.budget < o.per_level + o.batch:
@@ -264,9 +264,8 @@ class _ClosedLoop:
         self.next_episode += n
         self.evaluated += n
         shas = _digest(z)
-        # a subset-simulation episode has no importance weight: NaN, never a weight of 1
-        lw = np.full(n, np.nan) if self.stage == "subset" else \
-            np.zeros(n) if log_w is None else np.asarray(log_w, np.float64)
+        # an episode of subset simulation's levels has no importance weight: NaN, never 1
+        lw = np.full(n, np.nan) if log_w is None else np.asarray(log_w, np.float64)
         rows: list[dict | None] = [None] * n
         todo = []
         for i, e in enumerate(eps):
@@ -575,6 +574,7 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
     from mcjax.rare.design import design_point
     from mcjax.rare.event import parse_event
     from mcjax.rare.proposal import combine
+    from mcjax.rare.subset import subset_proposal
     from mcjax.traffic.phase import TrafficSpec, input_layout
 
     # step 1: check everything, touch nothing
@@ -604,6 +604,9 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
     alpha = opts.alpha
     # at most half the budget adapts: the estimate needs fresh episodes
     levels = max(1, min(opts.max_levels, opts.budget // 2 // opts.per_level))
+    if opts.method == "subset-is":  # MCMC levels of per_level * (1 - p0) episodes each
+        levels = max(1, min(opts.max_levels, (opts.budget // 2 - opts.per_level)
+                            // (opts.per_level - round(opts.per_level * SUBSET_P0))))
     ce_cfg = CEConfig(n_per_level=opts.per_level, alpha=alpha,
                       method=opts.method if opts.method in ("ce", "ice") else "ce",
                       max_levels=levels)
@@ -652,9 +655,13 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
             adapted = {}
             for j, planner in enumerate(sweep.planners):
                 ev = _ClosedLoop(run, pt, planner, "adapt", score, event, dist, 0)
-                adapt = design_point if opts.method == "design" else cross_entropy
-                ce = adapt(_key(sweep.seed, pt.index, j), ev, basis, score.oriented_threshold,
-                           ce_cfg)
+                adapt = {"design": design_point, "subset-is": subset_proposal}.get(
+                    opts.method, cross_entropy)
+                # subset simulation's levels: rows at their level, not at their call
+                guide = _SubsetLevels(ev, round(1 / SUBSET_P0), score.oriented_threshold) \
+                    if opts.method == "subset-is" else ev
+                ce = adapt(_key(sweep.seed, pt.index, j), guide, basis,
+                           score.oriented_threshold, ce_cfg)
                 adapted[planner] = (ce, ev.evaluated)
                 manifest["estimate"]["adaptation"].append(
                     {"point": pt.index, "planner": planner, **ce.to_dict()})

@@ -437,6 +437,32 @@ def test_subset_simulation_agrees_with_is_and_the_exact_answer():
     json.dumps(est.to_dict(), allow_nan=False)
 
 
+def test_subset_proposal_shifts_to_the_mean_of_the_failures():
+    """On a linear limit state a^T z >= beta (a in the basis' span), the failures' mean is
+    a E[y | y >= beta] = a phi(beta) / Phi(-beta) (the CE-optimal shift, closed form): the
+    subset levels' last failures give it without weights, and the fresh IS batch from that
+    proposal holds the exact p. At p = 3e-5 the last level holds about 30 % failures, so the
+    whole population's mean would fall short by about 0.25."""
+    from mcjax.rare.ce import CEConfig
+    from mcjax.rare.subset import subset_proposal
+
+    basis, a = _block_case()
+    p = 3e-5
+    beta = stats.norm.isf(p)
+    res = subset_proposal(jax.random.PRNGKey(31), lambda z: z @ a, basis, beta,
+                          CEConfig(n_per_level=500))
+    assert res.reached == (True,) and not res.warnings
+    assert res.n_evaluated == 500 + 450 * (len(res.history) - 1)
+    mu = res.proposal.means()[0]
+    along = float(mu @ a)
+    assert along == pytest.approx(stats.norm.pdf(beta) / p, abs=0.15)
+    # the 14 other shifts are sampling noise only: about sqrt(14 / N) for N effectively
+    # independent failures (the last level's ~50 failures sit on ~10-20 chains)
+    assert np.linalg.norm(mu - along * a) < math.sqrt(14 / 6)
+    est = estimate(jax.random.PRNGKey(32), res.proposal, lambda z: z @ a, 2000, beta)
+    assert est.lo <= p <= est.hi and not est.warnings
+
+
 def test_subset_simulation_chain_factor_is_au_beck():
     from mcjax.rare.subset import _chain_factor
     # independent chains of i.i.d. indicators: no correlation; constant chains: maximal

@@ -46,7 +46,8 @@ from mcjax.rare._evaluate import Evaluate, call, thresholds
 from mcjax.rare._json import plain
 from mcjax.rare._x64 import x64
 
-__all__ = ["SubsetConfig", "SubsetLevel", "SubsetResult", "subset_simulation"]
+__all__ = ["SubsetConfig", "SubsetLevel", "SubsetResult", "subset_simulation",
+           "subset_proposal"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -245,3 +246,64 @@ def subset_simulation(key, evaluate: Evaluate, d: int, threshold: float | list[f
         warns.append("no failure seen at the last level: the estimate is 0, no interval")
     return SubsetResult(p=p, cov=cov, lo=lo, hi=hi, n_evaluated=used, levels=tuple(levels),
                         reached=reached, warnings=tuple(warns))
+
+
+def subset_proposal(key, evaluate: Evaluate, basis, threshold: float, config=None):
+    """Adapt a one-component defensive mean-shift mixture by subset simulation's levels
+    (``method = "subset-is"`` of ``mcjax estimate``, one failure mode).
+
+    The levels run as in :func:`subset_simulation` (n = ``config.n_per_level``, p0 =
+    ``config.rho``, at most ``config.max_levels`` MCMC levels) until one reaches the
+    threshold. Their populations are samples of p( . | F_i), so the failures of the last
+    level are draws of p( . | F), whose mean is the cross-entropy optimal shift (CE3) without
+    any weights; the shift is that mean projected on ``basis`` (mu = B B^T mean). Without a
+    failure at the last level, the mean of its n p0 most critical states stands in (a warning
+    says so). The MCMC finds failure domains a mean-shift iteration cannot walk to (a
+    conjunction of an SV's braking and a later acceleration, say); the proposal is then
+    only a proposal: the fresh-batch estimate stays unbiased and its diagnostics judge it.
+    Returns a :class:`mcjax.rare.ce.CEResult` (one level record per subset level).
+    """
+    from mcjax.rare.ce import CEConfig, CELevel, CEResult
+    from mcjax.rare.proposal import MixtureProposal, identity_basis
+
+    cfg = config or CEConfig()
+    basis = identity_basis(basis) if isinstance(basis, int) else basis
+    b = basis.matrix()
+    thr = float(thresholds(threshold, 1)[0])
+    pops: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def on_level(lev, z, m):
+        pops.append((np.array(z), np.array(m)))
+
+    res = subset_simulation(key, evaluate, basis.d, thr,
+                            SubsetConfig(n_per_level=cfg.n_per_level, p0=cfg.rho,
+                                         max_levels=cfg.max_levels), on_level=on_level)
+    hist = []
+    log_p = 0.0
+    for (z, m), lv in zip(pops, res.levels, strict=True):
+        fail = m >= 0
+        s = m + thr
+        theta = b.T @ z.mean(axis=0)
+        hist.append(CELevel(mode=0, level=lv.level, gamma=lv.gamma + thr, smoothing=math.nan,
+                            quantiles=tuple(float(v) for v in
+                                            (*np.quantile(s, (0.5, 0.9, 0.99)), s.max())),
+                            theta=tuple(float(v) for v in theta), n_evaluated=lv.n_evaluated,
+                            elite=int(fail.sum()), ess=math.nan,
+                            p_level=math.exp(log_p) * float(fail.mean())))
+        log_p += math.log(lv.p_level) if lv.p_level > 0 else -math.inf
+    warns = list(res.warnings)
+    z, m = pops[-1]
+    fail = m >= 0
+    if fail.any():
+        target = z[fail].mean(axis=0)
+    else:
+        nc = max(2, round(len(m) * cfg.rho))
+        target = z[np.argsort(-m, kind="stable")[:nc]].mean(axis=0)
+        warns.append(f"no failure at subset level {res.levels[-1].level}: the shift is the mean "
+                     "of its most critical states")
+    theta = b.T @ target
+    prop = (MixtureProposal.nominal(basis) if not theta.any() else
+            MixtureProposal(basis=basis, thetas=(tuple(float(v) for v in theta),),
+                            alpha=cfg.alpha, labels=("mode0",)))
+    return CEResult(proposal=prop, history=tuple(hist), n_evaluated=res.n_evaluated,
+                    reached=(res.reached,), p_modes=(res.p,), warnings=tuple(warns))
