@@ -241,7 +241,80 @@ def _estimate(d: str) -> tuple[dict, dict]:
     return res[0], man
 
 
-def page(ka: list[dict], tr: dict, plain_dir: str, coll_dir: str, rare_dir: str) -> str:
+def _runs_of(mask: np.ndarray) -> str:
+    """Steps where mask holds, as runs ("6-16 (low), 18-21 (high)")."""
+    out, k = [], 0
+    idx = np.flatnonzero(mask != 0)
+    while k < len(idx):
+        j = k
+        while j + 1 < len(idx) and idx[j + 1] == idx[j] + 1 and mask[idx[j + 1]] == mask[idx[k]]:
+            j += 1
+        out.append(f"{'low' if mask[idx[k]] < 0 else 'high'} over steps {idx[k]}-{idx[j]}"
+                   if j > k else f"{'low' if mask[idx[k]] < 0 else 'high'} at step {idx[k]}")
+        k = j + 1
+    return ", ".join(out) if out else "nowhere far from 0"
+
+
+def collision_shape(plain, man: dict) -> dict:
+    """The collisions' mean standard inputs per SV and step (from the plain run's episode
+    numbers: their inputs are a function of seed and index), and the R^2 of a linear fit of
+    the score on all inputs."""
+    from mcjax.config import from_dict
+    from mcjax.rare.event import parse_score
+    from mcjax.traffic.phase import standard_inputs
+
+    cfg = from_dict(man["points"][0]["config"])
+    plain = plain.sort_values("episode")
+    z = standard_inputs(cfg, plain["episode"].to_numpy())
+    k, s_n = cfg.scenario.steps, cfg.scenario.n_svs
+    fail = (plain["failure_cause"] == "collision_sv").to_numpy()
+    zs = z[:, :k * s_n].reshape(len(z), k, s_n)
+    if fail.sum() >= 2:
+        mean = zs[fail].mean(axis=0)
+        se = zs[fail].std(axis=0, ddof=1) / math.sqrt(int(fail.sum()))
+        sig = np.where(np.abs(mean) > 3 * se, np.sign(mean), 0.0)
+    else:
+        sig = np.zeros((k, s_n))
+    sc = man["sweep"].get("estimate", {}).get("score", "min(min_d_sv0, min_d_sv1)")
+    y = parse_score(sc, plain.columns, 0.0, "below").raw(plain)
+    ok = np.isfinite(y)
+    x = np.c_[np.ones(int(ok.sum())), z[ok]]
+    coef, *_ = np.linalg.lstsq(x, y[ok], rcond=None)
+    r2 = 1.0 - float(np.var(y[ok] - x @ coef) / np.var(y[ok]))
+    return {"runs": _runs_of(sig[:, 0]), "runs_sv1": _runs_of(sig[:, 1]) if s_n > 1 else "-",
+            "r2": r2, "d": z.shape[1], "score": sc}
+
+
+def _table(runs, plain_p=None) -> str:
+    """One row per estimate: method, episodes, p_hat and interval, diagnostics, time."""
+    out = io.StringIO()
+    w = out.write
+    w("| run | event | method | episodes | p_hat [95 %] | ± | events seen | ESS | max share "
+      "| k-hat | plain MC for that ± | ratio | wall | trusted |\n" + "|---" * 14 + "|\n")
+    for r, m, d in runs:
+        e = _nan(r["estimate"])
+        method = m["estimate"]["options"]["method"]
+        mc = _mc_episodes(e["p"], e["rel_half_width"]) if 0 < e["p"] < 1 and \
+            math.isfinite(e["rel_half_width"]) else math.inf
+        warns = list(r["estimate"]["warnings"]) + list(r["ce_warnings"])
+        ms = "-" if r["estimate"].get("max_share") is None else f"{e['max_share']:.3f}"
+        kh = "-" if r["estimate"].get("k_hat") is None else f"{e['k_hat']:.2f}"
+        trusted = "yes" if not warns else "no: " + "; ".join(warns)
+        if plain_p is not None:
+            p0, lo, hi = plain_p
+            trusted += "; overlaps plain MC" if e["lo"] <= hi and lo <= e["hi"] else \
+                "; does NOT overlap plain MC"
+        w(f"| `{d}` | `{m['estimate']['options']['event']}` | `{method}` | "
+          f"{r['episodes']:,} ({r['adaptation_episodes']:,} adapting) | "
+          f"{_g(e['p'])} [{_g(e['lo'])}, {_g(e['hi'])}] | {_pct(e['rel_half_width'])} | "
+          f"{e['failures']} | {e['ess']:.0f} | {ms} | {kh} | {mc:.3g} | "
+          f"{mc / r['episodes']:,.1f}x | {m.get('wall_s', 0) / 60:.1f} min on "
+          f"{m.get('workers', '?')} workers | {trusted} |\n")
+    return out.getvalue()
+
+
+def page(ka: list[dict], tr: dict, plain_dir: str, coll_dirs: list[str],
+         rare_dirs: list[str]) -> str:
     out = io.StringIO()
     w = out.write
     w("# Rare events: validation\n\n")
@@ -254,7 +327,10 @@ def page(ka: list[dict], tr: dict, plain_dir: str, coll_dir: str, rare_dir: str)
       f"time-block basis the estimator uses (m = {k0['m']} shifts, blocks of 10 steps), "
       f"so P = Phi(-beta) exactly. Each repeat is the whole pipeline: cross-entropy from the "
       f"nominal law (improved CE, `ice`, or plain multilevel CE, `ce`; 500 episodes a level), "
-      f"then a fresh batch of 2,000 from the frozen proposal. Coverage: the share of repeats "
+      f"then a fresh batch of 2,000 from the frozen proposal; `subset-is`: subset "
+      f"simulation's levels (500 a level), then a fresh batch of 2,000 from the mean of the "
+      f"last level's failures; `subset`: subset simulation alone, 500 a level, with Au & "
+      f"Beck's interval (levels taken as independent). Coverage: the share of repeats "
       f"whose 95 % interval holds the exact p (with its Wilson interval over the repeats)."
       f"\n\n")
     w("| method | exact p | repeats | mean p_hat / p | 95 % coverage | median ± rel | episodes "
@@ -296,39 +372,34 @@ def page(ka: list[dict], tr: dict, plain_dir: str, coll_dir: str, rare_dir: str)
     n = len(plain)
     k = int((plain["failure_cause"] == "collision_sv").sum())
     lo, hi = wilson(k, n)
-    c, cman = _estimate(coll_dir)
-    ce = _nan(c["estimate"])
-    opts = cman["estimate"]["options"]
-    w(f"**DMPC's collisions** in the `code` variant, default scenario (`{plain_dir}`, "
-      f"`{coll_dir}`). Plain Monte Carlo, {n:,} episodes: {k} collisions, p = {_g(k / n)} "
-      f"[{_g(lo)}, {_g(hi)}] (Wilson). `mcjax estimate` of `{opts['event']}` guided by "
-      f"`{c['score']['score']}` ({c['score']['direction']} {c['score']['threshold']}), "
-      f"{c['episodes']:,} closed-loop episodes in all ({c['adaptation_episodes']:,} for "
-      f"{c['adaptation_levels']} adaptation levels): p = **{_g(ce['p'])} [{_g(ce['lo'])}, "
-      f"{_g(ce['hi'])}]**, {ce['failures']} collisions seen, ESS {ce['ess']:.0f}, max share "
-      f"{ce['max_share']:.3f}, k-hat {ce['k_hat']:.2f}"
-      f"{'; warnings: ' + '; '.join(ce['warnings']) if ce['warnings'] else ''}. "
-      f"The intervals {'overlap' if ce['lo'] <= hi and lo <= ce['hi'] else 'do NOT overlap'}"
-      f"; plain MC's ± {_pct((hi - lo) / (2 * k / n) if k else math.inf)} took {n:,} "
-      f"episodes, the "
-      f"estimate's ± {_pct(ce['rel_half_width'])} {c['episodes']:,}.\n\n")
-    dres, dman = _estimate(rare_dir)
-    de = _nan(dres["estimate"])
-    dopts = dman["estimate"]["options"]
-    mc = _mc_episodes(de["p"], de["rel_half_width"]) if 0 < de["p"] < 1 else math.inf
-    w(f"**A rare planner event** (`{rare_dir}`, {dman['sweep']['description']}): "
-      f"`{dopts['event']}`. p = "
-      f"**{_g(de['p'])} [{_g(de['lo'])}, {_g(de['hi'])}]** (± {100 * de['rel_half_width']:.0f}"
-      f" %), {de['failures']} events seen in {dres['episodes']:,} closed-loop episodes "
-      f"({dres['adaptation_episodes']:,} adapting, {dres['adaptation_levels']} levels), ESS "
-      f"{de['ess']:.0f}, max share {de['max_share']:.3f}, k-hat {de['k_hat']:.2f}"
-      f"{_warnings(de['warnings'] + dres['ce_warnings'])}"
-      f". Plain MC would need {mc:.3g} episodes for the same ± : "
-      f"**{mc / dres['episodes']:,.0f}x more**; the estimate took {dman.get('wall_s', 0) / 60:.1f}"
-      f" minutes on {dman.get('workers', '?')} workers ({dman.get('host', '?')}).\n\n")
+    w(f"**DMPC's collisions** in the `code` variant, default scenario. Plain Monte Carlo "
+      f"(`{plain_dir}`), {n:,} episodes: {k} collisions, **p = {_g(k / n)} [{_g(lo)}, "
+      f"{_g(hi)}]** (Wilson), ± {_pct((hi - lo) / (2 * k / n) if k else math.inf)}.\n\n")
+    sh = collision_shape(plain, pman)
+    w(f"Why a mean shift struggles here: over the {k} collisions, the mean of SV 0's standard "
+      f"inputs is {sh['runs']} (steps where it is more than 3 standard errors from 0; SV 1: "
+      f"{sh['runs_sv1']}); a least-squares fit of the score `{sh['score']}` on all "
+      f"{sh['d']} inputs explains R^2 = {sh['r2']:.2f} of it. The failures are a conjunction "
+      f"over time (SV 0 lags, then catches up), not a shifted half-space.\n\n")
+    runs = [_estimate(d) + (d,) for d in coll_dirs]
+    w(_table(runs, plain_p=(k / n, lo, hi)))
+    w("\n**Rarer planner events.**\n\n")
+    rare = [_estimate(d) + (d,) for d in rare_dirs]
+    w(_table(rare))
+    groups: dict[str, list] = {}
+    for r, m, d in rare:
+        groups.setdefault(m["estimate"]["options"]["event"] + " | " + m["sweep"]["name"],
+                          []).append((r, m, d))
+    for key, g in groups.items():
+        if len(g) > 1:
+            es = [_nan(r["estimate"]) for r, _, _ in g]
+            agree = all(a["lo"] <= b["hi"] and b["lo"] <= a["hi"] for a in es for b in es)
+            w(f"\n`{key.split(' | ')[0]}` ({key.split(' | ')[1]}): the {len(g)} methods "
+              f"{'agree' if agree else 'do NOT agree'} within their intervals.\n")
+    w("\n")
     w("## Provenance\n\n")
-    for name, m in (("plain", pman), ("collision", cman), ("rare", dman)):
-        w(f"- `{name}`: {m['sweep']['name']}, mcjax commit `{(m.get('git_commit') or '?')[:7]}`, "
+    for d, m in [(plain_dir, pman)] + [(d, m) for _, m, d in runs + rare]:
+        w(f"- `{d}`: {m['sweep']['name']}, mcjax commit `{(m.get('git_commit') or '?')[:7]}`, "
           f"{m['counts']['rows']} rows, wall {m.get('wall_s', '?')} s\n")
     spent = sum(r["wall_s"] for r in ka) + tr["brute_s"] + tr["is_s"] + tr["ss_s"]
     w(f"- sections 1-2: computed by this script in {spent:.0f} s\n")
@@ -338,14 +409,16 @@ def page(ka: list[dict], tr: dict, plain_dir: str, coll_dir: str, rare_dir: str)
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--plain", required=True)
-    ap.add_argument("--collision", required=True)
-    ap.add_argument("--rare", required=True)
+    ap.add_argument("--collision", required=True, nargs="+",
+                    help="mcjax estimate outputs of the plain run's event")
+    ap.add_argument("--rare", required=True, nargs="+",
+                    help="mcjax estimate outputs of rarer planner events")
     ap.add_argument("--repeats", type=int, default=300)
     ap.add_argument("--brute", type=int, default=10_000_000)
     ap.add_argument("--out", default="docs/rare_events.md")
     ap.add_argument("--json", default=None, help="Also write the computed figures as JSON.")
     a = ap.parse_args()
-    for d in (a.plain, a.collision, a.rare):  # refuse an unfinished output before any work
+    for d in (a.plain, *a.collision, *a.rare):  # refuse an unfinished output before any work
         read_complete(d)
     ka = known_answers(a.repeats)
     tr = traffic_only(a.brute)

@@ -72,6 +72,9 @@ SUBSET_P0 = 0.1
 # level's fraction rests on too few independent failures
 SUBSET_MIN_ACCEPT = 0.1
 SUBSET_MIN_FAILURES = 20
+# from this many levels on, the Au-Beck interval (levels taken as independent) holds p in
+# clearly fewer than 95 % of runs on the known-answer ladder (docs/rare_events.md §1)
+SUBSET_MAX_LEVELS_TRUSTED = 4
 _Z95 = 1.959963984540054
 
 
@@ -423,6 +426,10 @@ def combine_subset(runs: list[dict], failures: int, episodes: int) -> dict[str, 
     for i, x in enumerate(runs):
         pre = f"replicate {i}: " if r > 1 else ""
         warns += [pre + w for w in x["warnings"]]
+        if len(x["levels"]) > SUBSET_MAX_LEVELS_TRUSTED:
+            warns.append(f"{pre}{len(x['levels'])} levels: the interval takes them as "
+                         "independent and is narrower than 95 % at this depth (measured in "
+                         "docs/rare_events.md); use it as a cross-check, or method subset-is")
         for lv in x["levels"][1:]:
             a = _f(lv["accept"])
             if math.isfinite(a) and a < SUBSET_MIN_ACCEPT:

@@ -219,13 +219,14 @@ def test_rare_events_page_from_tiny_runs(tmp_path):
     sw.write_text('name = "s"\nplanners = ["dmpc"]\nepisodes = 30\nseed = 0\n'
                   '[base]\n"scenario.steps" = 12\n[estimate]\nevent = "min_d_sv0 < 4.0"\n'
                   'per_level = 50\nbatch = 50\nbudget = 200\nrel_error = 0.5\n')
-    plain, est = tmp_path / "plain", tmp_path / "est"
-    for cmd, d in (("run", plain), ("estimate", est)):
-        r = _mcjax(cmd, sw, "--out", d, "--executor", "serial", "--quiet")
+    plain, est, sus = tmp_path / "plain", tmp_path / "est", tmp_path / "sus"
+    for cmd, d, more in (("run", plain, ()), ("estimate", est, ()),
+                         ("estimate", sus, ("--method", "subset"))):
+        r = _mcjax(cmd, sw, "--out", d, "--executor", "serial", "--quiet", *more)
         assert r.returncode == 0, r.stderr[-2000:]
     page = tmp_path / "rare.md"
-    args = ["analysis/rare_events.py", "--plain", plain, "--collision", est, "--rare", est,
-            "--repeats", "20", "--brute", "300000", "--out", page]
+    args = ["analysis/rare_events.py", "--plain", plain, "--collision", est, sus, "--rare",
+            est, sus, "--repeats", "20", "--brute", "300000", "--out", page]
     r = _run(*args, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     text = page.read_text()
@@ -235,8 +236,15 @@ def test_rare_events_page_from_tiny_runs(tmp_path):
         assert head in text
     df = mcjax.load(plain)
     k = int((df["failure_cause"] == "collision_sv").sum())
-    assert f"Plain Monte Carlo, {len(df):,} episodes: {k} collisions" in text
-    assert text.count("| `ice` |") == 3 and text.count("| `ce` |") == 3
+    assert f"Plain Monte Carlo (`{plain}`), {len(df):,} episodes: {k} collisions" in text
+    for method in ("ice", "ce", "subset-is", "subset"):
+        assert text.count(f"| `{method}` | 1e-") == 3
+    for d, method in ((est, "design"), (sus, "subset")):
+        ms = json.loads((d / "manifest.json").read_text())["estimate"]["results"][0]
+        e = ms["estimate"]
+        row = f"| `{d}` | `min_d_sv0 < 4.0` | `{method}` | {ms['episodes']:,} "
+        assert text.count(row) == 2  # the collision table and the rare one
+        assert f"{e['p']:.3g} [{e['lo']:.3g}, {e['hi']:.3g}]" in text
     m = json.loads((est / "manifest.json").read_text())
     m["status"] = "interrupted"
     (est / "manifest.json").write_text(json.dumps(m))
