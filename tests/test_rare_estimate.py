@@ -444,3 +444,17 @@ def test_an_interrupted_subset_estimate_resumes_to_the_uninterrupted_result(subs
     cols = ["episode", "z_sha", "level", "min_d_sv0"]
     pd.testing.assert_frame_equal(load(d / "out")[cols].sort_values("episode").reset_index(
         drop=True), load(out)[cols].sort_values("episode").reset_index(drop=True))
+
+
+def test_every_method_is_a_command_line_choice_and_subset_levels_are_checked():
+    import mcjax.cli
+    from mcjax.estimation import METHODS
+
+    opt = next(p for p in mcjax.cli.estimate_cmd.params if p.name == "method")
+    assert tuple(opt.type.choices) == METHODS
+    for method in ("subset", "subset-is"):
+        with pytest.raises(EstimateError, match=r"estimate.per_level = 55: must be a multiple "
+                                                 "of 10"):
+            options_from({"event": "a < 1", "method": method, "per_level": 55}, {})
+    assert options_from({"event": "a < 1", "method": "design", "per_level": 55}, {}).per_level \
+        == 55
