@@ -623,7 +623,9 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
     manifest: dict = {}
     run: _Run | None = None
     try:
-        existing = out.read_episodes() if resume else pd.DataFrame()
+        # a resume sets a corrupt part aside (quarantine/) and recomputes its episodes: their
+        # inputs are a function of the seed and the rows before them
+        existing = out.read_episodes(quarantine=True) if resume else pd.DataFrame()
         ex = make_executor(executor, workers, scheduler, dask_local, setup, dask_batch)
         results: list[dict] = []
         manifest = {

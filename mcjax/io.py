@@ -96,8 +96,8 @@ class CorruptFile(OutputError):
 
     def __init__(self, path: Path, reason: str):
         self.path, self.reason = Path(path), reason
-        super().__init__(f"{str(path)!r}: {reason}; `mcjax run ... --resume` sets it aside "
-                         "and recomputes its rows")
+        super().__init__(f"{str(path)!r}: {reason}; `mcjax run ... --resume` (or `mcjax "
+                         "estimate ... --resume`) sets it aside and recomputes its rows")
 
 
 def _umask() -> int:
@@ -745,8 +745,11 @@ class OutputDir:
             path = self.steps_dir / f"planner={planner}" / f"part-{self._part:010d}.parquet"
             _write_parquet(part.drop(columns=["planner"]), path, metadata)
 
-    def read_episodes(self) -> pd.DataFrame:
-        return self._read(self.episodes_dir)
+    def read_episodes(self, quarantine: bool = False) -> pd.DataFrame:
+        """The verified rows; with ``quarantine`` (a resume), a part that fails its checksum
+        or cannot be read is set aside in ``quarantine/`` instead of stopping the read, and
+        its rows are missing (to be recomputed)."""
+        return self._read(self.episodes_dir, quarantine=quarantine)
 
     def compact(self, metadata: dict[str, str],
                 expected: set[tuple[int, str, int]] | None = None) -> pd.DataFrame:

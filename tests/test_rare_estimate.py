@@ -458,3 +458,28 @@ def test_every_method_is_a_command_line_choice_and_subset_levels_are_checked():
             options_from({"event": "a < 1", "method": method, "per_level": 55}, {})
     assert options_from({"event": "a < 1", "method": "design", "per_level": 55}, {}).per_level \
         == 55
+
+
+def test_a_corrupt_estimate_part_is_set_aside_and_recomputed_on_resume(subset_run, tmp_path):
+    """A flipped byte in a stored part: report refuses it in one line; --resume moves it to
+    quarantine/ and recomputes its episodes (their inputs follow from the seed and the rows
+    before them), so the estimate is the untouched run's."""
+    import shutil
+
+    d, sw, _ = subset_run
+    out = tmp_path / "out"
+    shutil.copytree(d / "out", out)
+    (part,) = list((out / "episodes").glob("planner=*/*.parquet"))
+    b = bytearray(part.read_bytes())
+    b[len(b) // 2] ^= 0x10
+    part.write_bytes(bytes(b))
+    rep = subprocess.run([*MCJAX, "report", str(out)], capture_output=True, text=True)
+    assert rep.returncode == 2 and "fails its checksum" in rep.stderr
+    assert rep.stderr.count("\n") == 1
+    r = _estimate([sw, "--out", out, "--executor", "serial", "--resume"])
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert list((out / "quarantine").rglob("*.parquet"))
+    want = read_manifest(d / "out")["estimate"]["results"]
+    got = read_manifest(out)["estimate"]["results"]
+    assert [g["estimate"] for g in got] == [w["estimate"] for w in want]
+    assert len(load(out)) == len(load(d / "out"))
