@@ -606,3 +606,20 @@ def test_design_point_estimates_cover_the_exact_answer(p):
         ratio.append(est.p / p)
     assert 0.91 <= hits / 200 <= 0.98
     assert abs(np.mean(ratio) - 1) < 3 * np.std(ratio) / np.sqrt(200)
+
+
+def test_weight_shape_statistics_do_not_underflow_for_tiny_weights():
+    """ESS, the largest share and the skewness depend on the weights' shape, not their
+    scale: multiplying every weight by 1e-160 (a failure at p ~ 1e-160) keeps them, where
+    sum(w)^2 / sum(w^2) in plain float64 underflows to nonsense."""
+    from mcjax.rare.estimate import _moments
+
+    rng = np.random.default_rng(3)
+    log_w = rng.normal(size=400)
+    fail = rng.random(400) < 0.2
+    a, b = _moments(log_w, fail), _moments(log_w + math.log(1e-160), fail)
+    w = np.exp(log_w)[fail]
+    assert float(a["ess"]) == pytest.approx(w.sum() ** 2 / (w ** 2).sum(), rel=1e-12)
+    for k in ("ess", "share", "skew"):
+        assert float(b[k]) == pytest.approx(float(a[k]), rel=1e-9)
+    assert float(b["p"]) == pytest.approx(1e-160 * float(a["p"]), rel=1e-12)

@@ -483,3 +483,33 @@ def test_a_corrupt_estimate_part_is_set_aside_and_recomputed_on_resume(subset_ru
     got = read_manifest(out)["estimate"]["results"]
     assert [g["estimate"] for g in got] == [w["estimate"] for w in want]
     assert len(load(out)) == len(load(d / "out"))
+
+
+def test_a_second_estimate_or_run_into_a_running_estimate_is_refused(subset_run, tmp_path):
+    """While an estimate holds --out, another estimate (--resume or --overwrite) and a plain
+    run are refused in one line naming the holder; the first (long: replicates up to a
+    budget of 20,000) is then stopped and keeps its own manifest and rows."""
+    _, sw, _ = subset_run
+    out = tmp_path / "out"
+    first = subprocess.Popen([*MCJAX, "estimate", str(sw), "--out", str(out), "--executor",
+                              "serial", "--quiet", "--budget", "20000", "--rel-error", "0.01"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lock = out / ".mcjax.lock"
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and first.poll() is None and not (
+            lock.exists() and lock.read_text()):
+        time.sleep(0.05)
+    assert first.poll() is None, "the first estimate ended before the check"
+    same = ["--budget", "20000", "--rel-error", "0.01"]
+    for cmd, flags in (("estimate", ["--resume", *same]), ("estimate", ["--overwrite"]),
+                       ("run", ["--overwrite"])):
+        r = subprocess.run([*MCJAX, cmd, str(sw), "--out", str(out), *flags, "--executor",
+                            "serial"], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 2 and "in use" in r.stderr and f"pid {first.pid}" in r.stderr
+        assert r.stderr.count("\n") == 1, r.stderr
+    assert first.poll() is None, "the first estimate ended before it was stopped"
+    first.send_signal(signal.SIGTERM)
+    assert first.wait(timeout=120) == 143
+    man = read_manifest(out)
+    assert man["kind"] == "estimate" and man["status"] == "interrupted"
+    assert man["estimate"]["options"]["budget"] == 20000

@@ -173,11 +173,16 @@ def _moments(log_w, fail, xp=np):
     p = xp.mean(y)
     dev = y - p
     var = xp.sum(dev * dev) / (n - 1)
-    m2 = xp.mean(dev * dev)
-    skew = xp.where(m2 > 0, xp.mean(dev ** 3) / xp.maximum(m2, 1e-300) ** 1.5, 0.0)
-    ysum = xp.sum(y)
-    ess = xp.where(ysum > 0, ysum * ysum / xp.maximum(xp.sum(y * y), 1e-300), 0.0)
-    share = xp.where(ysum > 0, xp.max(y) / xp.maximum(ysum, 1e-300), xp.nan)
+    # the shape statistics are scale-free: computed on y / max(y), so they stay exact when
+    # every weight is tiny (y^2 and m2^1.5 would underflow long before y does)
+    ymax = xp.max(y)
+    r = y / xp.where(ymax > 0, ymax, 1.0)
+    rdev = r - xp.mean(r)
+    r2 = xp.mean(rdev * rdev)
+    skew = xp.where(r2 > 0, xp.mean(rdev ** 3) / xp.where(r2 > 0, r2, 1.0) ** 1.5, 0.0)
+    rsum = xp.sum(r)
+    ess = xp.where(rsum > 0, rsum * rsum / xp.where(rsum > 0, xp.sum(r * r), 1.0), 0.0)
+    share = xp.where(rsum > 0, 1.0 / xp.where(rsum > 0, rsum, 1.0), xp.nan)
     return dict(p=p, var=var, skew=skew, ess=ess, share=share, wm=xp.mean(w),
                 wse=xp.std(w) / xp.sqrt(n), failures=xp.sum(fail))
 
