@@ -72,9 +72,9 @@ SUBSET_P0 = 0.1
 # level's fraction rests on too few independent failures
 SUBSET_MIN_ACCEPT = 0.1
 SUBSET_MIN_FAILURES = 20
-# from this many levels on, the Au-Beck interval (levels taken as independent) holds p in
-# clearly fewer than 95 % of runs on the known-answer ladder (docs/rare_events.md §1)
-SUBSET_MAX_LEVELS_TRUSTED = 4
+# from this many independent replicates on, subset simulation's interval is their spread
+# (Student's t); below, Au & Beck's per-run c.o.v., which understates the error
+SUBSET_MIN_REPLICATES = 4
 _Z95 = 1.959963984540054
 
 
@@ -403,17 +403,34 @@ def subset_key(seed: int, point: int, replicate: int):
 
 def combine_subset(runs: list[dict], failures: int, episodes: int) -> dict[str, Any]:
     """The estimate of independent subset-simulation replicates (``SubsetResult.to_dict``
-    each): their mean, its c.o.v. sqrt(sum cov_r^2) / R, the log-normal 95 % interval, and
-    the keys of an importance-sampling estimate (ESS: the last levels' failures over their
-    chain factors 1 + g; no weights, so no largest share and no k-hat)."""
+    each): their mean p, a log-normal 95 % interval, and the keys of an importance-sampling
+    estimate (ESS: the last levels' failures over their chain factors 1 + g; no weights, so
+    no largest share and no k-hat).
+
+    The interval's c.o.v.: with at least SUBSET_MIN_REPLICATES replicates, their spread
+    sd(p_r) / (sqrt(R) p) with Student's t quantile (R - 1 degrees of freedom), which holds
+    whatever the chains' and levels' correlation; with fewer, Au & Beck's sqrt(sum cov_r^2)
+    / R, which takes chains and levels as independent and so understates the error (a
+    warning says so)."""
+    from scipy.stats import t as student
+
     r = len(runs)
     ps = np.array([_f(x["p"]) for x in runs])
     covs = np.array([_f(x["cov"]) for x in runs])
     p = float(ps.mean())
-    cov = float(np.sqrt(np.sum(covs ** 2)) / r) if np.all(np.isfinite(covs)) else math.inf
+    warns: list[str] = []
+    if r >= SUBSET_MIN_REPLICATES:
+        cov = float(ps.std(ddof=1) / (math.sqrt(r) * p)) if p > 0 else math.inf
+        q = float(student.ppf(0.975, r - 1))
+    else:
+        cov = float(np.sqrt(np.sum(covs ** 2)) / r) if np.all(np.isfinite(covs)) else math.inf
+        q = _Z95
+        warns.append(f"{r} replicate{'s' if r > 1 else ''} (< {SUBSET_MIN_REPLICATES}): the "
+                     "interval is Au & Beck's, which takes chains and levels as independent "
+                     "and understates the error (docs/rare_events.md §1)")
     if p > 0 and math.isfinite(cov):
         sl = math.sqrt(math.log1p(cov * cov))
-        lo, hi = p * math.exp(-_Z95 * sl), p * math.exp(_Z95 * sl)
+        lo, hi = p * math.exp(-q * sl), p * math.exp(q * sl)
     else:
         lo, hi = 0.0, math.inf
     var = (cov * p) ** 2
@@ -422,14 +439,9 @@ def combine_subset(runs: list[dict], failures: int, episodes: int) -> dict[str, 
     for x in runs:
         last = x["levels"][-1]
         ess += _f(x["n_per_level"]) * _f(last["p_level"]) / (1.0 + _f(last["chain_factor"]))
-    warns: list[str] = []
     for i, x in enumerate(runs):
         pre = f"replicate {i}: " if r > 1 else ""
         warns += [pre + w for w in x["warnings"]]
-        if len(x["levels"]) > SUBSET_MAX_LEVELS_TRUSTED:
-            warns.append(f"{pre}{len(x['levels'])} levels: the interval takes them as "
-                         "independent and is narrower than 95 % at this depth (measured in "
-                         "docs/rare_events.md); use it as a cross-check, or method subset-is")
         for lv in x["levels"][1:]:
             a = _f(lv["accept"])
             if math.isfinite(a) and a < SUBSET_MIN_ACCEPT:
@@ -478,7 +490,7 @@ def _subset_one(run: _Run, pt, planner: str, score, event, dist, d: int,
         e = combine_subset(runs, counter.failures, ev.evaluated)
         _say(quiet, f"  point {pt.index} {planner} subset replicate {rep}: p = {res.p:.3g} "
              f"in {len(res.levels)} levels; combined ±{100 * e['rel_half_width']:.0f} %")
-        if e["rel_half_width"] <= opts.rel_error:
+        if len(runs) >= SUBSET_MIN_REPLICATES and e["rel_half_width"] <= opts.rel_error:
             break
     mc = _plain_mc_episodes(e["p"], e["rel_half_width"])
     return {"point": pt.index, "params": pt.params, "planner": planner, "method": "subset",

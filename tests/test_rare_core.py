@@ -463,6 +463,26 @@ def test_subset_proposal_shifts_to_the_mean_of_the_failures():
     assert est.lo <= p <= est.hi and not est.warnings
 
 
+def test_subset_simulation_is_unbiased_when_one_input_decides():
+    """z_0 >= beta, every other input irrelevant (P = Phi(-beta)): the MCMC must move the one
+    input that matters. Over 60 runs (250 a level) the mean of p_hat is p within 3 standard
+    errors, and those are small enough to see a bias of half of p (a coordinate-wise step
+    scaled by the seeds' spread froze z_0: its p_hat was biased low and spread too wide for
+    this bound)."""
+    d, p = 102, 1e-5
+    beta = stats.norm.isf(p)
+    a = np.zeros(d)
+    a[0] = 1.0
+    from mcjax.rare.subset import SubsetConfig
+
+    config = SubsetConfig(n_per_level=250)
+    ps = np.array([subset_simulation(jax.random.PRNGKey(400 + r), lambda z: z @ a, d, beta,
+                                     config).p for r in range(60)])
+    se = ps.std(ddof=1) / math.sqrt(len(ps))
+    assert abs(ps.mean() - p) < 3 * se
+    assert se < 0.16 * p  # the test has the power to see a bias of half of p
+
+
 def test_subset_simulation_chain_factor_is_au_beck():
     from mcjax.rare.subset import _chain_factor
     # independent chains of i.i.d. indicators: no correlation; constant chains: maximal

@@ -8,15 +8,17 @@ F_0 = R^d and F_i = {margin >= gamma_i}, gamma_1 < gamma_2 < ... < 0,
 Level 0 is plain MC from p; each gamma_i is the (1 - p0) sample quantile of the level's
 population (the midpoint of the n p0-th and n p0 + 1-th largest margins, so every P_i = p0
 except the last, which is the observed fraction N_F / n). The n p0 samples above gamma_i seed
-n p0 Markov chains of length 1/p0 with stationary law p( . | F_i), by the adaptive
-conditional-normal proposal of Papaioannou et al. (2015, Prob. Eng. Mech. 41, Alg. 4):
+n p0 Markov chains of length 1/p0 with stationary law p( . | F_i), by the conditional-normal
+proposal of Papaioannou et al. (2015, Prob. Eng. Mech. 41):
 
-    v_j = rho_j z_j + sigma_j xi_j,  xi ~ N(0, I),  sigma_j = min(1, lambda sd_j),
-    rho_j = sqrt(1 - sigma_j^2)                                                         (S2)
-
-(reversible for N(0, 1) per coordinate, so the move is accepted iff margin(v) >= gamma_i),
-with sd_j the seeds' sample s.d. of coordinate j and lambda adapted after every step of all
-chains, lambda <- lambda exp((a_hat - a*) / sqrt(t)), towards the acceptance a* = 0.44.
+    v = rho z + sigma xi,  xi ~ N(0, I),  sigma = min(1, lambda),  rho = sqrt(1 - sigma^2)
+                                                                                        (S2)
+(reversible for N(0, I), so the move is accepted iff margin(v) >= gamma_i), with lambda
+adapted after every step of all chains, lambda <- lambda exp((a_hat - a*) / sqrt(t)),
+towards the acceptance a* = 0.44. Every coordinate moves with the same sigma: their
+adaptive variant scales coordinate j by the seeds' s.d. sd_j, which is smallest for the
+input the failure depends on most, so with one dominant input its chains barely move and
+the estimate is biased (the known-answer ladder of docs/rare_events.md has such a case).
 All chains step together: each step is one ``evaluate`` call on n p0 candidates.
 
 The c.o.v. (Au & Beck 2001, Eqs. 27-29), with I_{jl} = 1{margin of chain j's l-th state >=
@@ -209,12 +211,11 @@ def subset_simulation(key, evaluate: Evaluate, d: int, threshold: float | list[f
             # conditional sampling (S2) from the n p0 seeds above gamma
             seeds = z[order[:nc]]
             cur, cur_s = seeds.copy(), s[order[:nc]].copy()
-            sd = np.minimum(np.std(seeds, axis=0, ddof=1), 1.0) if nc > 1 else np.ones(d)
             lam = cfg.lambda0
             states, margins = [cur], [cur_s]
             accepted = 0
             for t in range(1, ns):
-                sig = jnp.asarray(np.minimum(1.0, lam * sd))
+                sig = jnp.full(d, min(1.0, lam))
                 cand = np.asarray(_candidates(jax.random.fold_in(
                     jax.random.fold_in(key, 1 + lev), t), jnp.asarray(cur), sig))
                 cs = margin(cand)
