@@ -5,7 +5,8 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test test-all run bench lint clean reproduction studies rare-events mutate
+.PHONY: venv test test-all run bench lint clean reproduction studies rare-events rare-estimates \
+  mutate
 
 venv: $(STAMP)
 
@@ -50,12 +51,21 @@ RARE := results/rare
 rare-events: $(STAMP)
 	$(BIN)/mcjax run sweeps/dmpc_collisions.toml --out $(RARE)/dmpc_plain --overwrite --quiet \
 	  > /dev/null
-	$(BIN)/mcjax estimate sweeps/dmpc_collisions.toml --out $(RARE)/dmpc_estimate --overwrite \
-	  --quiet > /dev/null
-	$(BIN)/mcjax estimate sweeps/rare_near_miss.toml --out $(RARE)/rare_near_miss --overwrite \
-	  --quiet > /dev/null
+	$(MAKE) rare-estimates
 	$(BIN)/python analysis/rare_events.py --plain $(RARE)/dmpc_plain \
-	  --collision $(RARE)/dmpc_estimate --rare $(RARE)/rare_near_miss --out docs/rare_events.md
+	  --collision $(RARE)/dmpc_subset $(RARE)/dmpc_design \
+	  --rare $(RARE)/near_miss_subset $(RARE)/near_miss_subset_is --out docs/rare_events.md
+
+# the estimates of docs/rare_events.md (each minutes on 2 cores; the plain run above ~15-30)
+rare-estimates: $(STAMP)
+	$(BIN)/mcjax estimate sweeps/dmpc_collisions.toml --out $(RARE)/dmpc_subset --overwrite \
+	  --quiet > /dev/null
+	$(BIN)/mcjax estimate sweeps/dmpc_collisions.toml --out $(RARE)/dmpc_design --overwrite \
+	  --method design --per-level 150 --batch 200 --quiet > /dev/null
+	$(BIN)/mcjax estimate sweeps/rare_near_miss.toml --out $(RARE)/near_miss_subset \
+	  --overwrite --quiet > /dev/null
+	$(BIN)/mcjax estimate sweeps/rare_near_miss.toml --out $(RARE)/near_miss_subset_is \
+	  --overwrite --method subset-is --per-level 500 --batch 500 --quiet > /dev/null
 
 bench: $(STAMP)
 	$(BIN)/mcjax bench traffic

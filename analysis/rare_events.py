@@ -32,6 +32,7 @@ from common import read_complete
 
 from mcjax.config import Config
 from mcjax.distribution import load_distribution
+from mcjax.estimation import SUBSET_MIN_FAILURES, combine_subset
 from mcjax.io import atomic_write
 from mcjax.rare import (
     CEConfig,
@@ -77,28 +78,39 @@ def _g(x: float) -> str:
 # ----------------------------------------------------------------- known answers
 
 
-def _subset_repeats(keys, evaluate, d: int, beta: float, basis, with_is: bool):
-    """Subset simulation (n = 500 a level) per key; with ``with_is`` its last level's
-    failures fit the proposal of a fresh importance-sampling batch of 2,000 (subset-is)."""
+def _subset_repeats(keys, evaluate, d: int, beta: float, basis, kind: str):
+    """One pipeline per key. ``subset-is``: subset simulation's levels (500 a level), then a
+    fresh importance-sampling batch of 2,000 from the mean of the last level's failures;
+    ``subset``: 4 independent replicates of 250 a level, combined as `mcjax estimate` does
+    (interval from their spread); ``subset-1``: one run of 500 a level with Au & Beck's
+    interval (what an estimate with fewer than 4 replicates reports)."""
     out = []
     for i, k in enumerate(keys):
-        if with_is:
+        if kind == "subset-is":
             ad = subset_proposal(k, evaluate, basis, beta, CEConfig(n_per_level=500))
             e = estimate_repeats(keys[i:i + 1], [ad.proposal], evaluate, 2000, beta)[0]
             out.append({"p": e.p, "lo": e.lo, "hi": e.hi, "rel": e.rel_half_width,
                         "used": ad.n_evaluated + e.n, "warned": bool(e.warnings)})
-        else:
-            r = subset_simulation(k, evaluate, d, beta, SubsetConfig(n_per_level=500))
-            out.append({"p": r.p, "lo": r.lo, "hi": r.hi,
-                        "rel": (r.hi - r.lo) / (2 * r.p) if r.p > 0 else math.inf,
-                        "used": r.n_evaluated, "warned": bool(r.warnings)})
+            continue
+        reps, n = (4, 250) if kind == "subset" else (1, 500)
+        runs = [{**subset_simulation(jax.random.fold_in(k, j), evaluate, d, beta,
+                                     SubsetConfig(n_per_level=n)).to_dict(), "n_per_level": n}
+                for j in range(reps)]
+        used = sum(int(r["n_evaluated"]) for r in runs)
+        e = combine_subset(runs, SUBSET_MIN_FAILURES, used)
+        out.append({"p": e["p"], "lo": e["lo"], "hi": e["hi"], "rel": e["rel_half_width"],
+                    "used": used, "warned": any("replicate" not in w and "< 4" not in w
+                                                for w in e["warnings"])})
     return out
 
 
 def known_answers(repeats: int, seed: int = 0,
-                  methods=("ice", "ce", "subset-is", "subset")) -> list[dict]:
+                  methods=("ice", "ce", "subset-is", "subset", "subset-1", "subset:one input")
+                  ) -> list[dict]:
     """The linear limit state a^T z >= beta, ||a|| = 1, a in the span of the default
-    scenario's time-block basis, P = Phi(-beta) exactly; each repeat is a full pipeline."""
+    scenario's time-block basis, P = Phi(-beta) exactly; each repeat is a full pipeline.
+    ``subset:one input``: subset simulation (as ``subset``) on a = e_0, where one input
+    decides."""
     from scipy.stats import norm
 
     cfg = Config()
@@ -113,12 +125,17 @@ def known_answers(repeats: int, seed: int = 0,
         t0 = time.perf_counter()
         keys = jax.random.split(jax.random.PRNGKey(seed * 100 + j), 2 * repeats)
 
-        def evaluate(z):
-            return z @ a
+        direction = a
+        if method.endswith(":one input"):
+            direction = np.zeros(lay.d)
+            direction[0] = 1.0
 
-        if method in ("subset", "subset-is"):
+        def evaluate(z, direction=direction):
+            return z @ direction
+
+        if method.startswith("subset"):
             runs = _subset_repeats(keys[:repeats], evaluate, lay.d, beta, basis,
-                                   method == "subset-is")
+                                   method.split(":")[0])
         else:
             ces = cross_entropy_repeats(keys[:repeats], evaluate, basis, beta,
                                         CEConfig(method=method))
