@@ -513,3 +513,24 @@ def test_a_second_estimate_or_run_into_a_running_estimate_is_refused(subset_run,
     man = read_manifest(out)
     assert man["kind"] == "estimate" and man["status"] == "interrupted"
     assert man["estimate"]["options"]["budget"] == 20000
+
+
+@pytest.mark.parametrize("where", [".", "..", "link"])
+def test_an_estimate_never_writes_into_a_folder_it_did_not_make(tmp_path, where):
+    """--out naming the working folder, its parent, or a symlink to a folder of the user's:
+    refused in one line before any episode, and nothing in them changes."""
+    sw = _sweep(tmp_path)
+    user = tmp_path / "mine" / "work"
+    user.mkdir(parents=True)
+    (user / "notes.txt").write_text("keep")
+    (user.parent / "data.csv").write_text("1,2\n")
+    out = where
+    if where == "link":
+        (tmp_path / "link").symlink_to(user)
+        out = str(tmp_path / "link")
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    r = _estimate([sw, "--out", out, "--executor", "serial"], cwd=user)
+    assert r.returncode == 2 and "mcjax never writes into it" in r.stderr
+    assert r.stderr.count("\n") == 1, r.stderr
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+    assert (user / "notes.txt").read_text() == "keep"
