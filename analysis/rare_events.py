@@ -380,7 +380,8 @@ def page(ka: list[dict], tr: dict, plain_dir: str, coll_dirs: list[str],
       f"{e['n_spent']:,}) | ESS {e['ess']:.0f}, max share {e['max_share']:.3f}, k-hat "
       f"{e['k_hat']:.2f}{'; ' + '; '.join(e['warnings']) if e['warnings'] else ''} |\n")
     ss = tr["ss"]
-    w(f"| subset simulation (no weights) | {_g(ss['p'])} | [{_g(ss['lo'])}, {_g(ss['hi'])}] | "
+    w(f"| subset simulation (no weights; one run, Au & Beck's c.o.v.) | {_g(ss['p'])} | "
+      f"[{_g(ss['lo'])}, {_g(ss['hi'])}] | "
       f"{ss['episodes']:,} ({ss['levels']} levels) | c.o.v. {ss['cov']:.2f} |\n\n")
     ss_agree = ss["lo"] <= e["hi"] and e["lo"] <= ss["hi"]
     w(f"The estimate {'agrees' if inside else 'does NOT agree'} with the brute-force count "
