@@ -485,6 +485,7 @@ def test_a_corrupt_estimate_part_is_set_aside_and_recomputed_on_resume(subset_ru
     assert len(load(out)) == len(load(d / "out"))
 
 
+@pytest.mark.slow  # the lock is OutputDir's, which test_reliability checks for mcjax run
 def test_a_second_estimate_or_run_into_a_running_estimate_is_refused(subset_run, tmp_path):
     """While an estimate holds --out, another estimate (--resume or --overwrite) and a plain
     run are refused in one line naming the holder; the first (long: replicates up to a
