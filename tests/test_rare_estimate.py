@@ -421,6 +421,8 @@ def test_subset_margin_is_exactly_the_event():
     assert m[1] == pytest.approx(-0.6) and m[0] == pytest.approx(-0.1)
 
 
+@pytest.mark.slow  # the fast resume test is importance sampling's; the replay of subset
+# rows is checked fast by test_subset_report_replays_the_rows
 def test_an_interrupted_subset_estimate_resumes_to_the_uninterrupted_result(subset_run,
                                                                           tmp_path):
     d, sw, _ = subset_run
