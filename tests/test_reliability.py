@@ -810,12 +810,15 @@ def test_a_flipped_byte_is_rebuilt(cache):
 def test_a_library_without_sidecar_is_rebuilt(cache):
     """An entry of the older format (a .so with no sidecar) is unverified: rebuilt."""
     lib = _built(cache)
+    data = lib.read_bytes()
+    lib.write_bytes(data + b"\0" * 16)  # still loads (trailing bytes), but is not mcjax's
     lib.with_name(lib.name + ".sha256").unlink(missing_ok=True)
-    ino = lib.stat().st_ino
     r = _run(cache)
     _solves(r)
     _warned(r, lib, "no checksum file")
-    assert lib.stat().st_ino != ino  # a new file, renamed in
+    # rebuilt, not adopted: the trailing bytes are gone (an inode number can be reused, so
+    # comparing inodes proves nothing)
+    assert lib.stat().st_size == len(data)
     _verifies(lib)
 
 
