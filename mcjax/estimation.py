@@ -346,14 +346,19 @@ class _ClosedLoop:
             return self.event.evaluate(df).astype(np.float64)
         if self.stage == "subset":
             return subset_margin(self.score, self.event, df)
-        s = self.score.values(df)
-        bad = ~np.isfinite(s)
-        if bad.all():
-            return np.zeros(n)
-        if bad.any():  # undefined (e.g. never beside that SV): the least critical of the batch
-            fin = s[~bad]
-            s = np.where(bad, fin.min() - (fin.max() - fin.min()) - 1.0, s)
+        return _defined(self.score.values(df), 0.0)
+
+
+def _defined(s: np.ndarray, fallback: float, cap: float = math.inf) -> np.ndarray:
+    """Scores with the undefined ones (NaN, e.g. a gap to an SV never beside the EV) set to
+    the least critical value of the batch, at most ``cap``: below its smallest finite score
+    by its range plus 1; ``fallback`` when none is finite."""
+    bad = ~np.isfinite(s)
+    if not bad.any():
         return s
+    fin = s[~bad]
+    low = (fin.min() - (fin.max() - fin.min()) - 1.0) if len(fin) else fallback
+    return np.where(bad, min(low, cap), s)
 
 
 def subset_margin(score, event, df: pd.DataFrame) -> np.ndarray:
@@ -363,26 +368,21 @@ def subset_margin(score, event, df: pd.DataFrame) -> np.ndarray:
     the least critical value seen. The levels below the threshold follow the score, the
     last level counts the event itself."""
     thr = score.oriented_threshold
-    s = score.values(df)
-    bad = ~np.isfinite(s)
-    if bad.any():
-        fin = s[~bad]
-        low = (fin.min() - (fin.max() - fin.min()) - 1.0) if len(fin) else thr - 1.0
-        s = np.where(bad, min(low, thr - 1.0), s)
+    s = _defined(score.values(df), thr - 1.0, cap=thr - 1.0)
     ev = np.asarray(event.evaluate(df), bool)
     return np.where(ev, np.maximum(s, thr), np.minimum(s, np.nextafter(thr, -np.inf)))
 
 
 class _SubsetLevels:
     """Subset simulation's ``evaluate``: the closed-loop callback with each row's level set
-    (0: the plain draws, then one level per ``ns - 1`` MCMC steps of all chains), counting
+    (0: the plain draws, then one level per ``1/p0 - 1`` MCMC steps of all chains), counting
     the failure episodes it ran (an accepted state is the episode that produced it, so
     every evaluated candidate is one episode)."""
 
     takes_log_weight = False
 
-    def __init__(self, ev: _ClosedLoop, ns: int, threshold: float):
-        self.ev, self.ns, self.thr = ev, ns, threshold
+    def __init__(self, ev: _ClosedLoop, threshold: float):
+        self.ev, self.ns, self.thr = ev, round(1 / SUBSET_P0), threshold
         self.calls = 0
         self.failures = 0
 
@@ -393,6 +393,21 @@ class _SubsetLevels:
         m = self.ev(z, None)
         self.failures += int(np.sum(m >= self.thr))
         return m
+
+
+def _mcmc_levels(episodes: int, n: int) -> int:
+    """Subset simulation's MCMC levels that fit in ``episodes``: n plain draws, then n (1 -
+    p0) a level."""
+    return (episodes - n) // (n - round(n * SUBSET_P0))
+
+
+def _vs_plain_mc(p: float, rel: float, episodes: int) -> dict[str, float | None]:
+    """A result's plain-MC comparison: the episodes plain MC would need for the same
+    relative half-width, and how many times the episodes used (None when unbounded)."""
+    mc = _plain_mc_episodes(p, rel)
+    if not math.isfinite(mc):
+        return {"plain_mc_episodes": None, "episode_ratio_vs_mc": None}
+    return {"plain_mc_episodes": mc, "episode_ratio_vs_mc": mc / episodes}
 
 
 def subset_key(seed: int, point: int, replicate: int):
@@ -464,15 +479,13 @@ def _subset_one(run: _Run, pt, planner: str, score, event, dist, d: int,
     from mcjax.rare.subset import SubsetConfig, subset_simulation
 
     n = opts.per_level
-    nc = round(n * SUBSET_P0)
-    ns = n // nc
     ev = _ClosedLoop(run, pt, planner, "subset", score, event, dist, 0)
-    counter = _SubsetLevels(ev, ns, score.oriented_threshold)
+    counter = _SubsetLevels(ev, score.oriented_threshold)
     runs: list[dict] = []
     e: dict[str, Any] = {}
     for rep in range(10_000):
         left = opts.budget - ev.evaluated
-        levels = min(opts.max_levels, (left - n) // (n - nc))
+        levels = min(opts.max_levels, _mcmc_levels(left, n))
         if levels < 1 or (runs and left < runs[-1]["n_evaluated"]):
             break
         means: list[list[float]] = []
@@ -492,14 +505,11 @@ def _subset_one(run: _Run, pt, planner: str, score, event, dist, d: int,
              f"in {len(res.levels)} levels; combined ±{100 * e['rel_half_width']:.0f} %")
         if len(runs) >= SUBSET_MIN_REPLICATES and e["rel_half_width"] <= opts.rel_error:
             break
-    mc = _plain_mc_episodes(e["p"], e["rel_half_width"])
     return {"point": pt.index, "params": pt.params, "planner": planner, "method": "subset",
             "event": opts.event, "score": score.to_dict(), "estimate": e, "subset": runs,
             "proposal": None, "episodes": ev.evaluated, "adaptation_episodes": 0,
             "adaptation_levels": max(len(x["levels"]) for x in runs) if runs else 0,
-            "ce_warnings": [],
-            "plain_mc_episodes": mc if math.isfinite(mc) else None,
-            "episode_ratio_vs_mc": (mc / ev.evaluated) if math.isfinite(mc) else None}
+            "ce_warnings": [], **_vs_plain_mc(e["p"], e["rel_half_width"], ev.evaluated)}
 
 
 def subset_from_rows(manifest: dict, df: pd.DataFrame, r: dict) -> dict[str, Any]:
@@ -624,8 +634,7 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
     # at most half the budget adapts: the estimate needs fresh episodes
     levels = max(1, min(opts.max_levels, opts.budget // 2 // opts.per_level))
     if opts.method == "subset-is":  # MCMC levels of per_level * (1 - p0) episodes each
-        levels = max(1, min(opts.max_levels, (opts.budget // 2 - opts.per_level)
-                            // (opts.per_level - round(opts.per_level * SUBSET_P0))))
+        levels = max(1, min(opts.max_levels, _mcmc_levels(opts.budget // 2, opts.per_level)))
     ce_cfg = CEConfig(n_per_level=opts.per_level, alpha=alpha,
                       method=opts.method if opts.method in ("ce", "ice") else "ce",
                       max_levels=levels)
@@ -679,7 +688,7 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
                 adapt = {"design": design_point, "subset-is": subset_proposal}.get(
                     opts.method, cross_entropy)
                 # subset simulation's levels: rows at their level, not at their call
-                guide = _SubsetLevels(ev, round(1 / SUBSET_P0), score.oriented_threshold) \
+                guide = _SubsetLevels(ev, score.oriented_threshold) \
                     if opts.method == "subset-is" else ev
                 ce = adapt(_key(sweep.seed, pt.index, j), guide, basis,
                            score.oriented_threshold, ce_cfg)
@@ -702,16 +711,13 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
                                 rel_error=opts.rel_error, budget=left, batch=opts.batch)
                 e = est.to_dict()
                 total = used + ev.evaluated
-                mc = _plain_mc_episodes(est.p, est.rel_half_width)
-                mc = mc if math.isfinite(mc) else math.inf
                 results.append({
                     "point": pt.index, "params": pt.params, "planner": planner,
                     "event": opts.event, "score": score.to_dict(), "estimate": e,
                     "proposal": final.to_dict(), "episodes": total,
                     "adaptation_episodes": used, "adaptation_levels": len(ce.history),
                     "ce_warnings": list(ce.warnings),
-                    "plain_mc_episodes": mc if math.isfinite(mc) else None,
-                    "episode_ratio_vs_mc": (mc / total) if math.isfinite(mc) else None})
+                    **_vs_plain_mc(est.p, est.rel_half_width, total)})
                 out.write_manifest(manifest)
                 _say(quiet, _line(results[-1]))
         wall = time.perf_counter() - t0
@@ -789,13 +795,9 @@ def report_lines(manifest: dict, df: pd.DataFrame) -> list[str]:
     for r in est.get("results", []):
         if r.get("method") == "subset":
             s = subset_from_rows(manifest, df, r)
-            mc = _plain_mc_episodes(s["p"], s["rel_half_width"])
-            warn = s["warnings"]
-            lines.append(
-                f"| {r['point']} | {r['planner']} | {s['p']:.3g} [{s['lo']:.3g}, "
-                f"{s['hi']:.3g}] | {100 * s['rel_half_width']:.0f} % | {s['failures']} | "
-                f"{s['n']} | {s['ess']:.0f} | – (no weights) | – | {mc:.3g} | "
-                f"{'yes' if not warn else 'no: ' + warn[0]} |")
+            lines.append(_report_row(r, s["p"], s["lo"], s["hi"], s["rel_half_width"],
+                                     s["failures"], s["n"], s["ess"], "– (no weights) | –",
+                                     s["warnings"]))
             continue
         g = rows[(rows["point"] == r["point"]) & (rows["planner"] == r["planner"])]
         if len(g) < 2:
@@ -807,11 +809,16 @@ def report_lines(manifest: dict, df: pd.DataFrame) -> list[str]:
         g, fail = g.iloc[-n:], fail[-n:]
         s = summarise(g["log_weight"].to_numpy(float), fail, 0.5,
                       max_weight=1.0 / float(opts.get("alpha", 0.1)))
-        mc = _plain_mc_episodes(s.p, s.rel_half_width)
-        warn = list(s.warnings) + list(r.get("ce_warnings", []))
-        lines.append(
-            f"| {r['point']} | {r['planner']} | {s.p:.3g} [{s.lo:.3g}, {s.hi:.3g}] | "
-            f"{100 * s.rel_half_width:.0f} % | {s.failures} | {r['episodes']} | {s.ess:.0f} | "
-            f"{s.max_share:.3f} | {s.k_hat:.2f} | {mc:.3g} | "
-            f"{'yes' if not warn else 'no: ' + warn[0]} |")
+        lines.append(_report_row(r, s.p, s.lo, s.hi, s.rel_half_width, s.failures,
+                                 r["episodes"], s.ess, f"{s.max_share:.3f} | {s.k_hat:.2f}",
+                                 list(s.warnings) + list(r.get("ce_warnings", []))))
     return lines
+
+
+def _report_row(r: dict, p: float, lo: float, hi: float, rel: float, failures: int,
+                episodes: int, ess: float, weights: str, warn: list[str]) -> str:
+    """One row of :func:`report_lines`; ``weights``: its max-share and k-hat cells."""
+    mc = _plain_mc_episodes(p, rel)
+    return (f"| {r['point']} | {r['planner']} | {p:.3g} [{lo:.3g}, {hi:.3g}] | "
+            f"{100 * rel:.0f} % | {failures} | {episodes} | {ess:.0f} | {weights} | {mc:.3g} | "
+            f"{'yes' if not warn else 'no: ' + warn[0]} |")
