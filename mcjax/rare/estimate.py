@@ -163,6 +163,20 @@ def interval(p: float, sd: float, skew: float, n: int, level: float = 0.95,
     return p - sd * t_hi, p - sd * t_lo
 
 
+def _scaled(y, xp=np):
+    """y / max |y| (y itself when all zero): the scale-free copy shape statistics use."""
+    top = xp.max(xp.abs(y))
+    return y / xp.where(top > 0, top, 1.0)
+
+
+def _skewness(y, xp=np):
+    """The skewness of y's entries, 0 when they are all equal; pass :func:`_scaled` values
+    (the third moment over the second's 1.5 power underflows for tiny y)."""
+    dev = y - xp.mean(y)
+    m2 = xp.mean(dev * dev)
+    return xp.where(m2 > 0, xp.mean(dev ** 3) / xp.where(m2 > 0, m2, 1.0) ** 1.5, 0.0)
+
+
 def _moments(log_w, fail, xp=np):
     """Sums for (E1) of one batch: log_w f[n], fail bool[n]. ``xp``: numpy for one batch
     (no recompilation as a sequential run grows), jax.numpy under vmap for lockstep repeats.
@@ -175,11 +189,8 @@ def _moments(log_w, fail, xp=np):
     var = xp.sum(dev * dev) / (n - 1)
     # the shape statistics are scale-free: computed on y / max(y), so they stay exact when
     # every weight is tiny (y^2 and m2^1.5 would underflow long before y does)
-    ymax = xp.max(y)
-    r = y / xp.where(ymax > 0, ymax, 1.0)
-    rdev = r - xp.mean(r)
-    r2 = xp.mean(rdev * rdev)
-    skew = xp.where(r2 > 0, xp.mean(rdev ** 3) / xp.where(r2 > 0, r2, 1.0) ** 1.5, 0.0)
+    r = _scaled(y, xp)
+    skew = _skewness(r, xp)
     rsum = xp.sum(r)
     ess = xp.where(rsum > 0, rsum * rsum / xp.where(rsum > 0, xp.sum(r * r), 1.0), 0.0)
     share = xp.where(rsum > 0, 1.0 / xp.where(rsum > 0, rsum, 1.0), xp.nan)
@@ -406,9 +417,6 @@ def common_random_numbers(key, proposal: MixtureProposal,
             continue
         y = w * (fails[name].astype(float) - fails[first].astype(float))
         m, sd = float(np.mean(y)), float(np.std(y, ddof=1))
-        dev = y - m
-        m2 = float(np.mean(dev * dev))
-        skew = float(np.mean(dev ** 3) / m2 ** 1.5) if m2 > 0 else 0.0
-        lo, hi = interval(m, sd, skew, n)
+        lo, hi = interval(m, sd, float(_skewness(_scaled(y))), n)
         diffs[name] = (m, lo, hi)
     return CRNResult(estimates=ests, differences=diffs)
