@@ -32,7 +32,11 @@ from common import read_complete
 
 from mcjax.config import Config
 from mcjax.distribution import load_distribution
-from mcjax.estimation import SUBSET_MIN_FAILURES, combine_subset
+from mcjax.estimation import (
+    SUBSET_MIN_FAILURES,
+    combine_subset,
+    plain_mc_episodes,
+)
 from mcjax.io import atomic_write
 from mcjax.rare import (
     CEConfig,
@@ -53,11 +57,6 @@ from mcjax.traffic.phase import TrafficSpec, input_layout, phase_params
 Z95 = 1.959963984540054
 
 
-def _mc_episodes(p: float, rel: float) -> float:
-    """Plain MC episodes for a relative half-width ``rel`` of the 95 % interval."""
-    return Z95 ** 2 * (1 - p) / (p * rel ** 2)
-
-
 def _pct(x: float) -> str:
     return f"{100 * x:.0f} %" if math.isfinite(x) else "unbounded (no events)"
 
@@ -65,10 +64,6 @@ def _pct(x: float) -> str:
 def _nan(d: dict) -> dict:
     """A stored estimate with its nulls (NaN in JSON) as NaN."""
     return {k: (math.nan if v is None else v) for k, v in d.items()}
-
-
-def _warnings(ws: list[str]) -> str:
-    return "; warnings: " + "; ".join(ws) if ws else ""
 
 
 def _g(x: float) -> str:
@@ -150,7 +145,7 @@ def known_answers(repeats: int, seed: int = 0,
         lo, hi = wilson(k, repeats)
         rel = np.array([x["rel"] for x in runs])
         used = np.array([x["used"] for x in runs])
-        mc = _mc_episodes(p, float(np.median(rel)))
+        mc = plain_mc_episodes(p, float(np.median(rel)))
         out.append({"method": method, "p": p, "d": lay.d, "m": basis.m, "repeats": repeats,
                     "mean_ratio": float(ph.mean() / p),
                     "mean_se": float(ph.std(ddof=1) / math.sqrt(repeats) / p),
@@ -243,7 +238,7 @@ def traffic_only(n_brute: int, chunk: int = 200_000) -> dict:
             "brute_lo": lo, "brute_hi": hi, "brute_s": brute_s, "d": lay.d, "m": basis.m,
             "is": est.to_dict(), "is_episodes": used, "ce_levels": len(ce.history),
             "is_s": is_s, "ce_warnings": list(ce.warnings),
-            "mc_episodes": _mc_episodes(est.p, est.rel_half_width),
+            "mc_episodes": plain_mc_episodes(est.p, est.rel_half_width),
             "ss": {"p": ss.p, "lo": ss.lo, "hi": ss.hi, "cov": ss.cov,
                    "episodes": ss.n_evaluated, "levels": len(ss.levels)}, "ss_s": ss_s}
 
@@ -251,8 +246,8 @@ def traffic_only(n_brute: int, chunk: int = 200_000) -> dict:
 # ----------------------------------------------------------------- planners in the loop
 
 
-def _estimate(d: str) -> tuple[dict, dict]:
-    df, man = read_complete(d)
+def _estimate(d: str, outputs: dict) -> tuple[dict, dict]:
+    df, man = outputs[d]
     res = man["estimate"]["results"]
     assert len(res) == 1, f"{d}: one (point, planner) expected"
     return res[0], man
@@ -311,8 +306,7 @@ def _table(runs, plain_p=None) -> str:
     for r, m, d in runs:
         e = _nan(r["estimate"])
         method = m["estimate"]["options"]["method"]
-        mc = _mc_episodes(e["p"], e["rel_half_width"]) if 0 < e["p"] < 1 and \
-            math.isfinite(e["rel_half_width"]) else math.inf
+        mc = math.inf if r["plain_mc_episodes"] is None else r["plain_mc_episodes"]
         warns = list(r["estimate"]["warnings"]) + list(r["ce_warnings"])
         ms = "-" if r["estimate"].get("max_share") is None else f"{e['max_share']:.3f}"
         kh = "-" if r["estimate"].get("k_hat") is None else f"{e['k_hat']:.2f}"
@@ -330,8 +324,9 @@ def _table(runs, plain_p=None) -> str:
     return out.getvalue()
 
 
-def page(ka: list[dict], tr: dict, plain_dir: str, coll_dirs: list[str],
+def page(ka: list[dict], tr: dict, outputs: dict, plain_dir: str, coll_dirs: list[str],
          rare_dirs: list[str]) -> str:
+    """The page; ``outputs``: (rows, manifest) of every named mcjax output, read once."""
     out = io.StringIO()
     w = out.write
     w("# Rare events: validation\n\n")
@@ -390,7 +385,7 @@ def page(ka: list[dict], tr: dict, plain_dir: str, coll_dirs: list[str],
       f"± {100 * e['rel_half_width']:.1f} %: **{tr['mc_episodes'] / tr['is_episodes']:,.0f}x "
       f"more** than the {tr['is_episodes']:,} used.\n\n")
     w("## 3 Planners in the loop\n\n")
-    plain, pman = read_complete(plain_dir)
+    plain, pman = outputs[plain_dir]
     n = len(plain)
     k = int((plain["failure_cause"] == "collision_sv").sum())
     lo, hi = wilson(k, n)
@@ -403,10 +398,10 @@ def page(ka: list[dict], tr: dict, plain_dir: str, coll_dirs: list[str],
       f"{sh['runs_sv1']}); a least-squares fit of the score `{sh['score']}` on all "
       f"{sh['d']} inputs explains R^2 = {sh['r2']:.2f} of it. The failures are a conjunction "
       f"over time (SV 0 lags, then catches up), not a shifted half-space.\n\n")
-    runs = [_estimate(d) + (d,) for d in coll_dirs]
+    runs = [_estimate(d, outputs) + (d,) for d in coll_dirs]
     w(_table(runs, plain_p=(k / n, lo, hi)))
     w("\n**Rarer planner events.**\n\n")
-    rare = [_estimate(d) + (d,) for d in rare_dirs]
+    rare = [_estimate(d, outputs) + (d,) for d in rare_dirs]
     w(_table(rare))
     groups: dict[str, list] = {}
     for r, m, d in rare:
@@ -440,11 +435,11 @@ def main() -> None:
     ap.add_argument("--out", default="docs/rare_events.md")
     ap.add_argument("--json", default=None, help="Also write the computed figures as JSON.")
     a = ap.parse_args()
-    for d in (a.plain, *a.collision, *a.rare):  # refuse an unfinished output before any work
-        read_complete(d)
+    # every output read (and verified) once, and an unfinished one refused before any work
+    outputs = {d: read_complete(d) for d in (a.plain, *a.collision, *a.rare)}
     ka = known_answers(a.repeats)
     tr = traffic_only(a.brute)
-    text = page(ka, tr, a.plain, a.collision, a.rare)
+    text = page(ka, tr, outputs, a.plain, a.collision, a.rare)
     atomic_write(Path(a.out), lambda t: Path(t).write_text(text))
     if a.json:
         atomic_write(Path(a.json), lambda t: Path(t).write_text(json.dumps(

@@ -56,7 +56,7 @@ from mcjax.study import (
 from mcjax.sweep import Sweep
 
 __all__ = ["EstimateOptions", "options_from", "run_estimate", "EstimateError",
-           "ESTIMATE_BASE", "summaries", "estimate_rows"]
+           "ESTIMATE_BASE", "summaries", "estimate_rows", "plain_mc_episodes"]
 
 # estimation episodes are numbered ESTIMATE_BASE + draw: the same draw has the same number
 # (and inputs) for every planner of a point, adaptation episodes count from 0 per planner
@@ -404,7 +404,7 @@ def _mcmc_levels(episodes: int, n: int) -> int:
 def _vs_plain_mc(p: float, rel: float, episodes: int) -> dict[str, float | None]:
     """A result's plain-MC comparison: the episodes plain MC would need for the same
     relative half-width, and how many times the episodes used (None when unbounded)."""
-    mc = _plain_mc_episodes(p, rel)
+    mc = plain_mc_episodes(p, rel)
     if not math.isfinite(mc):
         return {"plain_mc_episodes": None, "episode_ratio_vs_mc": None}
     return {"plain_mc_episodes": mc, "episode_ratio_vs_mc": mc / episodes}
@@ -558,7 +558,7 @@ def _builtin() -> tuple[str, ...]:
     return BUILTIN
 
 
-def _plain_mc_episodes(p: float, rel: float) -> float:
+def plain_mc_episodes(p: float, rel: float) -> float:
     """Plain MC episodes for a relative half-width ``rel`` of the 95 % interval at p."""
     if not (0 < p < 1 and rel > 0):
         return math.inf
@@ -818,7 +818,7 @@ def report_lines(manifest: dict, df: pd.DataFrame) -> list[str]:
 def _report_row(r: dict, p: float, lo: float, hi: float, rel: float, failures: int,
                 episodes: int, ess: float, weights: str, warn: list[str]) -> str:
     """One row of :func:`report_lines`; ``weights``: its max-share and k-hat cells."""
-    mc = _plain_mc_episodes(p, rel)
+    mc = plain_mc_episodes(p, rel)
     return (f"| {r['point']} | {r['planner']} | {p:.3g} [{lo:.3g}, {hi:.3g}] | "
             f"{100 * rel:.0f} % | {failures} | {episodes} | {ess:.0f} | {weights} | {mc:.3g} | "
             f"{'yes' if not warn else 'no: ' + warn[0]} |")
