@@ -34,6 +34,7 @@ from mcjax.config import Config
 from mcjax.distribution import load_distribution
 from mcjax.estimation import (
     SUBSET_MIN_FAILURES,
+    SUBSET_MIN_REPLICATES,
     combine_subset,
     plain_mc_episodes,
 )
@@ -93,9 +94,10 @@ def _subset_repeats(keys, evaluate, d: int, beta: float, basis, kind: str):
                 for j in range(reps)]
         used = sum(int(r["n_evaluated"]) for r in runs)
         e = combine_subset(runs, SUBSET_MIN_FAILURES, used)
+        # warned: any warning beyond the one a run of fewer than 4 replicates always carries
+        few = int(reps < SUBSET_MIN_REPLICATES)
         out.append({"p": e["p"], "lo": e["lo"], "hi": e["hi"], "rel": e["rel_half_width"],
-                    "used": used, "warned": any("replicate" not in w and "< 4" not in w
-                                                for w in e["warnings"])})
+                    "used": used, "warned": len(e["warnings"]) > few})
     return out
 
 
