@@ -250,29 +250,35 @@ def test_report_weights_estimate_rows_and_plain_tables_refuse_them(tiny_run):
         table3(load(d / "out"))
 
 
-def test_an_interrupted_estimate_resumes_to_the_uninterrupted_result(tiny_run, tmp_path):
-    """SIGTERM in the middle, then --resume on the process pool: the stored rows are reused
-    (their inputs checked by digest) and the result is the uninterrupted serial run's,
-    exactly."""
-    d, sw, _ = tiny_run
-    out = tmp_path / "out"
+def _interrupt_then_resume(sw: Path, out: Path, *flags: str) -> None:
+    """A serial estimate SIGTERMed once 3 parts are written (waited for with a deadline),
+    then resumed on the process pool: the interrupted run exits 143 with an interrupted
+    manifest, and the resume reuses stored rows."""
     p = subprocess.Popen([*MCJAX, "estimate", str(sw), "--out", str(out), "--executor",
-                          "serial", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          "serial", *flags], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True)
     deadline = time.monotonic() + 600
     while time.monotonic() < deadline and p.poll() is None:
-        parts = list((out / "episodes").glob("planner=*/part-*.parquet"))
-        if len(parts) >= 3:
+        if len(list((out / "episodes").glob("planner=*/part-*.parquet"))) >= 3:
             break
         time.sleep(0.05)
     assert p.poll() is None, "the run ended before it could be interrupted"
     p.send_signal(signal.SIGTERM)
     assert p.wait(timeout=120) == 143
     assert read_manifest(out)["status"] == "interrupted"
-    r = _estimate([sw, "--out", out, "--executor", "process", "--workers", "2", "--json",
+    r = _estimate([sw, "--out", out, "--executor", "process", "--workers", "2", *flags,
                    "--resume"])
     assert r.returncode == 0, r.stderr[-2000:]
     assert "from the rows" in r.stderr
+
+
+def test_an_interrupted_estimate_resumes_to_the_uninterrupted_result(tiny_run, tmp_path):
+    """SIGTERM in the middle, then --resume on the process pool: the stored rows are reused
+    (their inputs checked by digest) and the result is the uninterrupted serial run's,
+    exactly."""
+    d, sw, _ = tiny_run
+    out = tmp_path / "out"
+    _interrupt_then_resume(sw, out, "--json")
     want = read_manifest(d / "out")["estimate"]["results"]
     got = read_manifest(out)["estimate"]["results"]
     assert [g["estimate"] for g in got] == [w["estimate"] for w in want]
@@ -427,19 +433,7 @@ def test_an_interrupted_subset_estimate_resumes_to_the_uninterrupted_result(subs
                                                                           tmp_path):
     d, sw, _ = subset_run
     out = tmp_path / "out"
-    p = subprocess.Popen([*MCJAX, "estimate", str(sw), "--out", str(out), "--executor",
-                          "serial"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 600
-    while time.monotonic() < deadline and p.poll() is None:
-        if len(list((out / "episodes").glob("planner=*/part-*.parquet"))) >= 3:
-            break
-        time.sleep(0.05)
-    assert p.poll() is None, "the run ended before it could be interrupted"
-    p.send_signal(signal.SIGTERM)
-    assert p.wait(timeout=120) == 143
-    r = _estimate([sw, "--out", out, "--executor", "process", "--workers", "2", "--resume"])
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert "from the rows" in r.stderr
+    _interrupt_then_resume(sw, out)
     want = read_manifest(d / "out")["estimate"]["results"]
     got = read_manifest(out)["estimate"]["results"]
     assert [g["estimate"] for g in got] == [w["estimate"] for w in want]
