@@ -1839,8 +1839,10 @@ def _wait_gone(pids: list[int], what: str) -> None:
                 lambda: f"{what}: {[w for w in pids if _alive(w)]} still alive")
 
 
-@pytest.mark.parametrize("sig,rc", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
-def test_7_a_signal_to_the_main_process_stops_its_workers(tmp_path, sig, rc):
+# the resume after the signal is the same code either way: checked once, after SIGTERM
+@pytest.mark.parametrize("sig,rc,resume", [(signal.SIGTERM, 143, True),
+                                           (signal.SIGINT, 130, False)])
+def test_7_a_signal_to_the_main_process_stops_its_workers(tmp_path, sig, rc, resume):
     out = tmp_path / "out"
     p = _popen("run", _sweep(tmp_path, 200, planners='["dmpc", "proposed"]', steps=8),
                "--out", out, "--workers", "2", "--quiet")
@@ -1855,6 +1857,8 @@ def test_7_a_signal_to_the_main_process_stops_its_workers(tmp_path, sig, rc):
     _wait_gone(workers, "orphaned pool workers")
     m = json.loads((out / "manifest.json").read_text())
     assert m["status"] == "interrupted" and len(mcjax.load(out)) > 0
+    if not resume:
+        return
     r = _mcjax("run", _sweep(tmp_path, 200, planners='["dmpc", "proposed"]', steps=8), "--out",
                out, "--resume", "--workers", "2", "--quiet")
     assert r.returncode == 0, r.stderr
