@@ -296,7 +296,35 @@ def collision_shape(plain, man: dict) -> dict:
     coef, *_ = np.linalg.lstsq(x, y[ok], rcond=None)
     r2 = 1.0 - float(np.var(y[ok] - x @ coef) / np.var(y[ok]))
     return {"runs": _runs_of(sig[:, 0]), "runs_sv1": _runs_of(sig[:, 1]) if s_n > 1 else "-",
-            "r2": r2, "d": z.shape[1], "score": sc}
+            "r2": r2, "d": z.shape[1], "score": sc,
+            "ceiling": shift_ceiling(z, fail, cfg, man["sweep"].get("estimate", {}))}
+
+
+def shift_ceiling(z: np.ndarray, fail: np.ndarray, cfg, est: dict,
+                  blocks=(1, 2, 3, 5, 10, 17)) -> list[dict]:
+    """What the best one-component mean shift of each time-block basis would gain over plain
+    MC, read off the plain run (mcjax.rare.estimate.offline_gain, E3): the shift is the mean
+    of one half's collisions projected on the basis (cross-entropy's optimum in the family,
+    from far more failures than an adaptation of <= 1,000 episodes sees), judged on the
+    other half, both ways round (random halves, seed 0)."""
+    from mcjax.rare import MixtureProposal
+    from mcjax.rare.estimate import offline_gain
+
+    lay = input_layout(TrafficSpec.from_config(cfg))
+    alpha = float(est.get("alpha", 0.1))
+    half = np.random.default_rng(0).random(len(z)) < 0.5
+    rows = []
+    for bs in blocks:
+        basis = time_block_basis(lay.sv_index(), bs, lay.d)
+        gains = []
+        for fit, judge in ((half, ~half), (~half, half)):
+            if (fit & fail).sum() < 2 or (judge & fail).sum() < 2:
+                continue
+            theta = basis.project(z[fit & fail].mean(axis=0))
+            prop = MixtureProposal(basis=basis, thetas=(tuple(theta),), alpha=alpha)
+            gains.append(offline_gain(prop, z[judge], fail[judge]).gain)
+        rows.append({"block_steps": bs, "m": basis.m, "gains": gains})
+    return rows
 
 
 def _table(runs, plain_p=None) -> str:
@@ -400,6 +428,21 @@ def page(ka: list[dict], tr: dict, outputs: dict, plain_dir: str, coll_dirs: lis
       f"{sh['runs_sv1']}); a least-squares fit of the score `{sh['score']}` on all "
       f"{sh['d']} inputs explains R^2 = {sh['r2']:.2f} of it. The failures are a conjunction "
       f"over time (SV 0 lags, then catches up), not a shifted half-space.\n\n")
+    w("How much any one-component mean shift could gain here, read off the plain run (the "
+      "shift: the mean of a random half's collisions projected on the time-block basis, "
+      "cross-entropy's optimum in that family; judged on the other half by E_q[(w 1_F)^2] = "
+      "E_p[w 1_F], `mcjax.rare.estimate.offline_gain`; both ways round):\n\n"
+      "| steps per block | shift dimensions | gain over plain MC (each half) |\n"
+      "|---|---|---|\n")
+    for c in sh["ceiling"]:
+        w(f"| {c['block_steps']} | {c['m']} | "
+          f"{' / '.join(f'{g:.2f}' for g in c['gains']) or 'too few collisions'} |\n")
+    best = max((c for c in sh["ceiling"] if c["gains"]), default=None,
+               key=lambda c: float(np.mean(c["gains"])))
+    if best is not None:
+        w(f"\nA gain of 1 is plain MC's variance. The best block size here, "
+          f"{best['block_steps']} steps, gains {np.mean(best['gains']):.2f}x on average, "
+          "and an adaptation has to find its shift from far fewer failures.\n\n")
     runs = [_estimate(d, outputs) + (d,) for d in coll_dirs]
     w(_table(runs, plain_p=(k / n, lo, hi)))
     w("\n**Rarer planner events.**\n\n")

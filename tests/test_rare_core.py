@@ -643,3 +643,28 @@ def test_weight_shape_statistics_do_not_underflow_for_tiny_weights():
     for k in ("ess", "share", "skew"):
         assert float(b[k]) == pytest.approx(float(a[k]), rel=1e-9)
     assert float(b["p"]) == pytest.approx(1e-160 * float(a["p"]), rel=1e-12)
+
+
+@pytest.mark.parametrize("alpha", [0.1, 0.5])
+def test_offline_gain_is_the_proposal_variance_in_closed_form(alpha):
+    """offline_gain reads E_q[(w 1_F)^2] = E_p[w 1_F] off plain draws; the reference is the
+    1-D integral over t = a^T z ~ N(0, 1) for q = alpha p + (1 - alpha) N(c a, I):
+    E_p[w 1_F] = int_beta^inf phi(t) / (alpha + (1 - alpha) exp(c t - c^2 / 2)) dt."""
+    from mcjax.rare.estimate import offline_gain
+
+    d, beta, c, n = 12, 2.0, 2.4, 400_000
+    rng = np.random.default_rng(5)
+    a = _unit(rng, d)
+    prop = MixtureProposal(basis=identity_basis(d), thetas=(tuple(c * a),), alpha=alpha)
+    z = rng.standard_normal((n, d))
+    g = offline_gain(prop, z, z @ a >= beta)
+    m2, _ = integrate.quad(lambda t: stats.norm.pdf(t) / (alpha + (1 - alpha)
+                                                          * math.exp(c * t - c * c / 2)),
+                           beta, beta + 30.0)  # phi is 0 in float64 beyond
+    p = stats.norm.sf(beta)
+    assert g.n == n and g.failures == int(np.sum(z @ a >= beta))
+    assert abs(g.second_moment - m2) < 4 * g.second_moment_se
+    # the gain follows from the two moments (exact: 16.2 at alpha 0.1, 8.5 at 0.5); with the
+    # sample's own p it matches to the moments' error (about 1 % at n = 4e5)
+    exact = p * (1 - p) / (m2 - p * p)
+    assert g.gain == pytest.approx(exact, rel=0.05)

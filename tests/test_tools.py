@@ -3,6 +3,7 @@ benchmarks in smoke mode, the figures and the analysis/ scripts on a tiny run (e
 its file, and the file has the expected rows or panels)."""
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -239,6 +240,9 @@ def test_rare_events_page_from_tiny_runs(tmp_path):
     assert f"Plain Monte Carlo (`{plain}`), {len(df):,} episodes: {k} collisions" in text
     for method in ("ice", "ce", "subset-is", "subset"):
         assert text.count(f"| `{method}` | 1e-") == 3
+    # the mean-shift ceiling: one row per block size, from the plain run's collisions
+    assert "| steps per block | shift dimensions | gain over plain MC (each half) |" in text
+    assert len(re.findall(r"^\| (1|2|3|5|10|17) \| \d+ \| ", text, re.M)) == 6
     for d, method in ((est, "design"), (sus, "subset")):
         ms = json.loads((d / "manifest.json").read_text())["estimate"]["results"][0]
         e = ms["estimate"]

@@ -58,7 +58,7 @@ from mcjax.rare.pareto import pareto_khat
 from mcjax.rare.proposal import MixtureProposal
 
 __all__ = ["Limits", "Estimate", "summarise", "estimate", "estimate_repeats", "run_until",
-           "common_random_numbers", "CRNResult", "interval"]
+           "common_random_numbers", "CRNResult", "interval", "OfflineGain", "offline_gain"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -420,3 +420,47 @@ def common_random_numbers(key, proposal: MixtureProposal,
         lo, hi = interval(m, sd, float(_skewness(_scaled(y))), n)
         diffs[name] = (m, lo, hi)
     return CRNResult(estimates=ests, differences=diffs)
+
+
+@dataclass(frozen=True)
+class OfflineGain:
+    """What importance sampling from a proposal would achieve, read off plain-MC samples:
+    p and the second moment E_q[y^2] = E_p[w 1_F] of one proposal draw's term, their
+    standard errors, and the gain over plain MC at equal episodes, p (1 - p) / Var_q(y)."""
+
+    p: float
+    second_moment: float
+    second_moment_se: float
+    gain: float
+    failures: int
+    n: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return plain(self.__dict__)
+
+
+def offline_gain(proposal: MixtureProposal, z, failed) -> OfflineGain:
+    """The variance a proposal's estimate would have, from n plain-MC episodes (inputs z
+    f[n, d] drawn from p, ``failed`` bool[n]), without drawing from the proposal:
+
+        E_q[(w 1_F)^2] = E_p[w 1_F],   Var_q(w 1_F) = E_p[w 1_F] - p^2                  (E3)
+
+    so the plain failures alone say how well any candidate would do (a proposal fitted on
+    some of them must be judged on the others: in-sample, it looks better than it is). The
+    estimate needs many plain failures: E_p[w 1_F] is a mean over them, and a failure mode
+    the sample lacks is missing from it too.
+    """
+    z = np.asarray(z, np.float64)
+    f = np.asarray(failed, bool)
+    if z.ndim != 2 or f.shape != z.shape[:1]:
+        raise ValueError(f"offline_gain: z must be [n, {proposal.d}] and failed [n], got "
+                         f"{z.shape} and {f.shape}")
+    n = len(f)
+    y = np.where(f, np.exp(proposal.log_weight(z)), 0.0)
+    p = float(f.mean())
+    m2 = float(y.mean())
+    se = float(y.std(ddof=1) / math.sqrt(n)) if n > 1 else math.inf
+    var = m2 - p * p
+    gain = p * (1 - p) / var if var > 0 else math.inf
+    return OfflineGain(p=p, second_moment=m2, second_moment_se=se, gain=gain,
+                       failures=int(f.sum()), n=n)
