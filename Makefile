@@ -16,9 +16,11 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[test]'
 	touch $(STAMP)
 
-# two test workers; test-all keeps each file on one worker (its module-scoped studies run once)
+# two test workers (an idle one takes queued tests from the other, so one slow test at the end
+# does not leave a core idle); test-all keeps each file on one worker (its module-scoped
+# studies run once)
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n 2
+	$(BIN)/python -m pytest -q -n 2 --dist worksteal
 
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m ''

@@ -344,17 +344,23 @@ def _subset_by_hand(m: np.ndarray, ev: np.ndarray, n: int, max_levels: int):
     each later call of n/10 rows holds one candidate per chain, which replaces the chain's
     state iff its margin reaches the level's threshold (the midpoint of the n/10-th and
     n/10+1-th largest margins); the last level is the one whose threshold reaches the
-    event. Returns (p, level of each row, rows used)."""
+    event. Each state's lineage is the level-0 row it descends from (a chain's states all
+    descend from its seed). Returns (p, level of each row, rows used, lineages per level,
+    lineages of the last level's events)."""
     nc, ns = n // 10, 10
-    pop_m, pop_e = m[:n], ev[:n]
+    pop_m, pop_e, pop_r = m[:n], ev[:n], np.arange(n)
+    lineages = []
     level = np.zeros(len(m), int)
     at, log_p = n, 0.0
     for lev in range(max_levels + 1):
         order = np.argsort(-pop_m, kind="stable")
         gamma = 0.5 * (pop_m[order[nc - 1]] + pop_m[order[nc]])
+        lineages.append(len(set(pop_r.tolist())))
         if gamma >= 0 or lev == max_levels:  # the level's quantile reaches the event
-            return np.exp(log_p) * pop_e.mean(), level, at
+            return (np.exp(log_p) * pop_e.mean(), level, at, lineages,
+                    len(set(pop_r[pop_e].tolist())))
         log_p += np.log(0.1)
+        seed_r = pop_r[order[:nc]]
         cur_m, cur_e = pop_m[order[:nc]].copy(), pop_e[order[:nc]].copy()
         states_m, states_e = [cur_m.copy()], [cur_e.copy()]
         for _ in range(1, ns):
@@ -366,6 +372,7 @@ def _subset_by_hand(m: np.ndarray, ev: np.ndarray, n: int, max_levels: int):
             states_e.append(cur_e.copy())
             at += nc
         pop_m, pop_e = np.concatenate(states_m), np.concatenate(states_e)
+        pop_r = np.tile(seed_r, ns)
     raise AssertionError("unreachable")
 
 
@@ -389,9 +396,12 @@ def test_subset_estimate_is_subset_simulation_of_its_rows(subset_run):
     ev = m > 0
     at, ps = 0, []
     for x in res["subset"]:
-        p, level, used = _subset_by_hand(m[at:], ev[at:], 50, x["max_levels"])
+        p, level, used, lineages, fail_lineages = _subset_by_hand(m[at:], ev[at:], 50,
+                                                                  x["max_levels"])
         assert df.level.to_numpy()[at:at + used].tolist() == level[:used].tolist()
         assert x["p"] == pytest.approx(p, rel=1e-12)
+        assert [lv["lineages"] for lv in x["levels"]] == lineages
+        assert x["failure_lineages"] == fail_lineages
         ps.append(p)
         at += used
     assert at == len(df)

@@ -89,7 +89,9 @@ class SubsetLevel(NamedTuple):
     """One level: its threshold gamma (in margin units; 0 is failure), the conditional
     probability P_i, its c.o.v. delta_i, the chain correlation factor g_i (S3), the MCMC
     acceptance rate and final lambda of the chains that *produced* this level's population
-    (NaN at level 0), and the episodes evaluated for it."""
+    (NaN at level 0), the episodes evaluated for it, and its lineages: how many distinct
+    level-0 draws its population descends from (every chain descends from its seed, so
+    after a few levels the whole population can share a handful of ancestors)."""
 
     level: int
     gamma: float
@@ -99,6 +101,7 @@ class SubsetLevel(NamedTuple):
     accept: float
     scale: float
     n_evaluated: int
+    lineages: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return plain(self._asdict())
@@ -107,7 +110,8 @@ class SubsetLevel(NamedTuple):
 @dataclass(frozen=True)
 class SubsetResult:
     """p (S1), its c.o.v. (S3) and log-normal 95 % interval, all episodes used, the levels,
-    whether the failure level was reached, and one-line warnings."""
+    whether the failure level was reached, one-line warnings, and the lineages (distinct
+    level-0 ancestors) of the last level's failures."""
 
     p: float
     cov: float
@@ -117,12 +121,14 @@ class SubsetResult:
     levels: tuple[SubsetLevel, ...]
     reached: bool
     warnings: tuple[str, ...]
+    failure_lineages: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return plain({"p": self.p, "cov": self.cov, "lo": self.lo, "hi": self.hi,
                       "n_evaluated": self.n_evaluated,
                       "levels": [lv.to_dict() for lv in self.levels],
-                      "reached": self.reached, "warnings": self.warnings})
+                      "reached": self.reached, "warnings": self.warnings,
+                      "failure_lineages": self.failure_lineages})
 
 
 @partial(jax.jit, static_argnums=(1, 2))
@@ -180,6 +186,8 @@ def subset_simulation(key, evaluate: Evaluate, d: int, threshold: float | list[f
     with x64():
         z = np.asarray(_normal(jax.random.fold_in(key, 0), n, d))
         s = margin(z)
+        root = np.arange(n)                  # each state's level-0 ancestor
+        fail_roots = 0
         used = n
         chains: np.ndarray | None = None   # margins f[N_s, N_c] of the current population
         acc_rate, lam_end = math.nan, math.nan
@@ -198,11 +206,13 @@ def subset_simulation(key, evaluate: Evaluate, d: int, threshold: float | list[f
             d2 = (1 - p_i) / (n * p_i) * (1 + g_i) if p_i > 0 else math.inf
             levels.append(SubsetLevel(level=lev, gamma=float(cut), p_level=p_i,
                                       cov=math.sqrt(d2), chain_factor=g_i, accept=acc_rate,
-                                      scale=lam_end, n_evaluated=level_used))
+                                      scale=lam_end, n_evaluated=level_used,
+                                      lineages=len(np.unique(root))))
             log_p += math.log(p_i) if p_i > 0 else -math.inf
             var += d2
             if final:
                 reached = gamma >= 0
+                fail_roots = len(np.unique(root[s >= 0]))
                 break
             if gamma <= prev_gamma:
                 warns.append(f"level {lev}: gamma {gamma:.4g} did not rise above "
@@ -210,6 +220,7 @@ def subset_simulation(key, evaluate: Evaluate, d: int, threshold: float | list[f
             prev_gamma = gamma
             # conditional sampling (S2) from the n p0 seeds above gamma
             seeds = z[order[:nc]]
+            root = np.tile(root[order[:nc]], ns)   # state t * nc + c is chain c's
             cur, cur_s = seeds.copy(), s[order[:nc]].copy()
             lam = cfg.lambda0
             states, margins = [cur], [cur_s]
@@ -246,7 +257,7 @@ def subset_simulation(key, evaluate: Evaluate, d: int, threshold: float | list[f
         lo, hi = 0.0, math.inf
         warns.append("no failure seen at the last level: the estimate is 0, no interval")
     return SubsetResult(p=p, cov=cov, lo=lo, hi=hi, n_evaluated=used, levels=tuple(levels),
-                        reached=reached, warnings=tuple(warns))
+                        reached=reached, warnings=tuple(warns), failure_lineages=fail_roots)
 
 
 def subset_proposal(key, evaluate: Evaluate, basis, threshold: float, config=None):
