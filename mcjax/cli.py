@@ -293,11 +293,13 @@ def run_cmd(sweep_path, out_dir, episodes, executor, workers, scheduler, dask_lo
               help="Defensive weight of the nominal law; weights <= 1/alpha [0.1].")
 @click.option("--block-steps", type=int, default=None,
               help="Steps per time block of the proposal's shifts [10].")
-@click.option("--method", type=click.Choice(["design", "ice", "ce", "subset-is", "subset"]),
+@click.option("--method",
+              type=click.Choice(["design", "ice", "ce", "axes", "subset-is", "subset"]),
               default=None,
               help="Importance sampling adapted by design points of a local linear fit, "
-                   "improved or plain cross-entropy, or subset simulation's levels "
-                   "(subset-is); or subset simulation alone, no weights (subset) [design].")
+                   "improved or plain cross-entropy, cross-entropy of a mixture of "
+                   "one-column shifts (axes), or subset simulation's levels (subset-is); or "
+                   "subset simulation alone, no weights (subset) [design].")
 @click.option("--executor", type=click.Choice(["serial", "process", "dask"]), default="process",
               show_default=True)
 @click.option("--workers", type=click.IntRange(min=1), default=None)

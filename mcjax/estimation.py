@@ -64,7 +64,7 @@ ESTIMATE_BASE = 1_000_000_000
 # the adaptations of importance sampling: design points of a local linear fit
 # (mcjax.rare.design), improved and plain cross-entropy (mcjax.rare.ce); and subset
 # simulation (mcjax.rare.subset), which needs no proposal and no weights
-METHODS = ("design", "ice", "ce", "subset-is", "subset")
+METHODS = ("design", "ice", "ce", "axes", "subset-is", "subset")
 # subset simulation's level probability: per_level / 10 chains of 10 states per level
 SUBSET_P0 = 0.1
 # subset simulation's diagnostics: below this MCMC acceptance the chains barely move and the
@@ -96,7 +96,10 @@ class EstimateOptions:
     alpha: defensive weight of the nominal law (every weight <= 1/alpha);
     block_steps: steps per time block of the shift basis; method: "design" (design points of
         a local linear fit, the default: it needs few levels where a closed-loop score
-        depends weakly on many inputs), "ice" (improved CE), "ce" (plain CE), or "subset"
+        depends weakly on many inputs), "ice" (improved CE), "ce" (plain CE), "axes" (CE of
+        a mixture with one component per basis column and sign: failures where any one of
+        several inputs is extreme), "subset-is" (subset simulation's levels, then a mean
+        shift to their failures), or "subset"
         (subset simulation: no proposal and no weights, levels of ``per_level`` episodes by
         MCMC in the inputs, independent replicates until ``rel_error`` or the budget; robust
         where the failure domain is no shifted half-space, docs/design.md §6.6);
@@ -600,6 +603,7 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
     from mcjax.distribution import load_distribution
     from mcjax.executors import make_executor
     from mcjax.rare import CEConfig, MixtureProposal, cross_entropy, run_until, time_block_basis
+    from mcjax.rare.axes import axis_mixture
     from mcjax.rare.design import design_point
     from mcjax.rare.event import parse_event
     from mcjax.rare.proposal import combine
@@ -685,8 +689,8 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
             adapted = {}
             for j, planner in enumerate(sweep.planners):
                 ev = _ClosedLoop(run, pt, planner, "adapt", score, event, dist, 0)
-                adapt = {"design": design_point, "subset-is": subset_proposal}.get(
-                    opts.method, cross_entropy)
+                adapt = {"design": design_point, "subset-is": subset_proposal,
+                         "axes": axis_mixture}.get(opts.method, cross_entropy)
                 # subset simulation's levels: rows at their level, not at their call
                 guide = _SubsetLevels(ev, score.oriented_threshold) \
                     if opts.method == "subset-is" else ev

@@ -668,3 +668,59 @@ def test_offline_gain_is_the_proposal_variance_in_closed_form(alpha):
     # sample's own p it matches to the moments' error (about 1 % at n = 4e5)
     exact = p * (1 - p) / (m2 - p * p)
     assert g.gain == pytest.approx(exact, rel=0.05)
+
+
+# ----------------------------------------------------------------- the axis mixture
+
+UNION_COLS = np.array([30, 40, 50, 60, 70])
+
+
+def _union(p: float, k: int = 5):
+    """F = union of {z_j >= beta} over k coordinates of d = 102: P = 1 - Phi(beta)^k exactly,
+    and no single mean shift covers it (the mean of its failures lies between the modes)."""
+    beta = float(stats.norm.isf(1 - (1 - p) ** (1 / k)))
+    return beta, (lambda z: z[:, UNION_COLS[:k]].max(axis=1))
+
+
+def test_axis_mixture_puts_one_component_on_each_mode_of_a_union():
+    """The CE optimum of the family for 5 symmetric, nearly disjoint half-spaces: a share 1/5
+    on each mode's + component, shifted by E[z_j | z_j >= beta] = phi(beta) / Phi(-beta);
+    every other component at the floor min_mix / 2m."""
+    from mcjax.rare.axes import axis_mixture
+
+    beta, ev = _union(1e-5)
+    c_exact = stats.norm.pdf(beta) / stats.norm.sf(beta)
+    cfg = CEConfig(n_per_level=500)
+    ad = axis_mixture(jax.random.PRNGKey(0), ev, identity_basis(102), beta, cfg)
+    assert ad.reached == (True,) and not ad.warnings
+    prop = ad.proposal
+    mix, th = np.array(prop.mix), np.array(prop.thetas)
+    on = {f"{j}+" for j in UNION_COLS}
+    for k, label in enumerate(prop.labels):
+        if label in on:
+            assert 0.1 < mix[k] < 0.3, (label, mix[k])
+            assert th[k].sum() == pytest.approx(c_exact, abs=0.1)   # 4.81
+        else:
+            assert mix[k] < 2 * cfg.min_mix / len(mix)
+
+
+def test_axis_mixture_estimates_cover_a_union():
+    """40 whole pipelines (adaptation, fresh batch of 2,000) at p = 1e-5: mean p_hat / p
+    within 4 standard errors of 1, at least 34 of the 95 % intervals covering p (fewer has
+    probability 0.3 % for a true 95 % interval), and a relative variance n Var(p_hat) / p^2
+    below 20 (measured 8.5; plain MC's is 1e5). 300 pipelines per p are on the page."""
+    from mcjax.rare.axes import axis_mixture
+
+    p = 1e-5
+    beta, ev = _union(p)
+    keys = jax.random.split(jax.random.PRNGKey(7), 80)
+    ratio, cover = [], 0
+    for i in range(40):
+        ad = axis_mixture(keys[2 * i], ev, identity_basis(102), beta, CEConfig(n_per_level=500))
+        e = estimate_repeats(keys[2 * i + 1:2 * i + 2], [ad.proposal], ev, 2000, beta)[0]
+        ratio.append(e.p / p)
+        cover += e.lo <= p <= e.hi
+    r = np.array(ratio)
+    assert abs(r.mean() - 1) < 4 * r.std(ddof=1) / math.sqrt(len(r))
+    assert cover >= 34
+    assert 2000 * r.var(ddof=1) < 20

@@ -541,3 +541,24 @@ def test_an_estimate_never_writes_into_a_folder_it_did_not_make(tmp_path, where)
     assert r.stderr.count("\n") == 1, r.stderr
     assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
     assert (user / "notes.txt").read_text() == "keep"
+
+
+def test_an_axis_mixture_estimate_runs_end_to_end(tmp_path):
+    """--method axes through mcjax estimate: the adapted mixture (one component per input and
+    sign with block_steps 1) is the manifest's proposal, and p_hat is the rows' mean of
+    w 1_event."""
+    sw = _sweep(tmp_path)
+    out = tmp_path / "out"
+    r = _estimate([sw, "--out", out, "--executor", "serial", "--method", "axes",
+                   "--block-steps", "1", "--json"])
+    assert r.returncode == 0, r.stderr[-2000:]
+    (o,) = [json.loads(line) for line in r.stdout.splitlines() if line.startswith("{")]
+    (res,) = read_manifest(out)["estimate"]["results"]
+    lay = input_layout(TrafficSpec.from_config(_cfg({"scenario.steps": 12})))
+    labels = res["proposal"]["labels"]
+    assert len(labels) == 2 * lay.steps * lay.n_svs and {lb[-1] for lb in labels} == {"+", "-"}
+    df = load(out)
+    est = df[df.stage == "estimate"].sort_values("episode").iloc[-res["estimate"]["n"]:]
+    y = np.exp(est.log_weight) * (est.min_d_sv0 < 4.0)
+    assert o["p_hat"] == pytest.approx(float(y.mean()), rel=1e-12)
+    assert o["episodes"] == len(df)
