@@ -37,6 +37,7 @@ from mcjax.estimation import (
     SUBSET_MIN_REPLICATES,
     combine_subset,
     plain_mc_episodes,
+    replay_subset,
 )
 from mcjax.io import atomic_write
 from mcjax.rare import (
@@ -49,6 +50,8 @@ from mcjax.rare import (
     subset_simulation,
     time_block_basis,
 )
+from mcjax.rare.axes import axis_mixture
+from mcjax.rare.proposal import identity_basis
 from mcjax.rare.subset import subset_proposal
 from mcjax.stats import wilson
 from mcjax.traffic._jax import x64
@@ -102,12 +105,13 @@ def _subset_repeats(keys, evaluate, d: int, beta: float, basis, kind: str):
 
 
 def known_answers(repeats: int, seed: int = 0,
-                  methods=("ice", "ce", "subset-is", "subset", "subset-1", "subset:one input")
-                  ) -> list[dict]:
+                  methods=("ice", "ce", "subset-is", "subset", "subset-1", "subset:one input",
+                           "axes:union")) -> list[dict]:
     """The linear limit state a^T z >= beta, ||a|| = 1, a in the span of the default
     scenario's time-block basis, P = Phi(-beta) exactly; each repeat is a full pipeline.
     ``subset:one input``: subset simulation (as ``subset``) on a = e_0, where one input
-    decides."""
+    decides. ``axes:union``: the axis mixture (identity basis) on the union of
+    {z_j >= beta} over SV 0's inputs at 5 steps, P = 1 - Phi(beta)^5."""
     from scipy.stats import norm
 
     cfg = Config()
@@ -119,6 +123,8 @@ def known_answers(repeats: int, seed: int = 0,
     out = []
     for j, (method, p) in enumerate((m, p) for m in methods for p in (1e-3, 1e-5, 1e-7)):
         beta = float(norm.isf(p))
+        if method.endswith(":union"):
+            beta = float(norm.isf(1 - (1 - p) ** (1 / len(UNION_STEPS))))
         t0 = time.perf_counter()
         keys = jax.random.split(jax.random.PRNGKey(seed * 100 + j), 2 * repeats)
 
@@ -130,7 +136,21 @@ def known_answers(repeats: int, seed: int = 0,
         def evaluate(z, direction=direction):
             return z @ direction
 
-        if method.startswith("subset"):
+        if method.endswith(":union"):
+            cols = lay.sv_index()[list(UNION_STEPS), 0]
+
+            def evaluate(z, cols=cols):
+                return z[:, cols].max(axis=1)
+
+        if method == "axes:union":
+            ads = [axis_mixture(k, evaluate, identity_basis(lay.d), beta, CEConfig())
+                   for k in keys[:repeats]]
+            ests = estimate_repeats(keys[repeats:], [r.proposal for r in ads], evaluate, 2000,
+                                    beta)
+            runs = [{"p": e.p, "lo": e.lo, "hi": e.hi, "rel": e.rel_half_width,
+                     "used": r.n_evaluated + e.n, "warned": bool(e.warnings)}
+                    for r, e in zip(ads, ests, strict=True)]
+        elif method.startswith("subset"):
             runs = _subset_repeats(keys[:repeats], evaluate, lay.d, beta, basis,
                                    method.split(":")[0])
         else:
@@ -158,6 +178,8 @@ def known_answers(repeats: int, seed: int = 0,
                     "wall_s": time.perf_counter() - t0})
     return out
 
+
+UNION_STEPS = (30, 33, 37, 40, 43)  # where DMPC's near misses have their extreme input
 
 # ----------------------------------------------------------------- traffic only
 
@@ -246,6 +268,40 @@ def traffic_only(n_brute: int, chunk: int = 200_000) -> dict:
 
 
 # ----------------------------------------------------------------- planners in the loop
+
+
+def anatomy(d: str, outputs: dict) -> dict | None:
+    """What a subset-simulation estimate's failures look like, from its rows: the replay
+    recovers every row's standard inputs; per replicate its p, the lineages of each level
+    (distinct level-0 draws the population descends from) and of the failures; over all
+    failures, SV 0's largest input and the step where it sits."""
+    from mcjax.config import from_dict
+    from mcjax.rare.event import parse_event
+
+    df, man = outputs[d]
+    res = man["estimate"]["results"]
+    if man["estimate"]["options"]["method"] != "subset" or len(res) != 1:
+        return None
+    r = res[0]
+    _, rows, z, runs = replay_subset(man, df, r)
+    ev = np.asarray(parse_event(man["estimate"]["options"]["event"], rows.columns)
+                    .evaluate(rows), bool)
+    cfg = from_dict(man["points"][0]["config"])
+    lay = input_layout(TrafficSpec.from_config(cfg))
+    sv0 = lay.sv_index()[:, 0]
+    big = z[ev][:, sv0]
+    step = big.argmax(axis=1)
+    top = np.abs(z[ev][:, :lay.steps * lay.n_svs]).argmax(axis=1)
+    steps, counts = np.unique(step, return_counts=True)
+    return {"dir": d, "event": man["estimate"]["options"]["event"], "failures": int(ev.sum()),
+            "replicates": [{"p": x["p"], "lineages": [lv["lineages"] for lv in x["levels"]],
+                            "failure_lineages": x["failure_lineages"]} for x in runs],
+            "max_lo": float(big.max(axis=1).min()) if len(big) else math.nan,
+            "max_hi": float(big.max(axis=1).max()) if len(big) else math.nan,
+            "step_lo": int(step.min()) if len(step) else -1,
+            "step_hi": int(step.max()) if len(step) else -1,
+            "steps": {int(k): int(v) for k, v in zip(steps, counts, strict=True)},
+            "sv0_largest": float(np.isin(top, sv0).mean()) if len(top) else math.nan}
 
 
 def _estimate(d: str, outputs: dict) -> tuple[dict, dict]:
@@ -376,7 +432,12 @@ def page(ka: list[dict], tr: dict, outputs: dict, plain_dir: str, coll_dirs: lis
       f"(Student's t); `subset-1`: one run of 500 a level with Au & Beck's interval (chains "
       f"and levels taken as independent: what an estimate of fewer than 4 replicates "
       f"reports); `subset:one input`: `subset` on a = e_0, where a single input decides (a "
-      f"stress test of the MCMC). Coverage: the share of repeats "
+      f"stress test of the MCMC); `axes:union`: the axis mixture (`--method axes`, one "
+      f"component per input and sign, 500 episodes a level), then a fresh batch of 2,000, "
+      f"on a union instead: any of SV 0's inputs at steps "
+      f"{', '.join(map(str, UNION_STEPS))} above beta, P = 1 - Phi(beta)^5, the shape of "
+      f"DMPC's near misses (§3), where no single mean shift covers the failures. Coverage: "
+      f"the share of repeats "
       f"whose 95 % interval holds the exact p (with its Wilson interval over the repeats)."
       f"\n\n")
     w("| method | exact p | repeats | mean p_hat / p | 95 % coverage | median ± rel | episodes "
@@ -458,6 +519,26 @@ def page(ka: list[dict], tr: dict, outputs: dict, plain_dir: str, coll_dirs: lis
             agree = all(a["lo"] <= b["hi"] and b["lo"] <= a["hi"] for a in es for b in es)
             w(f"\n`{key.split(' | ')[0]}` ({key.split(' | ')[1]}): the {len(g)} methods "
               f"{'agree' if agree else 'do NOT agree'} within their intervals.\n")
+    for d in rare_dirs:
+        a = anatomy(d, outputs)
+        if a is None or not a["failures"]:
+            continue
+        w(f"\n**What the failures of `{d}` look like** (`{a['event']}`; the replay of its "
+          f"rows recovers every episode's standard inputs). Over its {a['failures']} failure "
+          f"episodes, SV 0's largest input lies between z = {a['max_lo']:.1f} and "
+          f"{a['max_hi']:.1f}, at steps {a['step_lo']}-{a['step_hi']} (step: failures "
+          f"{', '.join(f'{k}: {v}' for k, v in a['steps'].items())}), and it is the largest "
+          f"|z| of all the SVs' inputs in {100 * a['sv0_largest']:.0f} % of them: one hard "
+          f"acceleration sample at any of several steps, a union of modes, which is what "
+          f"`--method axes` is built for. Subset simulation's populations narrow to few "
+          f"ancestors (lineages: the distinct level-0 draws a level's population descends "
+          f"from):\n\n| replicate | p | lineages per level | lineages of the failures |\n"
+          f"|---|---|---|---|\n")
+        for i, x in enumerate(a["replicates"]):
+            w(f"| {i} | {_g(x['p'])} | {' → '.join(map(str, x['lineages']))} | "
+              f"{x['failure_lineages']} |\n")
+        w("\nThe replicates' spread (the interval above) is what accounts for that; one "
+          "replicate's own c.o.v. would not.\n")
     w("\n")
     w("## Provenance\n\n")
     for d, m in [(plain_dir, pman)] + [(d, m) for _, m, d in runs + rare]:

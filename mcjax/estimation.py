@@ -520,6 +520,14 @@ def subset_from_rows(manifest: dict, df: pd.DataFrame, r: dict) -> dict[str, Any
     every replicate is replayed with the rows' margins in place of the episodes (the draws
     are a function of the seed and the margins before them), so a changed or missing row
     changes the answer or stops the replay (OutputError naming it)."""
+    return replay_subset(manifest, df, r)[0]
+
+
+def replay_subset(manifest: dict, df: pd.DataFrame, r: dict):
+    """The replay of :func:`subset_from_rows`, with what it sees: ``(result, rows, z, runs)``,
+    the rows of ``r``'s (point, planner) in the order replayed, the standard inputs z f[n, d]
+    of each (recovered, not stored: rows keep only their digest), and each replicate's
+    ``SubsetResult.to_dict`` with a ``rows`` slice into them."""
     from mcjax.rare.event import parse_event, parse_score
     from mcjax.rare.subset import SubsetConfig, subset_simulation
 
@@ -533,6 +541,8 @@ def subset_from_rows(manifest: dict, df: pd.DataFrame, r: dict) -> dict[str, Any
     where = {sha: i for i, sha in enumerate(g["z_sha"])} if len(g) else {}
     thr = score.oriented_threshold
     seen = {"episodes": 0, "failures": 0}
+    order: list[int] = []
+    zs: list[np.ndarray] = []
 
     def evaluate(z):
         idx = [where.get(h) for h in _digest(z)]
@@ -542,17 +552,24 @@ def subset_from_rows(manifest: dict, df: pd.DataFrame, r: dict) -> dict[str, Any
         m = marg[np.asarray(idx, int)]
         seen["episodes"] += len(m)
         seen["failures"] += int(np.sum(m >= thr))
+        order.extend(idx)
+        zs.append(np.array(z))
         return m
 
     runs = []
     for rep, x in enumerate(r.get("subset") or []):
         d = len(x["level_means"][0])
+        start = len(order)
         res = subset_simulation(subset_key(int(manifest["master_seed"]), int(r["point"]), rep),
                                 evaluate, d, thr,
                                 SubsetConfig(n_per_level=int(x["n_per_level"]), p0=SUBSET_P0,
                                              max_levels=int(x["max_levels"])))
-        runs.append({**res.to_dict(), "n_per_level": int(x["n_per_level"])})
-    return combine_subset(runs, seen["failures"], seen["episodes"])
+        runs.append({**res.to_dict(), "n_per_level": int(x["n_per_level"]),
+                     "rows": slice(start, len(order))})
+    z = np.concatenate(zs) if zs else np.zeros((0, 0))
+    out = combine_subset([{k: v for k, v in x.items() if k != "rows"} for x in runs],
+                         seen["failures"], seen["episodes"])
+    return out, g.iloc[order], z, runs
 
 
 def _builtin() -> tuple[str, ...]:

@@ -562,3 +562,23 @@ def test_an_axis_mixture_estimate_runs_end_to_end(tmp_path):
     y = np.exp(est.log_weight) * (est.min_d_sv0 < 4.0)
     assert o["p_hat"] == pytest.approx(float(y.mean()), rel=1e-12)
     assert o["episodes"] == len(df)
+
+
+def test_the_replay_recovers_every_subset_rows_inputs(subset_run):
+    """replay_subset: the inputs it recovers hash to the digest each row stored, every row is
+    replayed once, and the result is the manifest's."""
+    import hashlib
+
+    from mcjax.estimation import replay_subset
+
+    d, _, _ = subset_run
+    man = read_manifest(d / "out")
+    (res,) = man["estimate"]["results"]
+    df = load(d / "out")
+    out, rows, z, runs = replay_subset(man, df, res)
+    sha = [hashlib.sha256(np.ascontiguousarray(v, "<f8").tobytes()).hexdigest()[:16]
+           for v in z]
+    assert sha == rows["z_sha"].tolist()
+    assert sorted(rows["episode"]) == sorted(df["episode"])
+    assert out["p"] == pytest.approx(res["estimate"]["p"], rel=1e-12)
+    assert runs[-1]["rows"].stop == len(rows)

@@ -221,8 +221,10 @@ def test_rare_events_page_from_tiny_runs(tmp_path):
                   '[base]\n"scenario.steps" = 12\n[estimate]\nevent = "min_d_sv0 < 4.0"\n'
                   'per_level = 50\nbatch = 50\nbudget = 200\nrel_error = 0.5\n')
     plain, est, sus = tmp_path / "plain", tmp_path / "est", tmp_path / "sus"
+    # the subset estimate's event is common enough in 12 steps to have failures to dissect
     for cmd, d, more in (("run", plain, ()), ("estimate", est, ()),
-                         ("estimate", sus, ("--method", "subset"))):
+                         ("estimate", sus, ("--method", "subset", "--event",
+                                            "min_d_sv0 < 4.345"))):
         r = _mcjax(cmd, sw, "--out", d, "--executor", "serial", "--quiet", *more)
         assert r.returncode == 0, r.stderr[-2000:]
     page = tmp_path / "rare.md"
@@ -238,15 +240,18 @@ def test_rare_events_page_from_tiny_runs(tmp_path):
     df = mcjax.load(plain)
     k = int((df["failure_cause"] == "collision_sv").sum())
     assert f"Plain Monte Carlo (`{plain}`), {len(df):,} episodes: {k} collisions" in text
-    for method in ("ice", "ce", "subset-is", "subset"):
+    for method in ("ice", "ce", "subset-is", "subset", "axes:union"):
         assert text.count(f"| `{method}` | 1e-") == 3
+    # the anatomy of the subset estimate's failures, from its replayed rows
+    assert text.count("**What the failures of") == 1 and f"`{sus}`" in text
     # the mean-shift ceiling: one row per block size, from the plain run's collisions
     assert "| steps per block | shift dimensions | gain over plain MC (each half) |" in text
     assert len(re.findall(r"^\| (1|2|3|5|10|17) \| \d+ \| ", text, re.M)) == 6
     for d, method in ((est, "design"), (sus, "subset")):
         ms = json.loads((d / "manifest.json").read_text())["estimate"]["results"][0]
         e = ms["estimate"]
-        row = f"| `{d}` | `min_d_sv0 < 4.0` | `{method}` | {ms['episodes']:,} "
+        event = json.loads((d / "manifest.json").read_text())["estimate"]["options"]["event"]
+        row = f"| `{d}` | `{event}` | `{method}` | {ms['episodes']:,} "
         assert text.count(row) == 2  # the collision table and the rare one
         assert f"{e['p']:.3g} [{e['lo']:.3g}, {e['hi']:.3g}]" in text
     m = json.loads((est / "manifest.json").read_text())
