@@ -56,8 +56,7 @@ rare-events: $(STAMP)
 	$(MAKE) rare-estimates
 	$(BIN)/python analysis/rare_events.py --plain $(RARE)/dmpc_plain \
 	  --collision $(RARE)/dmpc_subset $(RARE)/dmpc_design \
-	  --rare $(RARE)/near_miss_subset $(RARE)/near_miss_subset_is $(RARE)/near_miss_axes \
-	  --out docs/rare_events.md
+	  --rare $(RARE)/near_miss_subset $(RARE)/near_miss_subset_is --out docs/rare_events.md
 
 # the estimates of docs/rare_events.md (each minutes on 2 cores; the plain run above ~15-30)
 rare-estimates: $(STAMP)
@@ -69,9 +68,6 @@ rare-estimates: $(STAMP)
 	  --overwrite --quiet > /dev/null
 	$(BIN)/mcjax estimate sweeps/rare_near_miss.toml --out $(RARE)/near_miss_subset_is \
 	  --overwrite --method subset-is --per-level 500 --batch 500 --quiet > /dev/null
-	$(BIN)/mcjax estimate sweeps/rare_near_miss.toml --out $(RARE)/near_miss_axes \
-	  --overwrite --method axes --block-steps 1 --per-level 500 --batch 1000 --budget 15000 \
-	  --quiet > /dev/null
 
 bench: $(STAMP)
 	$(BIN)/mcjax bench traffic
