@@ -685,7 +685,8 @@ def _union(p: float, k: int = 5):
 def test_axis_mixture_puts_one_component_on_each_mode_of_a_union():
     """The CE optimum of the family for 5 symmetric, nearly disjoint half-spaces: a share 1/5
     on each mode's + component, shifted by E[z_j | z_j >= beta] = phi(beta) / Phi(-beta);
-    every other component at the floor min_mix / 2m."""
+    the other 199 components keep only what the floor and the halving of the prior's
+    share at every level leave (under 0.15 in all)."""
     from mcjax.rare.axes import axis_mixture
 
     beta, ev = _union(1e-5)
@@ -695,13 +696,12 @@ def test_axis_mixture_puts_one_component_on_each_mode_of_a_union():
     assert ad.reached == (True,) and not ad.warnings
     prop = ad.proposal
     mix, th = np.array(prop.mix), np.array(prop.thetas)
-    on = {f"{j}+" for j in UNION_COLS}
-    for k, label in enumerate(prop.labels):
-        if label in on:
-            assert 0.1 < mix[k] < 0.3, (label, mix[k])
-            assert th[k].sum() == pytest.approx(c_exact, abs=0.1)   # 4.81
-        else:
-            assert mix[k] < 2 * cfg.min_mix / len(mix)
+    on = np.array([label in {f"{j}+" for j in UNION_COLS} for label in prop.labels])
+    assert on.sum() == 5
+    for k in np.flatnonzero(on):
+        assert 0.1 < mix[k] < 0.3, (prop.labels[k], mix[k])
+        assert th[k].sum() == pytest.approx(c_exact, abs=0.1)   # 4.81
+    assert mix[~on].sum() < 0.15
 
 
 def test_axis_mixture_estimates_cover_a_union():
@@ -724,3 +724,21 @@ def test_axis_mixture_estimates_cover_a_union():
     assert abs(r.mean() - 1) < 4 * r.std(ddof=1) / math.sqrt(len(r))
     assert cover >= 34
     assert 2000 * r.var(ddof=1) < 20
+
+
+def test_no_mode_of_a_union_is_lost_by_the_axis_mixture():
+    """80 adaptations on the 5-mode union at p = 1e-5: every mode keeps a share >= 0.05 in
+    every run. Without the smoothing of the shares (A2), a mode that drew few elite samples
+    at one level was drawn less at the next and vanished (3 of these 80 runs, which then
+    estimated p 17-28 % low)."""
+    from mcjax.rare.axes import axis_mixture
+
+    beta, ev = _union(1e-5)
+    keys = jax.random.split(jax.random.PRNGKey(3), 160)
+    worst = 1.0
+    for i in range(80):
+        prop = axis_mixture(keys[2 * i], ev, identity_basis(102), beta,
+                            CEConfig(n_per_level=500)).proposal
+        mix = dict(zip(prop.labels, prop.mix, strict=True))
+        worst = min(worst, *(mix[f"{j}+"] for j in UNION_COLS))
+    assert worst >= 0.05

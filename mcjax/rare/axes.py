@@ -20,8 +20,12 @@ Multilevel CE with one expectation-maximisation step a level (the mixture form o
              pi_k ∝ sum_i W_i r_ik,  c_k = max(0, sum_i W_i r_ik x_ik / sum_i W_i r_ik),
              x_ik = s_k b_j^T z_i                                                     (A2)
 
-then every pi_k is floored at ``min_mix / (2 m)`` and renormalised, so a mode that looked
-empty keeps a little mass. Stop when gamma_t reaches the threshold (that level's update is
+then the shares are smoothed, pi <- (pi_fit + pi_prev) / 2, floored at ``min_mix / (2 m)``
+and renormalised. Without the smoothing a mode that drew few elite samples at one level is
+drawn less at the next, and can vanish for good: on the union of docs/rare_events.md §1 a
+run that had lost one of its 5 modes estimated p about 25 % low, and the mean p_hat / p over
+300 runs came out 1.5 % below 1 (3.7 standard errors). The floor keeps a little mass on
+every component. Stop when gamma_t reaches the threshold (that level's update is
 fitted to the failure domain itself) or after ``max_levels``. The weights W keep the target
 the nominal conditional law at every level, as in plain CE.
 """
@@ -41,6 +45,7 @@ from mcjax.rare.proposal import Basis, MixtureProposal, identity_basis
 __all__ = ["axis_mixture"]
 
 _QUANTILES = (0.5, 0.9, 0.99)
+_SMOOTHING = 0.5   # the previous level's share in pi (A2)
 
 
 def _log_components(x: np.ndarray, c: np.ndarray, sign: np.ndarray, col: np.ndarray):
@@ -111,7 +116,7 @@ def axis_mixture(key, evaluate: Evaluate, basis: Basis | int, threshold: float, 
             has = mass > 0
             c = np.where(has, np.maximum(0.0, (a * xs).sum(axis=0) / np.where(has, mass, 1.0)),
                          c)
-            pi = mass / mass.sum()
+            pi = (1.0 - _SMOOTHING) * mass / mass.sum() + _SMOOTHING * pi
             pi = np.maximum(pi, floor)
             pi /= pi.sum()
         prop = _proposal(basis, c, sign, col, pi, cfg.alpha)
