@@ -179,7 +179,7 @@ def known_answers(repeats: int, seed: int = 0,
     return out
 
 
-UNION_STEPS = (30, 33, 37, 40, 43)  # where DMPC's near misses have their extreme input
+UNION_STEPS = (30, 33, 37, 40, 43)  # five steps in the range of the near misses' extreme input
 
 # ----------------------------------------------------------------- traffic only
 
@@ -489,21 +489,24 @@ def page(ka: list[dict], tr: dict, outputs: dict, plain_dir: str, coll_dirs: lis
       f"{sh['runs_sv1']}); a least-squares fit of the score `{sh['score']}` on all "
       f"{sh['d']} inputs explains R^2 = {sh['r2']:.2f} of it. The failures are a conjunction "
       f"over time (SV 0 lags, then catches up), not a shifted half-space.\n\n")
-    w("How much any one-component mean shift could gain here, read off the plain run (the "
-      "shift: the mean of a random half's collisions projected on the time-block basis, "
-      "cross-entropy's optimum in that family; judged on the other half by E_q[(w 1_F)^2] = "
-      "E_p[w 1_F], `mcjax.rare.estimate.offline_gain`; both ways round):\n\n"
+    w("What the cross-entropy-optimal mean shift of each time-block basis would gain here, "
+      "read off the plain run (the shift: the mean of a random half's collisions projected "
+      "on the basis, the shift a CE adaptation of that family aims for; judged on the other "
+      "half by E_q[(w 1_F)^2] = E_p[w 1_F], `mcjax.rare.estimate.offline_gain`; both ways "
+      "round; CE minimises a divergence, not the variance, so this is no strict bound):\n\n"
       "| steps per block | shift dimensions | gain over plain MC (each half) |\n"
       "|---|---|---|\n")
     for c in sh["ceiling"]:
         w(f"| {c['block_steps']} | {c['m']} | "
           f"{' / '.join(f'{g:.2f}' for g in c['gains']) or 'too few collisions'} |\n")
+    w("\n")
     best = max((c for c in sh["ceiling"] if c["gains"]), default=None,
                key=lambda c: float(np.mean(c["gains"])))
     if best is not None:
-        w(f"\nA gain of 1 is plain MC's variance. The best block size here, "
+        w(f"A gain of 1 is plain MC's variance. The best block size here, "
           f"{best['block_steps']} steps, gains {np.mean(best['gains']):.2f}x on average, "
-          "and an adaptation has to find its shift from far fewer failures.\n\n")
+          "and an adaptation has to find its shift from far fewer failures than the "
+          f"{k // 2} or so each half holds.\n\n")
     runs = [_estimate(d, outputs) + (d,) for d in coll_dirs]
     w(_table(runs, plain_p=(k / n, lo, hi)))
     w("\n**Rarer planner events.**\n\n")
@@ -528,17 +531,25 @@ def page(ka: list[dict], tr: dict, outputs: dict, plain_dir: str, coll_dirs: lis
           f"episodes, SV 0's largest input lies between z = {a['max_lo']:.1f} and "
           f"{a['max_hi']:.1f}, at steps {a['step_lo']}-{a['step_hi']} (step: failures "
           f"{', '.join(f'{k}: {v}' for k, v in a['steps'].items())}), and it is the largest "
-          f"|z| of all the SVs' inputs in {100 * a['sv0_largest']:.0f} % of them: one hard "
-          f"acceleration sample at any of several steps, a union of modes, which is what "
-          f"`--method axes` is built for. Subset simulation's populations narrow to few "
-          f"ancestors (lineages: the distinct level-0 draws a level's population descends "
-          f"from):\n\n| replicate | p | lineages per level | lineages of the failures |\n"
-          f"|---|---|---|---|\n")
+          f"|z| of all the SVs' inputs in {100 * a['sv0_largest']:.0f} % of them")
+        # the reading holds only if every failure has one clearly extreme input of SV 0
+        if a["sv0_largest"] >= 0.9 and a["max_lo"] >= 2.5:
+            w(": one hard acceleration sample at any of several steps, a union of modes, "
+              "which is what `--method axes` is built for")
+        fl = [x["failure_lineages"] for x in a["replicates"]]
+        w(f". The lineages of each level (the distinct level-0 draws its population descends "
+          f"from); the failures of a replicate descend from {min(fl)}-{max(fl)}:\n\n"
+          "| replicate | p | lineages per level | lineages of the failures |\n|---|---|---|---|\n")
         for i, x in enumerate(a["replicates"]):
             w(f"| {i} | {_g(x['p'])} | {' → '.join(map(str, x['lineages']))} | "
               f"{x['failure_lineages']} |\n")
-        w("\nThe replicates' spread (the interval above) is what accounts for that; one "
-          "replicate's own c.o.v. would not.\n")
+        if len(a["replicates"]) >= SUBSET_MIN_REPLICATES:
+            w("\nA replicate's estimate rests on that many independent draws; the replicates' "
+              "spread (the interval above) accounts for it, one replicate's own c.o.v. would "
+              "not.\n")
+        else:
+            w(f"\nWith fewer than {SUBSET_MIN_REPLICATES} replicates the interval above is "
+              "Au & Beck's, which does not account for it.\n")
     w("\n")
     w("## Provenance\n\n")
     for d, m in [(plain_dir, pman)] + [(d, m) for _, m, d in runs + rare]:

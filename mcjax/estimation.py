@@ -62,7 +62,8 @@ __all__ = ["EstimateOptions", "options_from", "run_estimate", "EstimateError",
 # (and inputs) for every planner of a point, adaptation episodes count from 0 per planner
 ESTIMATE_BASE = 1_000_000_000
 # the adaptations of importance sampling: design points of a local linear fit
-# (mcjax.rare.design), improved and plain cross-entropy (mcjax.rare.ce); and subset
+# (mcjax.rare.design), improved and plain cross-entropy (mcjax.rare.ce), cross-entropy of the
+# axis mixture (mcjax.rare.axes), subset simulation's levels (subset-is); and subset
 # simulation (mcjax.rare.subset), which needs no proposal and no weights
 METHODS = ("design", "ice", "ce", "axes", "subset-is", "subset")
 # subset simulation's level probability: per_level / 10 chains of 10 states per level

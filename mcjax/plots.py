@@ -271,11 +271,14 @@ def estimate_figure(manifest: dict, df: pd.DataFrame, path: str | Path) -> None:
         sc = points.get(key, {}).get("config", {}).get("scenario", {})
         k, s = int(sc.get("steps", 0)), len(sc.get("sv_x0_m", []))
         prop = MixtureProposal.from_dict(r["proposal"])
-        for j, mu in enumerate(prop.means()):
+        means, labels = prop.means(), list(prop.labels)
+        if len(means) > 4:  # e.g. the axis mixture: its mean shift, not one line a component
+            means = np.asarray(prop.mix) @ np.asarray(means)
+            means, labels = means[None, :], [f"mean of {len(labels)} components"]
+        for j, mu in enumerate(means):
             shift = mu[:k * s].reshape(k, s)
             for sv in range(s):
-                ax2.plot(np.arange(k), shift[:, sv],
-                         label=f"point {key} {prop.labels[j]} SV{sv}")
+                ax2.plot(np.arange(k), shift[:, sv], label=f"point {key} {labels[j]} SV{sv}")
     ax2.axhline(0.0, color="k", lw=0.8)
     ax2.set(xlabel="step k", ylabel="mean of z (nominal 0)", title="proposal: input shifts")
     ax2.legend(fontsize=7)

@@ -665,9 +665,9 @@ def test_offline_gain_is_the_proposal_variance_in_closed_form(alpha):
     assert g.n == n and g.failures == int(np.sum(z @ a >= beta))
     assert abs(g.second_moment - m2) < 4 * g.second_moment_se
     # the gain follows from the two moments (exact: 16.2 at alpha 0.1, 8.5 at 0.5); with the
-    # sample's own p it matches to the moments' error (about 1 % at n = 4e5)
+    # sample's own p it matches to the moments' error (0.2 % here, about 1 % at n = 4e5)
     exact = p * (1 - p) / (m2 - p * p)
-    assert g.gain == pytest.approx(exact, rel=0.05)
+    assert g.gain == pytest.approx(exact, rel=0.02)
 
 
 # ----------------------------------------------------------------- the axis mixture
@@ -708,7 +708,8 @@ def test_axis_mixture_estimates_cover_a_union():
     """40 whole pipelines (adaptation, fresh batch of 2,000) at p = 1e-5: mean p_hat / p
     within 4 standard errors of 1, at least 34 of the 95 % intervals covering p (fewer has
     probability 0.3 % for a true 95 % interval), and a relative variance n Var(p_hat) / p^2
-    below 20 (measured 8.5; plain MC's is 1e5). 300 pipelines per p are on the page."""
+    below 20 (these 40 give about 5; plain MC's is 1e5). 300 pipelines per p are on the
+    page."""
     from mcjax.rare.axes import axis_mixture
 
     p = 1e-5

@@ -244,9 +244,12 @@ def test_rare_events_page_from_tiny_runs(tmp_path):
         assert text.count(f"| `{method}` | 1e-") == 3
     # the anatomy of the subset estimate's failures, from its replayed rows
     assert text.count("**What the failures of") == 1 and f"`{sus}`" in text
-    # the mean-shift ceiling: one row per block size, from the plain run's collisions
-    assert "| steps per block | shift dimensions | gain over plain MC (each half) |" in text
-    assert len(re.findall(r"^\| (1|2|3|5|10|17) \| \d+ \| ", text, re.M)) == 6
+    # the CE-optimal shifts' gains: one row per block size, from the plain run's collisions
+    head = ("| steps per block | shift dimensions | gain over plain MC (each half) |\n"
+            "|---|---|---|\n")
+    table = text[text.index(head) + len(head):].split("\n\n")[0].splitlines()
+    assert [re.match(r"\| (\d+) \| \d+ \| ", r).group(1) for r in table] == \
+        ["1", "2", "3", "5", "10", "17"]
     for d, method in ((est, "design"), (sus, "subset")):
         ms = json.loads((d / "manifest.json").read_text())["estimate"]["results"][0]
         e = ms["estimate"]

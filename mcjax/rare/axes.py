@@ -22,10 +22,9 @@ Multilevel CE with one expectation-maximisation step a level (the mixture form o
 
 then the shares are smoothed, pi <- (pi_fit + pi_prev) / 2, floored at ``min_mix / (2 m)``
 and renormalised. Without the smoothing a mode that drew few elite samples at one level is
-drawn less at the next, and can vanish for good: on the union of docs/rare_events.md §1 the
-runs that had lost one of the 5 modes underestimated p by a fifth or more, enough to pull
-the mean over 300 runs below 1 by several standard errors and the coverage below 93 %
-(tests/test_rare_core.py keeps 80 such adaptations). The floor keeps a little mass on every
+drawn less at the next, and can vanish for good, and a run that has lost a mode
+underestimates p (tests/test_rare_core.py keeps 80 adaptations on the union of
+docs/rare_events.md §1 where that happened). The floor keeps a little mass on every
 component. Stop when gamma_t reaches the threshold (that level's update is
 fitted to the failure domain itself) or after ``max_levels``. The weights W keep the target
 the nominal conditional law at every level, as in plain CE.

@@ -426,7 +426,8 @@ def common_random_numbers(key, proposal: MixtureProposal,
 class OfflineGain:
     """What importance sampling from a proposal would achieve, read off plain-MC samples:
     p and the second moment E_q[y^2] = E_p[w 1_F] of one proposal draw's term, their
-    standard errors, and the gain over plain MC at equal episodes, p (1 - p) / Var_q(y)."""
+    standard errors, and the gain over plain MC at equal episodes, p (1 - p) / Var_q(y)
+    (NaN without a failure in the sample)."""
 
     p: float
     second_moment: float
@@ -451,7 +452,10 @@ def offline_gain(proposal: MixtureProposal, z, failed) -> OfflineGain:
     the sample lacks is missing from it too.
     """
     z = np.asarray(z, np.float64)
-    f = np.asarray(failed, bool)
+    f = np.asarray(failed)
+    if f.dtype != bool:
+        raise ValueError(f"offline_gain: failed must be booleans (one per episode), got dtype "
+                         f"{f.dtype}")
     if z.ndim != 2 or f.shape != z.shape[:1]:
         raise ValueError(f"offline_gain: z must be [n, {proposal.d}] and failed [n], got "
                          f"{z.shape} and {f.shape}")
@@ -461,6 +465,7 @@ def offline_gain(proposal: MixtureProposal, z, failed) -> OfflineGain:
     m2 = float(y.mean())
     se = float(y.std(ddof=1) / math.sqrt(n)) if n > 1 else math.inf
     var = m2 - p * p
-    gain = p * (1 - p) / var if var > 0 else math.inf
+    # no failure in the sample: nothing is known about the proposal's variance
+    gain = math.nan if not f.any() else p * (1 - p) / var if var > 0 else math.inf
     return OfflineGain(p=p, second_moment=m2, second_moment_se=se, gain=gain,
                        failures=int(f.sum()), n=n)
