@@ -104,6 +104,15 @@ def _subset_repeats(keys, evaluate, d: int, beta: float, basis, kind: str):
     return out
 
 
+def _fresh_batches(adapted, keys, evaluate, beta: float) -> list[dict]:
+    """One fresh batch of 2,000 from each adapted proposal (``CEResult`` each), as the
+    pipeline rows of :func:`known_answers`."""
+    ests = estimate_repeats(keys, [r.proposal for r in adapted], evaluate, 2000, beta)
+    return [{"p": e.p, "lo": e.lo, "hi": e.hi, "rel": e.rel_half_width,
+             "used": r.n_evaluated + e.n, "warned": bool(e.warnings)}
+            for r, e in zip(adapted, ests, strict=True)]
+
+
 def known_answers(repeats: int, seed: int = 0,
                   methods=("ice", "ce", "subset-is", "subset", "subset-1", "subset:one input",
                            "axes:union")) -> list[dict]:
@@ -143,24 +152,16 @@ def known_answers(repeats: int, seed: int = 0,
                 return z[:, cols].max(axis=1)
 
         if method == "axes:union":
-            ads = [axis_mixture(k, evaluate, identity_basis(lay.d), beta, CEConfig())
-                   for k in keys[:repeats]]
-            ests = estimate_repeats(keys[repeats:], [r.proposal for r in ads], evaluate, 2000,
-                                    beta)
-            runs = [{"p": e.p, "lo": e.lo, "hi": e.hi, "rel": e.rel_half_width,
-                     "used": r.n_evaluated + e.n, "warned": bool(e.warnings)}
-                    for r, e in zip(ads, ests, strict=True)]
+            runs = _fresh_batches([axis_mixture(k, evaluate, identity_basis(lay.d), beta,
+                                                CEConfig()) for k in keys[:repeats]],
+                                  keys[repeats:], evaluate, beta)
         elif method.startswith("subset"):
             runs = _subset_repeats(keys[:repeats], evaluate, lay.d, beta, basis,
                                    method.split(":")[0])
         else:
-            ces = cross_entropy_repeats(keys[:repeats], evaluate, basis, beta,
-                                        CEConfig(method=method))
-            ests = estimate_repeats(keys[repeats:], [r.proposal for r in ces], evaluate, 2000,
-                                    beta)
-            runs = [{"p": e.p, "lo": e.lo, "hi": e.hi, "rel": e.rel_half_width,
-                     "used": r.n_evaluated + e.n, "warned": bool(e.warnings)}
-                    for r, e in zip(ces, ests, strict=True)]
+            runs = _fresh_batches(cross_entropy_repeats(keys[:repeats], evaluate, basis, beta,
+                                                        CEConfig(method=method)),
+                                  keys[repeats:], evaluate, beta)
         ph = np.array([x["p"] for x in runs])
         cover = np.array([x["lo"] <= p <= x["hi"] for x in runs])
         k = int(cover.sum())
@@ -358,11 +359,12 @@ def collision_shape(plain, man: dict) -> dict:
 
 def shift_ceiling(z: np.ndarray, fail: np.ndarray, cfg, est: dict,
                   blocks=(1, 2, 3, 5, 10, 17)) -> list[dict]:
-    """What the best one-component mean shift of each time-block basis would gain over plain
-    MC, read off the plain run (mcjax.rare.estimate.offline_gain, E3): the shift is the mean
-    of one half's collisions projected on the basis (cross-entropy's optimum in the family,
-    from far more failures than an adaptation of <= 1,000 episodes sees), judged on the
-    other half, both ways round (random halves, seed 0)."""
+    """What the cross-entropy-optimal mean shift of each time-block basis would gain over
+    plain MC, read off the plain run (mcjax.rare.estimate.offline_gain, E3): the shift is the
+    mean of one half's collisions projected on the basis (the shift CE aims for in the
+    family, from far more failures than an adaptation of <= 1,000 episodes sees; no strict
+    bound, CE minimises a divergence), judged on the other half, both ways round (random
+    halves, seed 0)."""
     from mcjax.rare import MixtureProposal
     from mcjax.rare.estimate import offline_gain
 
