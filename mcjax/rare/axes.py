@@ -40,11 +40,11 @@ from scipy.special import logsumexp
 from scipy.stats import norm
 
 from mcjax.rare._evaluate import Evaluate, call, thresholds
+from mcjax.rare.ce import _QUANTILES, CEConfig, CELevel, CEResult
 from mcjax.rare.proposal import Basis, MixtureProposal, identity_basis
 
 __all__ = ["axis_mixture"]
 
-_QUANTILES = (0.5, 0.9, 0.99)
 _SMOOTHING = 0.5   # the previous level's share in pi (A2)
 
 
@@ -75,8 +75,6 @@ def axis_mixture(key, evaluate: Evaluate, basis: Basis | int, threshold: float, 
     Returns a :class:`mcjax.rare.ce.CEResult`; each level's ``theta`` is the mixture's mean
     shift sum_k pi_k c_k s_k e_j (for the figures), ``elite`` its events-or-elite count.
     """
-    from mcjax.rare.ce import CEConfig, CELevel, CEResult
-
     cfg = config or CEConfig()
     basis = identity_basis(basis) if isinstance(basis, int) else basis
     b = basis.matrix()
@@ -108,17 +106,15 @@ def axis_mixture(key, evaluate: Evaluate, basis: Basis | int, threshold: float, 
         lc, xs = _log_components(x, c, sign, col)
         lr = lc + np.log(pi)[None, :]
         lr -= logsumexp(lr, axis=1, keepdims=True)
+        # the elite is never empty (gamma <= a quantile of s), so some W_i = 1 after scaling
         lW = np.where(elite, log_w, -np.inf)
-        if np.isfinite(lW).any():
-            lW = lW - np.max(lW)
-            a = np.exp(lW)[:, None] * np.exp(lr)           # W_i r_ik, f[n, 2m]
-            mass = a.sum(axis=0)
-            has = mass > 0
-            c = np.where(has, np.maximum(0.0, (a * xs).sum(axis=0) / np.where(has, mass, 1.0)),
-                         c)
-            pi = (1.0 - _SMOOTHING) * mass / mass.sum() + _SMOOTHING * pi
-            pi = np.maximum(pi, floor)
-            pi /= pi.sum()
+        a = np.exp(lW - np.max(lW))[:, None] * np.exp(lr)    # W_i r_ik, f[n, 2m]
+        mass = a.sum(axis=0)
+        has = mass > 0   # a component no elite sample is responsible for keeps its shift
+        c = np.where(has, np.maximum(0.0, (a * xs).sum(axis=0) / np.where(has, mass, 1.0)), c)
+        pi = (1.0 - _SMOOTHING) * mass / mass.sum() + _SMOOTHING * pi
+        pi = np.maximum(pi, floor)
+        pi /= pi.sum()
         prop = _proposal(basis, c, sign, col, pi, cfg.alpha)
         mean = np.zeros(m)
         np.add.at(mean, col, pi * c * sign)

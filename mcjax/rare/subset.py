@@ -275,7 +275,7 @@ def subset_proposal(key, evaluate: Evaluate, basis, threshold: float, config=Non
     only a proposal: the fresh-batch estimate stays unbiased and its diagnostics judge it.
     Returns a :class:`mcjax.rare.ce.CEResult` (one level record per subset level).
     """
-    from mcjax.rare.ce import CEConfig, CELevel, CEResult
+    from mcjax.rare.ce import _QUANTILES, CEConfig, CELevel, CEResult
     from mcjax.rare.proposal import MixtureProposal, identity_basis
 
     cfg = config or CEConfig()
@@ -298,7 +298,7 @@ def subset_proposal(key, evaluate: Evaluate, basis, threshold: float, config=Non
         theta = b.T @ z.mean(axis=0)
         hist.append(CELevel(mode=0, level=lv.level, gamma=lv.gamma + thr, smoothing=math.nan,
                             quantiles=tuple(float(v) for v in
-                                            (*np.quantile(s, (0.5, 0.9, 0.99)), s.max())),
+                                            (*np.quantile(s, _QUANTILES), s.max())),
                             theta=tuple(float(v) for v in theta), n_evaluated=lv.n_evaluated,
                             elite=int(fail.sum()), ess=math.nan,
                             p_level=math.exp(log_p) * float(fail.mean())))
