@@ -41,7 +41,7 @@ import pandas as pd
 
 from mcjax.config import ConfigError, config_hash, to_dict
 from mcjax.contracts import Task, TaskResult, WorkerSetup
-from mcjax.io import FORMAT, OutputDir, OutputError, provenance, worker_fingerprint
+from mcjax.io import OutputDir, OutputError, worker_fingerprint
 from mcjax.planners import get_spec
 from mcjax.study import (
     IncompleteRun,
@@ -51,6 +51,8 @@ from mcjax.study import (
     failed_run,
     input_hashes,
     policies_of,
+    row_meta,
+    run_manifest,
     task_traffic,
 )
 from mcjax.sweep import Sweep
@@ -671,25 +673,13 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
         existing = out.read_episodes(quarantine=True) if resume else pd.DataFrame()
         ex = make_executor(executor, workers, scheduler, dask_local, setup, dask_batch)
         results: list[dict] = []
-        manifest = {
-            "format": FORMAT, "kind": "estimate", "sweep": sweep.to_dict(),
-            "points": [{"point": p.index, "params": p.params,
-                        "config_hash": config_hash(p.config), "config": to_dict(p.config)}
-                       for p in points],
-            "master_seed": sweep.seed, "executor": executor, "workers": ex.workers,
-            "inputs": inputs, "options": options, "worker_fingerprint": worker_fingerprint(),
-            "started": (previous or {}).get("started", _now()),
-            "resumed": [*((previous or {}).get("resumed") or [])] + ([_now()] if resume else []),
-            "status": "running",
-            "estimate": {"options": opts.to_dict(), "score": score.to_dict(), "results": results,
-                         "adaptation": []},
-            **provenance(),
-        }
+        manifest = run_manifest(
+            sweep, points, executor, ex.workers, inputs, options, previous, resume,
+            kind="estimate",
+            estimate={"options": opts.to_dict(), "score": score.to_dict(), "results": results,
+                      "adaptation": []})
         out.write_manifest(manifest)
-        meta = {"mcjax.provenance": json.dumps(
-            {k: manifest[k] for k in ("sweep", "master_seed", "inputs", "mcjax", "git_commit",
-                                      "python", "jax", "casadi", "numpy", "host")},
-            default=str)}
+        meta = row_meta(manifest)
         run = _Run(sweep, out, ex, existing, meta, quiet)
         t0 = time.perf_counter()
         for pt in points:

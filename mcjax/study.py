@@ -314,6 +314,38 @@ def failed_run(e: BaseException, out: OutputDir, wrote: bool, manifest: dict,
     return err
 
 
+def run_manifest(sweep: Sweep, points, executor: str, workers: int, inputs: dict[str, str],
+                 options: dict, previous: dict | None, resume: bool, **extra) -> dict:
+    """The manifest of a starting run (``mcjax run``) or estimate: what it computes (sweep,
+    points with their configs, seed, input hashes, options), where (executor, workers, the
+    workers' code fingerprint, provenance), and when (started, resumed; ``previous`` is the
+    manifest a resume continues). ``extra`` keys follow ``status``."""
+    return {
+        "format": FORMAT,
+        **({"kind": extra.pop("kind")} if "kind" in extra else {}),
+        "sweep": sweep.to_dict(),
+        "points": [{"point": p.index, "params": p.params,
+                    "config_hash": config_hash(p.config), "config": to_dict(p.config)}
+                   for p in points],
+        "master_seed": sweep.seed, "executor": executor, "workers": workers,
+        "inputs": inputs, "options": options,
+        "worker_fingerprint": worker_fingerprint(),
+        "started": (previous or {}).get("started", _now()),
+        "resumed": [*((previous or {}).get("resumed") or [])] + ([_now()] if resume else []),
+        "status": "running", **extra,
+        **provenance(),
+    }
+
+
+def row_meta(manifest: dict) -> dict[str, str]:
+    """The provenance every episode file carries (parquet key-value metadata): the manifest's
+    sweep, seed, input hashes and versions."""
+    return {"mcjax.provenance": json.dumps(
+        {k: manifest[k] for k in ("sweep", "master_seed", "inputs", "mcjax", "git_commit",
+                                  "python", "jax", "casadi", "numpy", "host")},
+        default=str)}
+
+
 def run_study(sweep: Sweep, out_dir: str | Path, *, executor: str = "process",
               workers: int | None = None, scheduler: str | None = None,
               dask_local: int | None = None, dask_batch: int = 4, resume: bool = False,
@@ -339,25 +371,11 @@ def run_study(sweep: Sweep, out_dir: str | Path, *, executor: str = "process",
     try:
         done = out.done_keys(set(plan.expected), traces) if resume else set()
         ex = make_executor(executor, workers, scheduler, dask_local, plan.setup, dask_batch)
-        manifest = {
-            "format": FORMAT,
-            "sweep": sweep.to_dict(),
-            "points": [{"point": p.index, "params": p.params,
-                        "config_hash": config_hash(p.config), "config": to_dict(p.config)}
-                       for p in plan.points],
-            "master_seed": sweep.seed, "executor": executor, "workers": ex.workers,
-            "inputs": plan.inputs, "options": plan.options,
-            "worker_fingerprint": worker_fingerprint(),
-            "started": (old or {}).get("started", _now()),
-            "resumed": [*((old or {}).get("resumed") or [])] + ([_now()] if resume else []),
-            "status": "running", "counts": {"total": total, "done_before": len(done)},
-            **provenance(),
-        }
+        manifest = run_manifest(sweep, plan.points, executor, ex.workers, plan.inputs,
+                                plan.options, old, resume,
+                                counts={"total": total, "done_before": len(done)})
         out.write_manifest(manifest)
-        meta = {"mcjax.provenance": json.dumps(
-            {k: manifest[k] for k in ("sweep", "master_seed", "inputs", "mcjax", "git_commit",
-                                      "python", "jax", "casadi", "numpy", "host")},
-            default=str)}
+        meta = row_meta(manifest)
         col = _Collector(plan, done, meta, quiet, flush_rows, flush_s)
         col.wrote = bool(done)
         t0 = time.perf_counter()
