@@ -428,6 +428,10 @@ def combine_subset(runs: list[dict], failures: int, episodes: int) -> dict[str, 
     estimate (ESS: the last levels' failures over their chain factors 1 + g; no weights, so
     no largest share and no k-hat).
 
+    A replicate the budget stopped below the threshold (``budget_cut``) is left out: its p
+    lacks the last levels' factors, and keeping it would pull the mean down; ``left_out``
+    lists it. The episodes it spent still count in ``episodes``.
+
     The interval's c.o.v.: with at least SUBSET_MIN_REPLICATES replicates, their spread
     sd(p_r) / (sqrt(R) p) with Student's t quantile (R - 1 degrees of freedom), which holds
     whatever the chains' and levels' correlation; with fewer, Au & Beck's sqrt(sum cov_r^2)
@@ -435,12 +439,19 @@ def combine_subset(runs: list[dict], failures: int, episodes: int) -> dict[str, 
     warning says so)."""
     from scipy.stats import t as student
 
+    left_out = [i for i, x in enumerate(runs) if x.get("budget_cut")]
+    kept = [(i, x) for i, x in enumerate(runs) if not x.get("budget_cut")]
+    runs = [x for _, x in kept]
     r = len(runs)
     ps = np.array([_f(x["p"]) for x in runs])
     covs = np.array([_f(x["cov"]) for x in runs])
-    p = float(ps.mean())
+    p = float(ps.mean()) if r else 0.0
     warns: list[str] = []
-    if r >= SUBSET_MIN_REPLICATES:
+    if r == 0:
+        cov, q = math.inf, _Z95
+        warns.append("the budget stopped every replicate below the threshold: no estimate "
+                     "(raise the budget)")
+    elif r >= SUBSET_MIN_REPLICATES:
         cov = float(ps.std(ddof=1) / (math.sqrt(r) * p)) if p > 0 else math.inf
         q = float(student.ppf(0.975, r - 1))
     else:
@@ -460,7 +471,7 @@ def combine_subset(runs: list[dict], failures: int, episodes: int) -> dict[str, 
     for x in runs:
         last = x["levels"][-1]
         ess += _f(x["n_per_level"]) * _f(last["p_level"]) / (1.0 + _f(last["chain_factor"]))
-    for i, x in enumerate(runs):
+    for i, x in kept:
         pre = f"replicate {i}: " if r > 1 else ""
         warns += [pre + w for w in x["warnings"]]
         for lv in x["levels"][1:]:
@@ -475,7 +486,8 @@ def combine_subset(runs: list[dict], failures: int, episodes: int) -> dict[str, 
     rel = (hi - lo) / (2 * p) if p > 0 and math.isfinite(hi) else math.inf
     return {"p": p, "lo": lo, "hi": hi, "rel_half_width": rel, "cov": cov, "n": episodes,
             "n_spent": episodes, "failures": failures, "ess": ess, "max_share": None,
-            "k_hat": None, "gain": gain, "replicates": r, "warnings": warns}
+            "k_hat": None, "gain": gain, "replicates": r, "left_out": left_out,
+            "warnings": warns}
 
 
 def _subset_one(run: _Run, pt, planner: str, score, event, dist, d: int,
@@ -492,7 +504,8 @@ def _subset_one(run: _Run, pt, planner: str, score, event, dist, d: int,
     for rep in range(10_000):
         left = opts.budget - ev.evaluated
         levels = min(opts.max_levels, _mcmc_levels(left, n))
-        if levels < 1 or (runs and left < runs[-1]["n_evaluated"]):
+        # a replicate starts only if the budget holds the dearest one so far
+        if levels < 1 or (runs and left < max(x["n_evaluated"] for x in runs)):
             break
         means: list[list[float]] = []
         counter.calls = 0  # the rows' levels count from 0 in every replicate
@@ -504,8 +517,12 @@ def _subset_one(run: _Run, pt, planner: str, score, event, dist, d: int,
                                 score.oriented_threshold,
                                 SubsetConfig(n_per_level=n, p0=SUBSET_P0, max_levels=levels),
                                 on_level=on_level)
+        # stopped below the threshold by the budget's level cap, not by max_levels: its p is
+        # no estimate of P(F) (the last levels are missing), so it is left out of the
+        # combination (its episodes still count as spent)
+        cut = not res.reached and levels < opts.max_levels
         runs.append({**res.to_dict(), "n_per_level": n, "max_levels": levels,
-                     "level_means": means})
+                     "level_means": means, "budget_cut": cut})
         e = combine_subset(runs, counter.failures, ev.evaluated)
         _say(quiet, f"  point {pt.index} {planner} subset replicate {rep}: p = {res.p:.3g} "
              f"in {len(res.levels)} levels; combined ±{100 * e['rel_half_width']:.0f} %")
@@ -567,7 +584,9 @@ def replay_subset(manifest: dict, df: pd.DataFrame, r: dict):
                                 evaluate, d, thr,
                                 SubsetConfig(n_per_level=int(x["n_per_level"]), p0=SUBSET_P0,
                                              max_levels=int(x["max_levels"])))
+        cap = int(x["max_levels"])
         runs.append({**res.to_dict(), "n_per_level": int(x["n_per_level"]),
+                     "budget_cut": not res.reached and cap < int(est["options"]["max_levels"]),
                      "rows": slice(start, len(order))})
     z = np.concatenate(zs) if zs else np.zeros((0, 0))
     out = combine_subset([{k: v for k, v in x.items() if k != "rows"} for x in runs],
@@ -785,6 +804,8 @@ def _line(r: dict) -> str:
     return (f"point {r['point']} {r['planner']}: p = {e['p']:.3g} [{e['lo']:.3g}, {e['hi']:.3g}]"
             f" (±{100 * e['rel_half_width']:.0f} %), {e['failures']} failures in "
             f"{r['episodes']} episodes" + (f", plain MC would need {mc:.3g}" if mc else "")
+            + (f"; replicate {', '.join(map(str, e['left_out']))} left out (the budget "
+               "stopped it below the threshold)" if e.get("left_out") else "")
             + (f"; not trusted: {warn[0]}" if warn else ""))
 
 

@@ -346,7 +346,7 @@ def _subset_by_hand(m: np.ndarray, ev: np.ndarray, n: int, max_levels: int):
     n/10+1-th largest margins); the last level is the one whose threshold reaches the
     event. Each state's lineage is the level-0 row it descends from (a chain's states all
     descend from its seed). Returns (p, level of each row, rows used, lineages per level,
-    lineages of the last level's events)."""
+    lineages of the last level's events, whether the event was reached)."""
     nc, ns = n // 10, 10
     pop_m, pop_e, pop_r = m[:n], ev[:n], np.arange(n)
     lineages = []
@@ -358,7 +358,7 @@ def _subset_by_hand(m: np.ndarray, ev: np.ndarray, n: int, max_levels: int):
         lineages.append(len(set(pop_r.tolist())))
         if gamma >= 0 or lev == max_levels:  # the level's quantile reaches the event
             return (np.exp(log_p) * pop_e.mean(), level, at, lineages,
-                    len(set(pop_r[pop_e].tolist())))
+                    len(set(pop_r[pop_e].tolist())), bool(gamma >= 0))
         log_p += np.log(0.1)
         seed_r = pop_r[order[:nc]]
         cur_m, cur_e = pop_m[order[:nc]].copy(), pop_e[order[:nc]].copy()
@@ -396,18 +396,49 @@ def test_subset_estimate_is_subset_simulation_of_its_rows(subset_run):
     ev = m > 0
     at, ps = 0, []
     for x in res["subset"]:
-        p, level, used, lineages, fail_lineages = _subset_by_hand(m[at:], ev[at:], 50,
-                                                                  x["max_levels"])
+        p, level, used, lineages, fail_lineages, reached = _subset_by_hand(
+            m[at:], ev[at:], 50, x["max_levels"])
         assert df.level.to_numpy()[at:at + used].tolist() == level[:used].tolist()
         assert x["p"] == pytest.approx(p, rel=1e-12)
         assert [lv["lineages"] for lv in x["levels"]] == lineages
         assert x["failure_lineages"] == fail_lineages
-        ps.append(p)
+        # a replicate the budget ended before the event (its level cap below the sweep's
+        # max_levels = 3) is left out of the mean
+        if reached or x["max_levels"] == 3:
+            ps.append(p)
         at += used
     assert at == len(df)
     assert o["p_hat"] == pytest.approx(np.mean(ps), rel=1e-12)
     assert o["failures"] == int(ev.sum())
     assert len(res["subset"]) >= 1 and len(res["subset"][0]["levels"]) >= 2  # MCMC ran
+
+
+def test_a_replicate_the_budget_stops_short_is_left_out(tmp_path):
+    """With a budget that ends the second replicate one level before the event, that
+    replicate's p (which lacks its last level's factor) is left out of the estimate: p_hat is
+    the first replicate's p, redone by hand from its rows; every episode still counts as
+    spent, and the report's replay of the rows leaves it out too."""
+    sw = tmp_path / "s.toml"
+    sw.write_text(SUBSET)
+    out = tmp_path / "out"
+    r = _estimate([sw, "--out", out, "--executor", "serial", "--json", "--budget", "195"])
+    assert r.returncode == 0, r.stderr[-2000:]
+    o = json.loads(r.stdout.splitlines()[-1])
+    (res,) = read_manifest(out)["estimate"]["results"]
+    first, cut = res["subset"]
+    assert first["reached"] and not first["budget_cut"]
+    assert not cut["reached"] and cut["budget_cut"] and cut["max_levels"] < 3
+    assert res["estimate"]["left_out"] == [1]
+    df = load(out).sort_values("episode")
+    m = 4.34 - df.min_d_sv0.to_numpy(float)
+    p, _, used, _, _, reached = _subset_by_hand(m, m > 0, 50, first["max_levels"])
+    assert reached
+    assert used == first["n_evaluated"] < len(df) == o["episodes"]
+    assert o["p_hat"] == pytest.approx(p, rel=1e-12) and cut["p"] != pytest.approx(p)
+    assert "replicate 1 left out" in r.stderr + r.stdout
+    rep = subprocess.run([*MCJAX, "report", str(out)], capture_output=True, text=True)
+    assert rep.returncode == 0, rep.stderr
+    assert f"| {o['p_hat']:.3g} [{o['ci_low']:.3g}, {o['ci_high']:.3g}] |" in rep.stdout
 
 
 def test_subset_report_replays_the_rows(subset_run):
