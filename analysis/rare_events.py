@@ -385,6 +385,20 @@ def shift_ceiling(z: np.ndarray, fail: np.ndarray, cfg, est: dict,
     return rows
 
 
+def bound_line(r: dict, m: dict, d: str) -> str | None:
+    """What a trusted estimate says about the event's rarity: the smallest power of ten
+    strictly above its 95 % interval; None for an untrusted one (any warning) or one without
+    a finite, positive upper end."""
+    e = _nan(r["estimate"])
+    if r["estimate"]["warnings"] or r["ce_warnings"] or not 0 < e["hi"] < math.inf:
+        return None
+    bound = 10.0 ** (math.floor(math.log10(e["hi"])) + 1)
+    return (f"- `{d}`: the 95 % interval's upper end, {_g(e['hi'])}, is below {bound:.0e}: "
+            f"the event is rarer than {bound:.0e} per episode at 95 % confidence, from "
+            f"{r['episodes']:,} closed-loop episodes ({m.get('wall_s', 0) / 60:.0f} min on "
+            f"{m.get('workers', '?')} workers).\n")
+
+
 def _table(runs, plain_p=None) -> str:
     """One row per estimate: method, episodes, p_hat and interval, diagnostics, time."""
     out = io.StringIO()
@@ -514,6 +528,11 @@ def page(ka: list[dict], tr: dict, outputs: dict, plain_dir: str, coll_dirs: lis
     w("\n**Rarer planner events.**\n\n")
     rare = [_estimate(d, outputs) + (d,) for d in rare_dirs]
     w(_table(rare))
+    w("\n")
+    for r, m, d in rare:
+        line = bound_line(r, m, d)
+        if line:
+            w(line)
     groups: dict[str, list] = {}
     for r, m, d in rare:
         groups.setdefault(m["estimate"]["options"]["event"] + " | " + m["sweep"]["name"],

@@ -2,7 +2,9 @@
 benchmarks in smoke mode, the figures and the analysis/ scripts on a tiny run (each writes
 its file, and the file has the expected rows or panels)."""
 
+import importlib.util
 import json
+import math
 import re
 import subprocess
 import sys
@@ -212,6 +214,30 @@ def test_studies_page_from_tiny_runs(tmp_path):
     assert not (tmp_path / "x.md").exists()
 
 
+def test_rare_events_page_bounds_an_event_by_a_trusted_interval(monkeypatch):
+    """The page's sentence on a trusted estimate: the smallest power of ten strictly above
+    its upper end (7.4e-5 -> 1e-4; 1e-4 itself -> 1e-3); none for a warned estimate."""
+    monkeypatch.syspath_prepend(str(ROOT / "analysis"))  # the page's own helpers
+    spec = importlib.util.spec_from_file_location("rare_events_page",
+                                                  ROOT / "analysis" / "rare_events.py")
+    page = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(page)
+    m = {"wall_s": 1500.0, "workers": 2}
+    for hi, bound in ((7.4e-5, "1e-04"), (1e-4, "1e-03"), (0.0123, "1e-01"), (9.99e-7, "1e-06")):
+        r = {"estimate": {"p": hi / 2, "lo": hi / 4, "hi": hi, "warnings": []},
+             "ce_warnings": [], "episodes": 25_000}
+        line = page.bound_line(r, m, "out")
+        assert line.startswith(f"- `out`: the 95 % interval's upper end, {hi:.3g}, is below "
+                               f"{bound}: the event is rarer than {bound} per episode")
+        assert "25,000 closed-loop episodes (25 min on 2 workers)" in line
+    r["estimate"]["warnings"] = ["ESS of the failure weights: 2.0 < 25"]
+    assert page.bound_line(r, m, "out") is None
+    r["estimate"]["warnings"], r["ce_warnings"] = [], ["did not reach the threshold"]
+    assert page.bound_line(r, m, "out") is None
+    r["ce_warnings"], r["estimate"]["hi"] = [], math.inf
+    assert page.bound_line(r, m, "out") is None
+
+
 def test_rare_events_page_from_tiny_runs(tmp_path):
     """analysis/rare_events.py on a tiny plain run and two tiny estimates: the page's
     sections come out with the numbers of those outputs (the plain count recounted here),
@@ -257,6 +283,9 @@ def test_rare_events_page_from_tiny_runs(tmp_path):
         row = f"| `{d}` | `{event}` | `{method}` | {ms['episodes']:,} "
         assert text.count(row) == 2  # the collision table and the rare one
         assert f"{e['p']:.3g} [{e['lo']:.3g}, {e['hi']:.3g}]" in text
+        # the page bounds the event only by a trusted estimate (these tiny ones warn)
+        assert (f"- `{d}`: the 95 % interval's upper end" in text) == \
+            (not e["warnings"] and not ms["ce_warnings"])
     m = json.loads((est / "manifest.json").read_text())
     m["status"] = "interrupted"
     (est / "manifest.json").write_text(json.dumps(m))
