@@ -48,7 +48,8 @@ studies: $(STAMP)
 	  --default $(STUDIES)/ia_bmpc --dense $(STUDIES)/dense --out docs/studies.md
 
 # docs/rare_events.md: known answers and brute force (in the script), then DMPC's collisions
-# by plain MC (10,000 episodes) against mcjax estimate (<= 1,000), and a rare collision
+# by plain MC (10,000 episodes) against mcjax estimate (<= 1,000), and DMPC's near misses at
+# two margins
 RARE := results/rare
 rare-events: $(STAMP)
 	$(BIN)/mcjax run sweeps/dmpc_collisions.toml --out $(RARE)/dmpc_plain --overwrite --quiet \
@@ -56,9 +57,10 @@ rare-events: $(STAMP)
 	$(MAKE) rare-estimates
 	$(BIN)/python analysis/rare_events.py --plain $(RARE)/dmpc_plain \
 	  --collision $(RARE)/dmpc_subset $(RARE)/dmpc_design \
-	  --rare $(RARE)/near_miss_subset $(RARE)/near_miss_subset_is --out docs/rare_events.md
+	  --rare $(RARE)/near_miss_subset $(RARE)/near_miss_subset_is $(RARE)/near_miss_025 \
+	  --out docs/rare_events.md
 
-# the estimates of docs/rare_events.md (each minutes on 2 cores; the plain run above ~15-30)
+# the estimates of docs/rare_events.md (their wall times are on the page)
 rare-estimates: $(STAMP)
 	$(BIN)/mcjax estimate sweeps/dmpc_collisions.toml --out $(RARE)/dmpc_subset --overwrite \
 	  --quiet > /dev/null
@@ -68,6 +70,8 @@ rare-estimates: $(STAMP)
 	  --overwrite --quiet > /dev/null
 	$(BIN)/mcjax estimate sweeps/rare_near_miss.toml --out $(RARE)/near_miss_subset_is \
 	  --overwrite --method subset-is --per-level 500 --batch 500 --quiet > /dev/null
+	$(BIN)/mcjax estimate sweeps/rare_near_miss.toml --out $(RARE)/near_miss_025 \
+	  --overwrite --event 'min_d_sv0 < 0.25' --quiet > /dev/null
 
 bench: $(STAMP)
 	$(BIN)/mcjax bench traffic
