@@ -422,15 +422,25 @@ def subset_key(seed: int, point: int, replicate: int):
     return _key(seed, point, 2_000_003, replicate)
 
 
+def _budget_ended(reached: bool, cap: int, max_levels: int) -> bool:
+    """A subset replicate ended below the threshold by a level cap the budget set (below the
+    configured max_levels), not by max_levels itself."""
+    return not reached and cap < max_levels
+
+
 def combine_subset(runs: list[dict], failures: int, episodes: int) -> dict[str, Any]:
     """The estimate of independent subset-simulation replicates (``SubsetResult.to_dict``
     each): their mean p, a log-normal 95 % interval, and the keys of an importance-sampling
     estimate (ESS: the last levels' failures over their chain factors 1 + g; no weights, so
     no largest share and no k-hat).
 
-    A replicate the budget stopped below the threshold (``budget_cut``) is left out: its p
-    lacks the last levels' factors, and keeping it would pull the mean down; ``left_out``
-    lists it. The episodes it spent still count in ``episodes``.
+    A replicate the budget ended below the threshold (``budget_cut``: its level cap came from
+    the budget left, fixed before it ran) stays in the mean: its p, the product of its level
+    probabilities and the event's share of its last population, estimates P(F) as well as
+    any replicate's, only with more noise, which the replicates' spread carries. Its "stopped
+    below the threshold" warning is therefore no reason to distrust the estimate; it is a
+    note (``budget_ended`` lists such replicates). Leaving it out instead would drop a
+    replicate for its outcome and bias p upwards.
 
     The interval's c.o.v.: with at least SUBSET_MIN_REPLICATES replicates, their spread
     sd(p_r) / (sqrt(R) p) with Student's t quantile (R - 1 degrees of freedom), which holds
@@ -439,9 +449,9 @@ def combine_subset(runs: list[dict], failures: int, episodes: int) -> dict[str, 
     warning says so)."""
     from scipy.stats import t as student
 
-    left_out = [i for i, x in enumerate(runs) if x.get("budget_cut")]
-    kept = [(i, x) for i, x in enumerate(runs) if not x.get("budget_cut")]
-    runs = [x for _, x in kept]
+    from mcjax.rare.subset import STOPPED_BELOW
+
+    ended = [i for i, x in enumerate(runs) if x.get("budget_cut")]
     r = len(runs)
     ps = np.array([_f(x["p"]) for x in runs])
     covs = np.array([_f(x["cov"]) for x in runs])
@@ -449,8 +459,8 @@ def combine_subset(runs: list[dict], failures: int, episodes: int) -> dict[str, 
     warns: list[str] = []
     if r == 0:
         cov, q = math.inf, _Z95
-        warns.append("the budget stopped every replicate below the threshold: no estimate "
-                     "(raise the budget)")
+        warns.append("no subset-simulation replicate fits in the budget: no estimate (raise "
+                     "the budget)")
     elif r >= SUBSET_MIN_REPLICATES:
         cov = float(ps.std(ddof=1) / (math.sqrt(r) * p)) if p > 0 else math.inf
         q = float(student.ppf(0.975, r - 1))
@@ -471,9 +481,10 @@ def combine_subset(runs: list[dict], failures: int, episodes: int) -> dict[str, 
     for x in runs:
         last = x["levels"][-1]
         ess += _f(x["n_per_level"]) * _f(last["p_level"]) / (1.0 + _f(last["chain_factor"]))
-    for i, x in kept:
+    for i, x in enumerate(runs):
         pre = f"replicate {i}: " if r > 1 else ""
-        warns += [pre + w for w in x["warnings"]]
+        warns += [pre + w for w in x["warnings"]
+                  if not (i in ended and w.startswith(STOPPED_BELOW))]
         for lv in x["levels"][1:]:
             a = _f(lv["accept"])
             if math.isfinite(a) and a < SUBSET_MIN_ACCEPT:
@@ -486,7 +497,7 @@ def combine_subset(runs: list[dict], failures: int, episodes: int) -> dict[str, 
     rel = (hi - lo) / (2 * p) if p > 0 and math.isfinite(hi) else math.inf
     return {"p": p, "lo": lo, "hi": hi, "rel_half_width": rel, "cov": cov, "n": episodes,
             "n_spent": episodes, "failures": failures, "ess": ess, "max_share": None,
-            "k_hat": None, "gain": gain, "replicates": r, "left_out": left_out,
+            "k_hat": None, "gain": gain, "replicates": r, "budget_ended": ended,
             "warnings": warns}
 
 
@@ -517,12 +528,9 @@ def _subset_one(run: _Run, pt, planner: str, score, event, dist, d: int,
                                 score.oriented_threshold,
                                 SubsetConfig(n_per_level=n, p0=SUBSET_P0, max_levels=levels),
                                 on_level=on_level)
-        # stopped below the threshold by the budget's level cap, not by max_levels: its p is
-        # no estimate of P(F) (the last levels are missing), so it is left out of the
-        # combination (its episodes still count as spent)
-        cut = not res.reached and levels < opts.max_levels
         runs.append({**res.to_dict(), "n_per_level": n, "max_levels": levels,
-                     "level_means": means, "budget_cut": cut})
+                     "level_means": means,
+                     "budget_cut": _budget_ended(res.reached, levels, opts.max_levels)})
         e = combine_subset(runs, counter.failures, ev.evaluated)
         _say(quiet, f"  point {pt.index} {planner} subset replicate {rep}: p = {res.p:.3g} "
              f"in {len(res.levels)} levels; combined ±{100 * e['rel_half_width']:.0f} %")
@@ -584,10 +592,12 @@ def replay_subset(manifest: dict, df: pd.DataFrame, r: dict):
                                 evaluate, d, thr,
                                 SubsetConfig(n_per_level=int(x["n_per_level"]), p0=SUBSET_P0,
                                              max_levels=int(x["max_levels"])))
-        cap = int(x["max_levels"])
+        # as recorded (a manifest from before the flag has none), and only if the replay
+        # agrees that the budget ended it below the threshold
+        cut = bool(x.get("budget_cut")) and _budget_ended(
+            res.reached, int(x["max_levels"]), int(est["options"]["max_levels"]))
         runs.append({**res.to_dict(), "n_per_level": int(x["n_per_level"]),
-                     "budget_cut": not res.reached and cap < int(est["options"]["max_levels"]),
-                     "rows": slice(start, len(order))})
+                     "budget_cut": cut, "rows": slice(start, len(order))})
     z = np.concatenate(zs) if zs else np.zeros((0, 0))
     out = combine_subset([{k: v for k, v in x.items() if k != "rows"} for x in runs],
                          seen["failures"], seen["episodes"])
@@ -804,8 +814,9 @@ def _line(r: dict) -> str:
     return (f"point {r['point']} {r['planner']}: p = {e['p']:.3g} [{e['lo']:.3g}, {e['hi']:.3g}]"
             f" (±{100 * e['rel_half_width']:.0f} %), {e['failures']} failures in "
             f"{r['episodes']} episodes" + (f", plain MC would need {mc:.3g}" if mc else "")
-            + (f"; replicate {', '.join(map(str, e['left_out']))} left out (the budget "
-               "stopped it below the threshold)" if e.get("left_out") else "")
+            + (f"; the budget ended replicate {', '.join(map(str, e['budget_ended']))} "
+               "below the threshold (its p counts, from its last level)"
+               if e.get("budget_ended") else "")
             + (f"; not trusted: {warn[0]}" if warn else ""))
 
 

@@ -402,10 +402,7 @@ def test_subset_estimate_is_subset_simulation_of_its_rows(subset_run):
         assert x["p"] == pytest.approx(p, rel=1e-12)
         assert [lv["lineages"] for lv in x["levels"]] == lineages
         assert x["failure_lineages"] == fail_lineages
-        # a replicate the budget ended before the event (its level cap below the sweep's
-        # max_levels = 3) is left out of the mean
-        if reached or x["max_levels"] == 3:
-            ps.append(p)
+        ps.append(p)  # every replicate counts, one the budget ended below the event too
         at += used
     assert at == len(df)
     assert o["p_hat"] == pytest.approx(np.mean(ps), rel=1e-12)
@@ -413,32 +410,52 @@ def test_subset_estimate_is_subset_simulation_of_its_rows(subset_run):
     assert len(res["subset"]) >= 1 and len(res["subset"][0]["levels"]) >= 2  # MCMC ran
 
 
-def test_a_replicate_the_budget_stops_short_is_left_out(tmp_path):
+def test_a_replicate_the_budget_ends_below_the_event_still_counts(tmp_path):
     """With a budget that ends the second replicate one level before the event, that
-    replicate's p (which lacks its last level's factor) is left out of the estimate: p_hat is
-    the first replicate's p, redone by hand from its rows; every episode still counts as
-    spent, and the report's replay of the rows leaves it out too."""
+    replicate's p (its level probabilities times the event's share of its last population)
+    still counts in the mean, redone by hand from the rows, and its "stopped below the
+    threshold" is a note, not a warning; `mcjax report`'s replay of the rows agrees."""
     sw = tmp_path / "s.toml"
     sw.write_text(SUBSET)
     out = tmp_path / "out"
     r = _estimate([sw, "--out", out, "--executor", "serial", "--json", "--budget", "195"])
     assert r.returncode == 0, r.stderr[-2000:]
     o = json.loads(r.stdout.splitlines()[-1])
-    (res,) = read_manifest(out)["estimate"]["results"]
+    man = read_manifest(out)
+    (res,) = man["estimate"]["results"]
     first, cut = res["subset"]
+    cap = man["estimate"]["options"]["max_levels"]
     assert first["reached"] and not first["budget_cut"]
-    assert not cut["reached"] and cut["budget_cut"] and cut["max_levels"] < 3
-    assert res["estimate"]["left_out"] == [1]
+    assert not cut["reached"] and cut["budget_cut"] and cut["max_levels"] < cap
+    assert res["estimate"]["budget_ended"] == [1]
     df = load(out).sort_values("episode")
     m = 4.34 - df.min_d_sv0.to_numpy(float)
-    p, _, used, _, _, reached = _subset_by_hand(m, m > 0, 50, first["max_levels"])
-    assert reached
-    assert used == first["n_evaluated"] < len(df) == o["episodes"]
-    assert o["p_hat"] == pytest.approx(p, rel=1e-12) and cut["p"] != pytest.approx(p)
-    assert "replicate 1 left out" in r.stderr + r.stdout
+    p0, _, used, _, _, reached = _subset_by_hand(m, m > 0, 50, first["max_levels"])
+    p1, _, used1, _, _, reached1 = _subset_by_hand(m[used:], m[used:] > 0, 50,
+                                                   cut["max_levels"])
+    assert reached and not reached1 and used + used1 == len(df) == o["episodes"]
+    assert o["p_hat"] == pytest.approx((p0 + p1) / 2, rel=1e-12)
+    assert not any("stopped after" in w for w in res["estimate"]["warnings"])
+    assert "the budget ended replicate 1 below the threshold" in r.stderr + r.stdout
     rep = subprocess.run([*MCJAX, "report", str(out)], capture_output=True, text=True)
     assert rep.returncode == 0, rep.stderr
-    assert f"| {o['p_hat']:.3g} [{o['ci_low']:.3g}, {o['ci_high']:.3g}] |" in rep.stdout
+    line = next(x for x in rep.stdout.splitlines() if x.startswith("| 0 | dmpc |"))
+    assert f"| {o['p_hat']:.3g} [{o['ci_low']:.3g}, {o['ci_high']:.3g}] |" in line
+    assert "stopped after" not in line
+
+
+def test_a_replicate_starts_only_if_the_budget_holds_the_dearest_so_far(tmp_path):
+    """Replicates of this case cost 95 or 140 episodes; after three (95, 140, 95) a budget of
+    450 leaves 120: enough for the last one's cost, not for the dearest, so no fourth
+    starts (it could only run a truncated level)."""
+    sw = tmp_path / "s.toml"
+    sw.write_text(SUBSET)
+    out = tmp_path / "out"
+    r = _estimate([sw, "--out", out, "--executor", "serial", "--budget", "450"])
+    assert r.returncode == 0, r.stderr[-2000:]
+    (res,) = read_manifest(out)["estimate"]["results"]
+    assert [x["n_evaluated"] for x in res["subset"]] == [95, 140, 95]
+    assert res["episodes"] == 330 == len(load(out))
 
 
 def test_subset_report_replays_the_rows(subset_run):

@@ -48,6 +48,9 @@ from mcjax.rare._evaluate import Evaluate, call, thresholds
 from mcjax.rare._json import plain
 from mcjax.rare._x64 import x64
 
+# the start of the warning of a run that ended below the threshold
+STOPPED_BELOW = "subset simulation stopped after"
+
 __all__ = ["SubsetConfig", "SubsetLevel", "SubsetResult", "subset_simulation",
            "subset_proposal"]
 
@@ -247,7 +250,7 @@ def subset_simulation(key, evaluate: Evaluate, d: int, threshold: float | list[f
             s = chains.reshape(ns * nc)
     p = math.exp(log_p) if math.isfinite(log_p) else 0.0
     if not reached:
-        warns.append(f"subset simulation stopped after {cfg.max_levels} levels below the "
+        warns.append(f"{STOPPED_BELOW} {cfg.max_levels} levels below the "
                      f"threshold (the last level's margin quantile {gamma:.4g} < 0)")
     cov = math.sqrt(var) if math.isfinite(var) else math.inf
     if p > 0 and math.isfinite(cov):
