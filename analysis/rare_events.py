@@ -296,7 +296,8 @@ def anatomy(d: str, outputs: dict) -> dict | None:
     steps, counts = np.unique(step, return_counts=True)
     return {"dir": d, "event": man["estimate"]["options"]["event"], "failures": int(ev.sum()),
             "replicates": [{"p": x["p"], "lineages": [lv["lineages"] for lv in x["levels"]],
-                            "failure_lineages": x["failure_lineages"]} for x in runs],
+                            "failure_lineages": x["failure_lineages"],
+                            "budget_cut": x["budget_cut"]} for x in runs],
             "max_lo": float(big.max(axis=1).min()) if len(big) else math.nan,
             "max_hi": float(big.max(axis=1).max()) if len(big) else math.nan,
             "step_lo": int(step.min()) if len(step) else -1,
@@ -385,6 +386,13 @@ def shift_ceiling(z: np.ndarray, fail: np.ndarray, cfg, est: dict,
     return rows
 
 
+def _wall(m: dict) -> str:
+    """An output's wall time and workers, as its manifest records them."""
+    t = m.get("wall_s")
+    return (f"{t / 60:.1f} min" if isinstance(t, int | float) else "? min") + \
+        f" on {m.get('workers', '?')} workers"
+
+
 def bound_line(r: dict, m: dict, d: str) -> str | None:
     """What a trusted estimate says about the event's rarity: the smallest power of ten
     strictly above its 95 % interval; None for an untrusted one (any warning) or one without
@@ -395,8 +403,7 @@ def bound_line(r: dict, m: dict, d: str) -> str | None:
     bound = 10.0 ** (math.floor(math.log10(e["hi"])) + 1)
     return (f"- `{d}`: the 95 % interval's upper end, {_g(e['hi'])}, is below {bound:.0e}: "
             f"the event is rarer than {bound:.0e} per episode at 95 % confidence, from "
-            f"{r['episodes']:,} closed-loop episodes ({m.get('wall_s', 0) / 60:.0f} min on "
-            f"{m.get('workers', '?')} workers).\n")
+            f"{r['episodes']:,} closed-loop episodes ({_wall(m)}).\n")
 
 
 def _table(runs, plain_p=None) -> str:
@@ -421,8 +428,7 @@ def _table(runs, plain_p=None) -> str:
           f"{r['episodes']:,} ({r['adaptation_episodes']:,} adapting) | "
           f"{_g(e['p'])} [{_g(e['lo'])}, {_g(e['hi'])}] | {_pct(e['rel_half_width'])} | "
           f"{e['failures']} | {e['ess']:.0f} | {ms} | {kh} | {mc:.3g} | "
-          f"{mc / r['episodes']:,.1f}x | {m.get('wall_s', 0) / 60:.1f} min on "
-          f"{m.get('workers', '?')} workers | {trusted} |\n")
+          f"{mc / r['episodes']:,.1f}x | {_wall(m)} | {trusted} |\n")
     return out.getvalue()
 
 
@@ -562,7 +568,8 @@ def page(ka: list[dict], tr: dict, outputs: dict, plain_dir: str, coll_dirs: lis
           f"from); the failures of a replicate descend from {min(fl)}-{max(fl)}:\n\n"
           "| replicate | p | lineages per level | lineages of the failures |\n|---|---|---|---|\n")
         for i, x in enumerate(a["replicates"]):
-            w(f"| {i} | {_g(x['p'])} | {' → '.join(map(str, x['lineages']))} | "
+            w(f"| {i} | {_g(x['p'])}{' (ended by the budget)' if x['budget_cut'] else ''} | "
+              f"{' → '.join(map(str, x['lineages']))} | "
               f"{x['failure_lineages']} |\n")
         if len(a["replicates"]) >= SUBSET_MIN_REPLICATES:
             w("\nA replicate's estimate rests on that many independent draws; the replicates' "

@@ -229,7 +229,7 @@ def test_rare_events_page_bounds_an_event_by_a_trusted_interval(monkeypatch):
         line = page.bound_line(r, m, "out")
         assert line.startswith(f"- `out`: the 95 % interval's upper end, {hi:.3g}, is below "
                                f"{bound}: the event is rarer than {bound} per episode")
-        assert "25,000 closed-loop episodes (25 min on 2 workers)" in line
+        assert "25,000 closed-loop episodes (25.0 min on 2 workers)" in line
     r["estimate"]["warnings"] = ["ESS of the failure weights: 2.0 < 25"]
     assert page.bound_line(r, m, "out") is None
     r["estimate"]["warnings"], r["ce_warnings"] = [], ["did not reach the threshold"]
