@@ -386,6 +386,19 @@ def shift_ceiling(z: np.ndarray, fail: np.ndarray, cfg, est: dict,
     return rows
 
 
+def agreement_line(event: str, sweep: str, g: list[tuple[dict, dict]]) -> str:
+    """Whether the estimates (result, manifest) of one event agree (every pair of 95 %
+    intervals overlaps), naming those whose diagnostics warned."""
+    es = [_nan(r["estimate"]) for r, _ in g]
+    agree = all(a["lo"] <= b["hi"] and b["lo"] <= a["hi"] for a in es for b in es)
+    warned = [f"`{m['estimate']['options']['method']}`" for r, m in g
+              if r["estimate"]["warnings"] or r["ce_warnings"]]
+    return (f"\n`{event}` ({sweep}): the {len(g)} methods "
+            f"{'agree' if agree else 'do NOT agree'} within their intervals"
+            + (f"; the diagnostics of {', '.join(warned)} say not to trust "
+               f"{'it' if len(warned) == 1 else 'them'}" if warned else "") + ".\n")
+
+
 def _wall(m: dict) -> str:
     """An output's wall time and workers, as its manifest records them."""
     t = m.get("wall_s")
@@ -545,10 +558,7 @@ def page(ka: list[dict], tr: dict, outputs: dict, plain_dir: str, coll_dirs: lis
                           []).append((r, m, d))
     for key, g in groups.items():
         if len(g) > 1:
-            es = [_nan(r["estimate"]) for r, _, _ in g]
-            agree = all(a["lo"] <= b["hi"] and b["lo"] <= a["hi"] for a in es for b in es)
-            w(f"\n`{key.split(' | ')[0]}` ({key.split(' | ')[1]}): the {len(g)} methods "
-              f"{'agree' if agree else 'do NOT agree'} within their intervals.\n")
+            w(agreement_line(*key.split(" | "), [(r, m) for r, m, _ in g]))
     for d in rare_dirs:
         a = anatomy(d, outputs)
         if a is None or not a["failures"]:

@@ -238,6 +238,30 @@ def test_rare_events_page_bounds_an_event_by_a_trusted_interval(monkeypatch):
     assert page.bound_line(r, m, "out") is None
 
 
+def test_rare_events_page_says_whether_two_estimates_of_an_event_agree(monkeypatch):
+    """Two estimates of one event agree iff their 95 % intervals overlap; a warned one is
+    named as untrusted."""
+    monkeypatch.syspath_prepend(str(ROOT / "analysis"))
+    spec = importlib.util.spec_from_file_location("rare_events_page",
+                                                  ROOT / "analysis" / "rare_events.py")
+    page = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(page)
+
+    def est(lo, hi, method, warnings=()):
+        return ({"estimate": {"p": (lo + hi) / 2, "lo": lo, "hi": hi,
+                              "warnings": list(warnings)}, "ce_warnings": []},
+                {"estimate": {"options": {"method": method}}})
+
+    a, b = est(4e-5, 1.2e-4, "subset"), est(1e-6, 3e-5, "subset-is", ["ESS 2.8 < 25"])
+    line = page.agreement_line("min_d_sv0 < 0.3", "s", [a, b])
+    assert line == ("\n`min_d_sv0 < 0.3` (s): the 2 methods do NOT agree within their "
+                    "intervals; the diagnostics of `subset-is` say not to trust it.\n")
+    c = est(2e-5, 5e-5, "ice")
+    assert "the 2 methods agree within their intervals.\n" in page.agreement_line("e", "s",
+                                                                                [a, c])
+    assert "do NOT agree" in page.agreement_line("e", "s", [a, c, b])
+
+
 def test_rare_events_page_from_tiny_runs(tmp_path):
     """analysis/rare_events.py on a tiny plain run and two tiny estimates: the page's
     sections come out with the numbers of those outputs (the plain count recounted here),
