@@ -410,16 +410,13 @@ def test_subset_estimate_is_subset_simulation_of_its_rows(subset_run):
     assert len(res["subset"]) >= 1 and len(res["subset"][0]["levels"]) >= 2  # MCMC ran
 
 
-def test_a_replicate_the_budget_ends_below_the_event_still_counts(tmp_path):
-    """With a budget that ends the second replicate one level before the event, that
+def test_a_replicate_the_budget_ends_below_the_event_still_counts(subset_run):
+    """The tiny estimate's budget ends its second replicate one level before the event; that
     replicate's p (its level probabilities times the event's share of its last population)
     still counts in the mean, redone by hand from the rows, and its "stopped below the
     threshold" is a note, not a warning; `mcjax report`'s replay of the rows agrees."""
-    sw = tmp_path / "s.toml"
-    sw.write_text(SUBSET)
-    out = tmp_path / "out"
-    r = _estimate([sw, "--out", out, "--executor", "serial", "--json", "--budget", "195"])
-    assert r.returncode == 0, r.stderr[-2000:]
+    d, _, r = subset_run
+    out = d / "out"
     o = json.loads(r.stdout.splitlines()[-1])
     man = read_manifest(out)
     (res,) = man["estimate"]["results"]
