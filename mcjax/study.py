@@ -315,14 +315,16 @@ def failed_run(e: BaseException, out: OutputDir, wrote: bool, manifest: dict,
 
 
 def run_manifest(sweep: Sweep, points, executor: str, workers: int, inputs: dict[str, str],
-                 options: dict, previous: dict | None, resume: bool, **extra) -> dict:
-    """The manifest of a starting run (``mcjax run``) or estimate: what it computes (sweep,
-    points with their configs, seed, input hashes, options), where (executor, workers, the
-    workers' code fingerprint, provenance), and when (started, resumed; ``previous`` is the
-    manifest a resume continues). ``extra`` keys follow ``status``."""
+                 options: dict, previous: dict | None, resume: bool, *,
+                 kind: str | None = None, **extra) -> dict:
+    """The manifest of a starting run (``mcjax run``) or estimate (``kind = "estimate"``):
+    what it computes (sweep, points with their configs, seed, input hashes, options), where
+    (executor, workers, the workers' code fingerprint, provenance), and when (started,
+    resumed; ``previous`` is the manifest a resume continues). ``extra`` keys follow
+    ``status``."""
     return {
         "format": FORMAT,
-        **({"kind": extra.pop("kind")} if "kind" in extra else {}),
+        **({"kind": kind} if kind is not None else {}),
         "sweep": sweep.to_dict(),
         "points": [{"point": p.index, "params": p.params,
                     "config_hash": config_hash(p.config), "config": to_dict(p.config)}
