@@ -386,13 +386,17 @@ def shift_ceiling(z: np.ndarray, fail: np.ndarray, cfg, est: dict,
     return rows
 
 
+def _warnings(r: dict) -> list[str]:
+    """An estimate's warnings, its adaptation's included: any one says not to trust it."""
+    return list(r["estimate"]["warnings"]) + list(r["ce_warnings"])
+
+
 def agreement_line(event: str, sweep: str, g: list[tuple[dict, dict]]) -> str:
     """Whether the estimates (result, manifest) of one event agree (every pair of 95 %
     intervals overlaps), naming those whose diagnostics warned."""
     es = [_nan(r["estimate"]) for r, _ in g]
     agree = all(a["lo"] <= b["hi"] and b["lo"] <= a["hi"] for a in es for b in es)
-    warned = [f"`{m['estimate']['options']['method']}`" for r, m in g
-              if r["estimate"]["warnings"] or r["ce_warnings"]]
+    warned = [f"`{m['estimate']['options']['method']}`" for r, m in g if _warnings(r)]
     return (f"\n`{event}` ({sweep}): the {len(g)} methods "
             f"{'agree' if agree else 'do NOT agree'} within their intervals"
             + (f"; the diagnostics of {', '.join(warned)} say not to trust "
@@ -411,7 +415,7 @@ def bound_line(r: dict, m: dict, d: str) -> str | None:
     strictly above its 95 % interval; None for an untrusted one (any warning) or one without
     a finite, positive upper end."""
     e = _nan(r["estimate"])
-    if r["estimate"]["warnings"] or r["ce_warnings"] or not 0 < e["hi"] < math.inf:
+    if _warnings(r) or not 0 < e["hi"] < math.inf:
         return None
     bound = 10.0 ** (math.floor(math.log10(e["hi"])) + 1)
     return (f"- `{d}`: the 95 % interval's upper end, {_g(e['hi'])}, is below {bound:.0e}: "
@@ -429,7 +433,7 @@ def _table(runs, plain_p=None) -> str:
         e = _nan(r["estimate"])
         method = m["estimate"]["options"]["method"]
         mc = math.inf if r["plain_mc_episodes"] is None else r["plain_mc_episodes"]
-        warns = list(r["estimate"]["warnings"]) + list(r["ce_warnings"])
+        warns = _warnings(r)
         ms = "-" if r["estimate"].get("max_share") is None else f"{e['max_share']:.3f}"
         kh = "-" if r["estimate"].get("k_hat") is None else f"{e['k_hat']:.2f}"
         trusted = "yes" if not warns else "no: " + "; ".join(warns)
@@ -552,13 +556,13 @@ def page(ka: list[dict], tr: dict, outputs: dict, plain_dir: str, coll_dirs: lis
         line = bound_line(r, m, d)
         if line:
             w(line)
-    groups: dict[str, list] = {}
-    for r, m, d in rare:
-        groups.setdefault(m["estimate"]["options"]["event"] + " | " + m["sweep"]["name"],
-                          []).append((r, m, d))
-    for key, g in groups.items():
+    groups: dict[tuple[str, str], list] = {}
+    for r, m, _ in rare:
+        groups.setdefault((m["estimate"]["options"]["event"], m["sweep"]["name"]),
+                          []).append((r, m))
+    for (event, sweep), g in groups.items():
         if len(g) > 1:
-            w(agreement_line(*key.split(" | "), [(r, m) for r, m, _ in g]))
+            w(agreement_line(event, sweep, g))
     for d in rare_dirs:
         a = anatomy(d, outputs)
         if a is None or not a["failures"]:
