@@ -214,14 +214,20 @@ def test_studies_page_from_tiny_runs(tmp_path):
     assert not (tmp_path / "x.md").exists()
 
 
-def test_rare_events_page_bounds_an_event_by_a_trusted_interval(monkeypatch):
-    """The page's sentence on a trusted estimate: the smallest power of ten strictly above
-    its upper end (7.4e-5 -> 1e-4; 1e-4 itself -> 1e-3); none for a warned estimate."""
-    monkeypatch.syspath_prepend(str(ROOT / "analysis"))  # the page's own helpers
+@pytest.fixture
+def page(monkeypatch):
+    """analysis/rare_events.py as a module (its own helpers on the path)."""
+    monkeypatch.syspath_prepend(str(ROOT / "analysis"))
     spec = importlib.util.spec_from_file_location("rare_events_page",
                                                   ROOT / "analysis" / "rare_events.py")
-    page = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(page)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_rare_events_page_bounds_an_event_by_a_trusted_interval(page):
+    """The page's sentence on a trusted estimate: the smallest power of ten strictly above
+    its upper end (7.4e-5 -> 1e-4; 1e-4 itself -> 1e-3); none for a warned estimate."""
     m = {"wall_s": 1500.0, "workers": 2}
     for hi, bound in ((7.4e-5, "1e-04"), (1e-4, "1e-03"), (0.0123, "1e-01"), (9.99e-7, "1e-06")):
         r = {"estimate": {"p": hi / 2, "lo": hi / 4, "hi": hi, "warnings": []},
@@ -238,14 +244,9 @@ def test_rare_events_page_bounds_an_event_by_a_trusted_interval(monkeypatch):
     assert page.bound_line(r, m, "out") is None
 
 
-def test_rare_events_page_says_whether_two_estimates_of_an_event_agree(monkeypatch):
+def test_rare_events_page_says_whether_two_estimates_of_an_event_agree(page):
     """Two estimates of one event agree iff their 95 % intervals overlap; a warned one is
     named as untrusted."""
-    monkeypatch.syspath_prepend(str(ROOT / "analysis"))
-    spec = importlib.util.spec_from_file_location("rare_events_page",
-                                                  ROOT / "analysis" / "rare_events.py")
-    page = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(page)
 
     def est(lo, hi, method, warnings=()):
         return ({"estimate": {"p": (lo + hi) / 2, "lo": lo, "hi": hi,
