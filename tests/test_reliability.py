@@ -1942,3 +1942,25 @@ def test_7_ctrl_c_while_the_console_script_is_stuck_in_an_import_is_one_line(tmp
     assert p.returncode == 130, (p.returncode, err[-1500:])
     assert err == "mcjax: interrupted during start-up; nothing was written\n", err[-1500:]
     assert not (tmp_path / "out").exists()
+
+
+# ===== Round 3: the same rules through every door. The sections follow docs/design.md §4.4's
+# mechanisms; each case is one a hostile user found on an earlier main.
+
+
+# ===== Round 3, rule 1: never write through a name mcjax did not create
+
+
+# ===== Round 3, rule 2: every part carries its run's identity, and the manifest is verified
+
+
+# ===== Round 3, rule 3: one output kind
+
+
+# ===== Round 3, rule 4: unreadable is an error
+
+
+# ===== Round 3, rule 5: user code is contained
+
+
+# ===== Round 3, rule 6: resources and threads
