@@ -1,0 +1,359 @@
+"""Adaptive multilevel splitting along an episode's time (AMS; Cérou & Guyader 2007, Stoch.
+Anal. Appl. 25(2); the tie rule of Bréhier, Gazeau, Goudenège, Lelièvre & Rousset 2016, Ann.
+Appl. Probab. 26(6)). docs/design.md §6.7 says why and how it is validated.
+
+An episode's inputs are z f[T, d] ~ N(0, I), one row per step; its running score
+s f[T] (``scores(z f[n, T, d]) -> s f[n, T]``, a plain callable, never traced) has s_t a
+function of z[0..t] only (the episode so far), higher = closer to failure. The event is
+max_t s_t >= threshold. NaN scores count as -inf (never past any level).
+
+One replicate, population N, kill count k (an int, or a fraction of N):
+
+    L_i = the k-th smallest of the N max scores                                   (A1)
+    if L_i >= threshold: stop (reached)
+    kill every episode with max score <= L_i (ties killed together): K_i >= k       (A2)
+    if K_i == N: stop (extinct, p = 0)
+    each killed one is replaced by a clone of a survivor chosen uniformly; with
+    t* = min{t : s_t > L_i} of that parent, the clone keeps z[0..t*] and draws fresh
+    N(0, 1) inputs at t > t*                                                       (A3)
+
+    p_hat = prod_i (1 - K_i / N) * (share of the final N in the event)             (A4)
+
+(A4) is unbiased for any N >= 2 and k once ties are killed together (Bréhier et al. 2016,
+Thm. 4.1); killing exactly k among ties is biased. t* is a stopping time of the inputs'
+filtration, so keeping z[0..t*] and redrawing the rest samples the law given the episode up
+to t*, and every clone's max score exceeds L_i (its s_{t*} is its parent's).
+
+Interval: R independent replicates (each its own random stream, seeded by (seed, r), so a
+replicate's outcome does not depend on how many run), p = their mean and the 95 % interval
+mean +- t_{R-1, 0.975} sd(p_r) / sqrt(R) (ddof 1), clipped to [0, 1]. Only R >= 4 is the
+rule the known-answer ladder validates (``analysis/splitting_ladder.py``); with fewer the
+result says ``validated = False`` and a warning says why. The budget is split evenly
+between the replicates; a replicate whose share ends before the threshold keeps (A4) at
+that point and marks the result not validated.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+__all__ = ["SplittingOptions", "Replicate", "SplittingResult", "splitting",
+           "combine_replicates", "MIN_REPLICATES"]
+
+# the fewest replicates whose Student-t interval the ladder validates
+MIN_REPLICATES = 4
+
+Scores = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True, kw_only=True)
+class SplittingOptions:
+    """n: population N of a replicate; k: kill at least k a iteration, an int count or a
+    fraction of n in (0, 1) (rounded, at least 1); replicates: independent replicates R;
+    budget: episodes in all, split evenly between the replicates; seed: the random streams.
+    """
+
+    n: int = 100
+    k: int | float = 0.1
+    replicates: int = 8
+    budget: int = 1_000_000
+    seed: int = 0
+
+    def __post_init__(self):
+        if not isinstance(self.n, int) or isinstance(self.n, bool) or self.n < 2:
+            raise ValueError(f"SplittingOptions.n must be an int >= 2, got {self.n!r}")
+        k = self.k
+        if isinstance(k, bool) or not isinstance(k, (int, float)):
+            raise ValueError(f"SplittingOptions.k must be an int or a fraction, got {k!r}")
+        if isinstance(k, float) and not 0.0 < k < 1.0:
+            raise ValueError(f"SplittingOptions.k as a fraction must be in (0, 1), got {k!r}")
+        if not 1 <= self.kill <= self.n - 1:
+            raise ValueError(f"SplittingOptions.k must kill between 1 and n - 1 = "
+                             f"{self.n - 1} episodes, got {k!r}")
+        if not isinstance(self.replicates, int) or isinstance(self.replicates, bool) \
+                or self.replicates < 1:
+            raise ValueError(f"SplittingOptions.replicates must be a positive int, got "
+                             f"{self.replicates!r}")
+        if not isinstance(self.budget, int) or isinstance(self.budget, bool) \
+                or self.budget < self.n * self.replicates:
+            raise ValueError(f"SplittingOptions.budget must be an int >= n * replicates = "
+                             f"{self.n * self.replicates}, got {self.budget!r}")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
+            raise ValueError(f"SplittingOptions.seed must be a non-negative int, got "
+                             f"{self.seed!r}")
+
+    @property
+    def kill(self) -> int:
+        """k as a count: the level is the kill-th smallest max score (A1)."""
+        if isinstance(self.k, float):
+            return max(1, round(self.k * self.n))
+        return int(self.k)
+
+
+@dataclass(frozen=True)
+class Replicate:
+    """One replicate: its p (A4), how it ended (``reached``, ``extinct`` or
+    ``budget_ended``), the iterations' levels L_i and kill counts K_i, its episodes and the
+    events among them, the distinct roots of its final population, and the genealogy of its
+    episodes, numbered in the order they were evaluated (0..N-1 the first draws):
+    parent int[E] (-1 for a first draw), branch int[E] (t* of (A3), -1 for a first draw),
+    iteration int[E] (0 for a first draw, i for a clone made at iteration i >= 1), root
+    int[E] (the first draw it descends from)."""
+
+    p: float
+    reached: bool
+    extinct: bool
+    budget_ended: bool
+    levels: tuple[float, ...]
+    killed: tuple[int, ...]
+    episodes: int
+    events: int
+    roots: int
+    parent: np.ndarray = field(repr=False)
+    branch: np.ndarray = field(repr=False)
+    iteration: np.ndarray = field(repr=False)
+    root: np.ndarray = field(repr=False)
+    final: np.ndarray = field(repr=False)  # episode numbers of the final population
+
+    @property
+    def iterations(self) -> int:
+        return len(self.killed)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"p": self.p, "reached": self.reached, "extinct": self.extinct,
+                "budget_ended": self.budget_ended, "levels": list(self.levels),
+                "killed": list(self.killed), "episodes": self.episodes,
+                "events": self.events, "roots": self.roots}
+
+
+@dataclass(frozen=True)
+class SplittingResult:
+    """p, its 95 % interval and relative half-width, whether that interval is the validated
+    rule, the episodes used and the events seen among them, the method, whether every
+    replicate reached the threshold, one-line warnings, the diagnostics and the
+    replicates."""
+
+    p: float
+    lo: float
+    hi: float
+    rel_half_width: float
+    validated: bool
+    episodes: int
+    events: int
+    reached: bool
+    warnings: tuple[str, ...]
+    diagnostics: dict[str, Any]
+    replicates: tuple[Replicate, ...] = field(repr=False)
+    method: str = "splitting"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"method": self.method, "p": self.p, "lo": self.lo, "hi": self.hi,
+                "rel_half_width": self.rel_half_width, "validated": self.validated,
+                "episodes": self.episodes, "events": self.events, "reached": self.reached,
+                "warnings": list(self.warnings), "diagnostics": self.diagnostics,
+                "replicates": [r.to_dict() for r in self.replicates]}
+
+
+def combine_replicates(ps) -> tuple[float, float, float, bool]:
+    """(p, lo, hi, validated) of independent replicates' estimates ps f[R]: their mean and
+    mean +- t_{R-1, 0.975} sd / sqrt(R) (ddof 1), clipped to [0, 1]; validated iff R >=
+    MIN_REPLICATES. R = 1 has no spread: (p, 0, 1, False)."""
+    from scipy.stats import t as student
+
+    ps = np.asarray(ps, np.float64)
+    r = len(ps)
+    if r == 0:
+        raise ValueError("combine_replicates: no replicate")
+    p = float(ps.mean())
+    if r == 1:
+        return p, 0.0, 1.0, False
+    half = float(student.ppf(0.975, r - 1)) * float(ps.std(ddof=1)) / math.sqrt(r)
+    return p, max(0.0, p - half), min(1.0, p + half), r >= MIN_REPLICATES
+
+
+def _call(scores: Scores, z: np.ndarray) -> np.ndarray:
+    s = np.asarray(scores(z), np.float64)
+    if s.shape != z.shape[:2]:
+        raise ValueError(f"splitting: scores(z) must have shape (n, T) = {z.shape[:2]}, got "
+                         f"{s.shape}")
+    return np.where(np.isnan(s), -np.inf, s)
+
+
+class _Lane:
+    """One replicate's bookkeeping: its random stream, its slots' episode numbers and the
+    genealogy lists."""
+
+    def __init__(self, seed: int, r: int, n: int, share: int):
+        self.rng = np.random.default_rng(np.random.SeedSequence([seed, r]))
+        self.slot = np.arange(n)              # episode number of each slot
+        self.parent = [np.full(n, -1)]
+        self.branch = [np.full(n, -1)]
+        self.iteration = [np.zeros(n, np.int64)]
+        self.root = [np.arange(n)]
+        self.roots = np.arange(n)             # root of each slot
+        self.next = n
+        self.share = share
+        self.log_c = 0.0
+        self.levels: list[float] = []
+        self.killed: list[int] = []
+        self.events = 0
+        self.end: str | None = None
+
+
+def splitting(scores: Scores, shape: tuple[int, int], threshold: float,
+              options: SplittingOptions | None = None, *, on_batch=None) -> SplittingResult:
+    """Estimate P(max_t s_t >= threshold) for z f[T, d] ~ N(0, I) by AMS (A1-A4) in
+    ``options.replicates`` independent replicates run in lockstep: every ``scores`` call
+    gets one batch, the first draws of every replicate (R N episodes), then every clone of
+    one iteration of all replicates still running.
+
+    shape: (T, d), an episode's steps and inputs per step. on_batch: optional
+    ``(info: dict[str, np.ndarray]) -> None`` called before each ``scores`` call with, for
+    each episode of the batch, its ``replicate``, ``episode`` (number within the
+    replicate), ``parent``, ``branch``, ``iteration`` and ``root``.
+    """
+    opts = options or SplittingOptions()
+    t_steps, d = shape
+    if not all(isinstance(v, int) and v >= 1 for v in (t_steps, d)):
+        raise ValueError(f"splitting: shape must be two positive ints (T, d), got {shape!r}")
+    thr = float(threshold)
+    if math.isnan(thr):
+        raise ValueError("splitting: threshold must be a number, got nan")
+    n, k, reps = opts.n, opts.kill, opts.replicates
+    share = opts.budget // reps
+    lanes = [_Lane(opts.seed, r, n, share) for r in range(reps)]
+    z = np.stack([ln.rng.standard_normal((n, t_steps, d)) for ln in lanes])  # f[R, N, T, d]
+    if on_batch is not None:
+        on_batch({"replicate": np.repeat(np.arange(reps), n),
+                  "episode": np.tile(np.arange(n), reps),
+                  "parent": np.full(reps * n, -1), "branch": np.full(reps * n, -1),
+                  "iteration": np.zeros(reps * n, np.int64),
+                  "root": np.tile(np.arange(n), reps)})
+    s = _call(scores, z.reshape(reps * n, t_steps, d)).reshape(reps, n, t_steps)
+    m = s.max(axis=2)                                                         # f[R, N]
+    for r, ln in enumerate(lanes):
+        ln.events = int(np.sum(m[r] >= thr))
+    steps = np.arange(t_steps)
+    it = 0
+    while True:
+        live = [r for r, ln in enumerate(lanes) if ln.end is None]
+        if not live:
+            break
+        it += 1
+        level = np.partition(m[live], k - 1, axis=1)[:, k - 1]
+        jobs = []   # (r, killed slots, parents' slots, level)
+        for j, r in enumerate(live):
+            ln, lv = lanes[r], float(level[j])
+            if lv >= thr:
+                ln.end = "reached"
+                continue
+            dead = np.flatnonzero(m[r] <= lv)                                     # (A2)
+            kk = len(dead)
+            if kk == n:
+                ln.end = "extinct"
+                ln.levels.append(lv)
+                ln.killed.append(kk)
+                ln.log_c = -math.inf
+                continue
+            if ln.next + kk > ln.share:
+                ln.end = "budget"
+                continue
+            alive = np.flatnonzero(m[r] > lv)
+            par = alive[ln.rng.integers(len(alive), size=kk)]
+            jobs.append((r, dead, par, lv, ln.rng.standard_normal((kk, t_steps, d))))
+            ln.levels.append(lv)
+            ln.killed.append(kk)
+            ln.log_c += math.log1p(-kk / n)
+        if not jobs:
+            continue
+        batch, info = [], {key: [] for key in ("replicate", "episode", "parent", "branch",
+                                                 "iteration", "root")}
+        for r, dead, par, lv, fresh in jobs:
+            ln = lanes[r]
+            t_star = np.argmax(s[r, par] > lv, axis=1)                            # (A3)
+            keep = steps[None, :] <= t_star[:, None]
+            batch.append(np.where(keep[:, :, None], z[r, par], fresh))
+            kk = len(dead)
+            ids = np.arange(ln.next, ln.next + kk)
+            info["replicate"].append(np.full(kk, r))
+            info["episode"].append(ids)
+            info["parent"].append(ln.slot[par])
+            info["branch"].append(t_star)
+            info["iteration"].append(np.full(kk, it))
+            info["root"].append(ln.roots[par])
+        info = {key: np.concatenate(v) for key, v in info.items()}
+        if on_batch is not None:
+            on_batch(info)
+        zc = np.concatenate(batch)
+        sc = _call(scores, zc)
+        at = 0
+        for r, dead, _par, _lv, _fresh in jobs:
+            ln, kk = lanes[r], len(dead)
+            sl = slice(at, at + kk)
+            z[r, dead] = zc[sl]
+            s[r, dead] = sc[sl]
+            m[r, dead] = sc[sl].max(axis=1)
+            ln.events += int(np.sum(m[r, dead] >= thr))
+            ln.slot[dead] = info["episode"][sl]
+            ln.roots[dead] = info["root"][sl]
+            for key, dst in (("parent", ln.parent), ("branch", ln.branch),
+                             ("iteration", ln.iteration), ("root", ln.root)):
+                dst.append(info[key][sl])
+            ln.next += kk
+            at += kk
+    out = []
+    for r, ln in enumerate(lanes):
+        share_ev = float(np.mean(m[r] >= thr))
+        p = math.exp(ln.log_c) * share_ev if ln.end != "extinct" else 0.0
+        out.append(Replicate(p=p, reached=ln.end == "reached", extinct=ln.end == "extinct",
+                             budget_ended=ln.end == "budget", levels=tuple(ln.levels),
+                             killed=tuple(ln.killed), episodes=ln.next, events=ln.events,
+                             roots=len(np.unique(ln.roots)),
+                             parent=np.concatenate(ln.parent),
+                             branch=np.concatenate(ln.branch),
+                             iteration=np.concatenate(ln.iteration),
+                             root=np.concatenate(ln.root), final=ln.slot.copy()))
+    return _result(out, thr)
+
+
+def _result(reps: list[Replicate], thr: float) -> SplittingResult:
+    p, lo, hi, validated = combine_replicates([x.p for x in reps])
+    warns: list[str] = []
+    if len(reps) < MIN_REPLICATES:
+        warns.append(f"{len(reps)} replicate{'s' if len(reps) > 1 else ''} (< "
+                     f"{MIN_REPLICATES}): the interval is not the validated rule; run at "
+                     f"least {MIN_REPLICATES} replicates")
+    ext = [i for i, x in enumerate(reps) if x.extinct]
+    for i in ext:
+        x = reps[i]
+        if x.levels and x.levels[0] == -math.inf:
+            warns.append(f"replicate {i}: the score is undefined (NaN or -inf) in every "
+                         "first draw: p = 0 says nothing; give the event a score defined "
+                         "in every episode")
+        else:
+            warns.append(f"replicate {i}: extinct at level {x.levels[-1]:.4g} (all N max "
+                         "scores tied): its p is 0; a finer score or a larger N avoids it")
+    ended = [i for i, x in enumerate(reps) if x.budget_ended]
+    if ended:
+        validated = False
+        warns.append(f"the budget ended replicate{'s' if len(ended) > 1 else ''} "
+                     f"{', '.join(map(str, ended))} below the threshold: the interval is not "
+                     "validated; raise the budget")
+    if p == 0.0:
+        validated, hi = False, 1.0
+        warns.append("no replicate has an event: p = 0 and the interval's upper end is 1; "
+                     "raise n or the budget")
+    rel = (hi - lo) / (2 * p) if p > 0 else math.inf
+    diag = {"iterations": [x.iterations for x in reps], "extinctions": len(ext),
+            "budget_ended": ended, "roots": [x.roots for x in reps],
+            "replicate_p": [x.p for x in reps], "threshold": thr}
+    return SplittingResult(p=p, lo=lo, hi=hi, rel_half_width=rel, validated=validated,
+                           episodes=sum(x.episodes for x in reps),
+                           events=sum(x.events for x in reps),
+                           reached=all(x.reached for x in reps), warnings=tuple(warns),
+                           diagnostics=diag, replicates=tuple(reps))
