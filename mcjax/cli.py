@@ -172,58 +172,123 @@ def _write_table(df, path: str) -> None:
 @click.option("--planner", default="proposed", show_default=True)
 @click.option("--seed", type=click.IntRange(0, MAX_SEED), default=None,
               help="Master seed (run.seed).")
-@click.option("--index", type=click.IntRange(0, MAX_EPISODES - 1), default=0, show_default=True,
-              help="Episode index: its traffic is fold_in(PRNGKey(seed), index).")
+@click.option("--index", type=click.IntRange(0, MAX_EPISODES - 1), default=None,
+              help="Episode index: its traffic is fold_in(PRNGKey(seed), index).  [default: 0]")
 @click.option("--replay", type=click.Path(dir_okay=False), default=None,
               help="Drive the SVs by a recorded file (t, sv, x, v[, a]) instead.")
+@click.option("--from", "from_dir", type=click.Path(file_okay=False), default=None,
+              help="Replay an episode of a finished run (mcjax run's --out DIR) from its "
+                   "recorded inputs, checked against its recorded row.")
+@click.option("--point", type=click.IntRange(min=0), default=0, show_default=True,
+              help="With --from: the sweep point.")
+@click.option("--episode", "episode_no", type=click.IntRange(0, MAX_EPISODES - 1), default=None,
+              help="With --from: the episode number.")
 @set_option
 @click.option("--trace-out", type=click.Path(dir_okay=False), default=None)
 @click.option("--plot", "plot_path", type=click.Path(dir_okay=False), default=None)
+@click.option("--animate", "animate_path", type=click.Path(dir_okay=False), default=None,
+              help="Write an animation (.gif, or .mp4 with imageio-ffmpeg); never replaces a "
+                   "file.")
+@click.option("--fps", type=float, default=None,
+              help="Animation frames per second  [default: real time, 1/scenario.dt_s]")
+@click.option("--dpi", type=click.IntRange(20, 400), default=100, show_default=True,
+              help="Animation resolution (a frame is 10 x 3 inches).")
 @click.option("--json", "as_json", is_flag=True, help="End with one JSON line of the metrics.")
-def episode_cmd(config_path, planner, seed, index, replay, sets, trace_out, plot_path, as_json):
-    """Run one closed-loop episode, print its metrics, optionally save trace and picture."""
+def episode_cmd(config_path, planner, seed, index, replay, from_dir, point, episode_no, sets,
+                trace_out, plot_path, animate_path, fps, dpi, as_json):
+    """Run one closed-loop episode (or replay one of a run), print its metrics, optionally
+    save its trace, picture and animation."""
     import math
 
+    from mcjax.animate import (
+        check_animation_target,
+        check_fps,
+        recorded_episode,
+        replay_mismatches,
+        run_with_plans,
+    )
     from mcjax.episode import read_replay, run_episode
-    from mcjax.io import check_writable
+    from mcjax.io import OutputError, check_writable
     from mcjax.planners import get_spec
     from mcjax.traffic.phase import episode_slice, traffic_batch, traffic_from_record
 
-    ov = _overrides(sets)
-    if seed is not None:
-        ov["run.seed"] = seed
-    cfg = load_config(config_path, ov)
+    check_fps(fps)
+    if fps is not None and not animate_path:
+        raise ConfigError(f"--fps {fps:g}: needs --animate FILE")
+    if from_dir is None and episode_no is not None:
+        raise ConfigError(f"--episode {episode_no}: needs --from DIR (a finished run); a new "
+                          "episode is chosen by --index")
+    if from_dir is not None:
+        given = [o for o, v in (("--config", config_path), ("--seed", seed), ("--index", index),
+                                ("--replay", replay), ("--set", sets)) if v]
+        if given or (index is not None):
+            raise ConfigError(f"--from {from_dir!r}: replays the run's own inputs; "
+                              f"{(given or ['--index'])[0]} cannot be combined with it")
+        if episode_no is None:
+            raise ConfigError(f"--from {from_dir!r}: needs --episode E")
     try:
         spec = get_spec(planner)
     except KeyError as e:
         raise ConfigError(str(e.args[0])) from None
-    cfg = _resolve(cfg, (planner,))
     for opt, path in (("--trace-out", trace_out), ("--plot", plot_path)):
         if path:  # before any work: an unwritable target fails now, not after the episode
             _check_suffix(opt, path)
             check_writable(path, opt)
+    if animate_path:
+        check_animation_target(animate_path)
+    rec = None
+    if from_dir is not None:
+        rec = recorded_episode(from_dir, point, planner, episode_no)
+        cfg, traffic = rec.cfg, rec.traffic
+    else:
+        ov = _overrides(sets)
+        if seed is not None:
+            ov["run.seed"] = seed
+        cfg = _resolve(load_config(config_path, ov), (planner,))
     if replay:
         sv_x, sv_v, sv_a = read_replay(replay, cfg.scenario.dt_s)
         cfg = cfg.replace(**{"scenario.steps": int(sv_a.shape[0]),
                              "scenario.sv_x0_m": [float(v) for v in sv_x[0]],
                              "scenario.sv_v0_mps": [float(v) for v in sv_v[0]]})
         traffic = traffic_from_record(cfg, sv_x, sv_v, sv_a)
+    elif rec is None:
+        traffic = episode_slice(traffic_batch(cfg, [index or 0]), 0)
+    plans = None
+    want_trace = bool(trace_out or plot_path or animate_path)
+    if plot_path or animate_path:
+        res, plans = run_with_plans(cfg, planner, traffic, trace=True)
     else:
-        traffic = episode_slice(traffic_batch(cfg, [index]), 0)
-    res = run_episode(cfg, planner, traffic, trace=bool(trace_out or plot_path))
+        res = run_episode(cfg, planner, traffic, trace=want_trace)
     m = res.metrics
-    src = f"replay {replay}" if replay else f"seed {cfg.run.seed}, episode {index}"
+    if rec is not None:
+        bad = replay_mismatches(m, rec.row)
+        if bad:
+            more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
+            raise OutputError(f"--from {rec.label}: the replay of {planner} differs from the "
+                              f"recorded row: {bad[0]}{more}; the run was computed by "
+                              f"{rec.provenance}; nothing written")
+    src = (f"replay {replay}" if replay else f"{rec.label} (replayed)" if rec is not None
+           else f"seed {cfg.run.seed}, episode {index or 0}")
     click.echo(f"{planner} ({cfg.variant} variant), {src}:")
     for k, v in m.items():
         click.echo(f"  {k:18s} {v:.4g}" if isinstance(v, float) else f"  {k:18s} {v}")
+    if rec is not None:
+        n = sum(1 for k in m if "_ms_" not in k and k in rec.row)
+        click.echo(f"replay matches the recorded row ({n} metrics, wall times aside)")
     if trace_out:
         _write_table(res.trace, trace_out)
+    occ = traffic.occupancy[spec.occupancy] if spec.occupancy else None
+    title = f"{planner}: {m['approach']}, success={m['success']}"
     if plot_path:
         from mcjax.plots import plot_episode, save_figure
 
-        occ = traffic.occupancy[spec.occupancy] if spec.occupancy else None
-        title = f"{planner}: {m['approach']}, success={m['success']}"
-        save_figure(plot_episode(res.trace, cfg, title, occ), plot_path)
+        save_figure(plot_episode(res.trace, cfg, title, occ, plans=plans), plot_path)
+    if animate_path:
+        from mcjax.animate import animate_episode
+
+        n = animate_episode(res.trace, cfg, animate_path, occupancy=occ, plans=plans,
+                            title=f"{title} ({src})", fps=fps, dpi=dpi)
+        click.echo(f"wrote {animate_path} ({n} frames)")
     if as_json:
         clean = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in m.items()}
         click.echo(json.dumps(clean))

@@ -9,6 +9,7 @@ reference) and displays in Jupyter as any figure does."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,8 @@ import pandas as pd
 
 from mcjax.config import Config
 
-__all__ = ["plot_episode", "save_figure", "new_figure", "summary_figure", "estimate_figure"]
+__all__ = ["plot_episode", "draw_scene", "EpisodePlans", "vehicle_colors", "n_svs_of",
+           "save_figure", "new_figure", "summary_figure", "estimate_figure"]
 
 
 def new_figure(**kwargs):
@@ -43,70 +45,200 @@ def save_figure(fig, path: str | Path) -> None:
                                               format=p.suffix[1:]))
 
 
-def plot_episode(trace: pd.DataFrame, cfg: Config, title: str = "", occupancy=None,
-                 snapshot_k: int | None = None, n_snapshots: int = 6):
-    """Road with EV/SV boxes at snapshot times and their paths, one step's occupancies, and
-    below it EV speed, acceleration (with bounds), lateral position and steering over time.
+@dataclass(frozen=True)
+class EpisodePlans:
+    """What the planner predicted at each step k = 0..K-1 of an episode (not in its trace):
+    the EV's predicted states, and for a branch planner (IA-BMPC, docs/design.md §2.7.5)
+    every branch's with its mode probability P_{s,m} (branch b = 3 s + m) and the SV-mode
+    boxes it kept out of.
 
-    occupancy: optional f[K, S, N+1, 2] occupancy boxes of the planner's policy.
-    Returns the matplotlib figure.
-    """
+    x_pred: f[K, 5, Np+1] (column 0 = now); branch_x: f[K, B, 5, Np+1] or None;
+    branch_p: f[K, B] or None; branch_boxes: f[K, B, Np, 2] [x_lo, x_hi] at steps 1..Np, or
+    None."""
+
+    x_pred: np.ndarray
+    branch_x: np.ndarray | None = None
+    branch_p: np.ndarray | None = None
+    branch_boxes: np.ndarray | None = None
+
+
+def n_svs_of(trace: pd.DataFrame) -> int:
+    """The number of SVs of a trace (columns sv0_x, sv1_x, ...)."""
+    n = 0
+    while f"sv{n}_x" in trace.columns:
+        n += 1
+    return n
+
+
+def vehicle_colors(n_sv: int) -> dict:
+    """The EV red, SV 0 and 1 as in the paper's figures, further SVs from a qualitative map;
+    keys ``"ev"`` and 0..n_sv-1."""
+    palette = ["tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown", "tab:pink",
+               "tab:olive", "tab:cyan"]
+    return {"ev": "tab:red", **{s: palette[s % len(palette)] for s in range(n_sv)}}
+
+
+def _sv_y(trace: pd.DataFrame, cfg: Config, s: int) -> np.ndarray:
+    if f"sv{s}_y" in trace.columns:
+        return trace[f"sv{s}_y"].to_numpy(float)
+    return np.full(len(trace), cfg.scenario.lane_center_m(1))
+
+
+def _num(v) -> float | None:
+    """A finite number, or None (NaN, missing, not a number)."""
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return None
+    return f if np.isfinite(f) else None
+
+
+def _decision_text(r, lane_width_m: float) -> str:
+    """A step's decision: the target lane (Algorithm 1's maneuver, 0 = lane 1; else from
+    y_ref), the reference speed, and IA-BMPC's reported branch."""
+    parts = []
+    man, y_ref, v_ref = _num(r.get("maneuver")), _num(r.get("y_ref")), _num(r.get("v_ref"))
+    if man is not None:
+        parts.append(f"lane {int(man) + 1}")
+    elif y_ref is not None:
+        parts.append(f"lane {1 if y_ref < lane_width_m else 2}")
+    if v_ref is not None:
+        parts.append(f"v_ref {v_ref:.1f} m/s" if v_ref >= 0 else "v_ref unavailable")
+    if isinstance(r.get("branch"), str) and r.get("branch"):
+        parts.append(f"branch {r['branch']}")
+    return ", ".join(parts)
+
+
+def _keep_outs(ax, cfg: Config, boxes: np.ndarray, colors: list, weight: np.ndarray) -> None:
+    """Keep-out boxes f[R, n, 2] ([x_lo, x_hi] at prediction steps 1..n) over the occupancy
+    band of lane 2, each row in its colour, fainter further ahead and by its ``weight``."""
+    from matplotlib.patches import Rectangle
+
+    y0, y1 = cfg.reachability.occupancy_y_m
+    n = boxes.shape[1]
+    for r in range(boxes.shape[0]):
+        for i in range(n):
+            bl, bh = boxes[r, i]
+            if not (np.isfinite(bl) and np.isfinite(bh)):
+                continue
+            fade = 1.0 - i / n
+            ax.add_patch(Rectangle((bl, y0), bh - bl, y1 - y0, fc=colors[r], ec="none",
+                                   alpha=(0.02 + 0.1 * fade) * float(weight[r]), zorder=0.5))
+
+
+def draw_scene(ax, trace: pd.DataFrame, cfg: Config, steps, *, occupancy=None,
+               plan_step: int | None = None, plans: EpisodePlans | None = None,
+               window_m: float | None = None, readout: bool = False,
+               label_times: bool = False) -> None:
+    """The road at the given steps: both lanes and the lane end (docs/design.md §1.1), the
+    EV and every SV as boxes at each step of ``steps`` (earlier ones fainter), their paths up
+    to the last of them; at ``plan_step``, the occupancies the planner used (``occupancy``
+    f[K, S, N+1, 2], prediction steps 1..N, fainter further ahead; docs/design.md §2.3.3),
+    the EV's predicted path and, for IA-BMPC, each branch's path and SV-mode boxes weighted
+    by its mode probability (``plans``). ``window_m``: an x range that long following the EV
+    at the last step (a quarter of it behind; default: the whole episode). ``readout``:
+    time, speed and the step's decision as text above the axes. The still figure
+    (:func:`plot_episode`) and every animation frame (:mod:`mcjax.animate`) are drawn by
+    this function."""
     import matplotlib
     from matplotlib.patches import Rectangle
 
     sc, veh = cfg.scenario, cfg.vehicle
     w = sc.lane_width_m
-    n_sv = 0
-    while f"sv{n_sv}_x" in trace.columns:
-        n_sv += 1
+    n_sv = n_svs_of(trace)
+    colors = vehicle_colors(n_sv)
+    steps = [int(k) for k in steps]
+    last = max(steps)
+    ev_x, ev_y = trace["ev_x"].to_numpy(float), trace["ev_y"].to_numpy(float)
+    sv_x = [trace[f"sv{s}_x"].to_numpy(float) for s in range(n_sv)]
+    sv_y = [_sv_y(trace, cfg, s) for s in range(n_sv)]
+    if window_m is None:
+        x_all = np.concatenate([ev_x, *sv_x])
+        lo, hi = np.nanmin(x_all) - 10, np.nanmax(x_all) + 10
+    else:
+        lo = ev_x[last] - 0.25 * window_m
+        hi = lo + window_m
+    ax.axhline(0, color="k", lw=1.5)
+    ax.axhline(2 * w, color="k", lw=1.5)
+    ax.plot([min(lo, sc.x_ter_m), sc.x_ter_m], [w, w], "k--", lw=1)
+    ax.plot([sc.x_ter_m, sc.x_ter_m], [0, w], "k", lw=2.5)
+    ax.fill_between([sc.x_ter_m, max(hi, sc.x_ter_m + 5)], 0, w, color="0.85")
+    upto = slice(0, last + 1)
+    ax.plot(ev_x[upto], ev_y[upto], color=colors["ev"], lw=1, label="EV path")
+    for s in range(n_sv):
+        ax.plot(sv_x[s][upto], sv_y[s][upto], color=colors[s], lw=0.8, alpha=0.6)
+    planned = plans is not None and plan_step is not None and plan_step < plans.x_pred.shape[0]
+    branches = planned and plans.branch_x is not None
+    if plan_step is not None and occupancy is not None and plan_step < occupancy.shape[0]:
+        occ = occupancy[plan_step, :, 1:]
+        _keep_outs(ax, cfg, occ, [colors[s] for s in range(occ.shape[0])], np.ones(len(occ)))
+    if branches and plans.branch_boxes is not None:
+        p = plans.branch_p[plan_step]
+        _keep_outs(ax, cfg, plans.branch_boxes[plan_step],
+                   [colors.get(b // 3, "0.4") for b in range(len(p))], p)
+    if planned:
+        xp = plans.x_pred[plan_step]
+        ax.plot(xp[0], xp[1], color=colors["ev"], lw=1.2, marker=".", ms=3,
+                label="EV prediction")
+    if branches:  # over the prediction: the reported branch is one of them
+        for b, (xb, p) in enumerate(zip(plans.branch_x[plan_step], plans.branch_p[plan_step],
+                                        strict=True)):
+            s, m = divmod(b, 3)
+            ax.plot(xb[0], xb[1], color=colors.get(s, "0.4"), lw=0.6 + 1.6 * p,
+                    alpha=0.2 + 0.8 * p, ls=("-", "--", ":")[m])
+    alphas = [1.0] if len(steps) == 1 else [0.25 + 0.75 * j / (len(steps) - 1)
+                                            for j in range(len(steps))]
+    cmap = matplotlib.colormaps["viridis"]
+    for j, (k, a) in enumerate(zip(steps, alphas, strict=True)):
+        ax.add_patch(Rectangle((ev_x[k] - veh.length_m / 2, ev_y[k] - veh.width_m / 2),
+                               veh.length_m, veh.width_m, color=colors["ev"], alpha=a))
+        for s in range(n_sv):
+            ax.add_patch(Rectangle((sv_x[s][k] - veh.length_m / 2, sv_y[s][k] - veh.width_m / 2),
+                                   veh.length_m, veh.width_m, color=colors[s], alpha=a))
+        if label_times:
+            ax.text(ev_x[k], ev_y[k] - 1.6, f"{trace['t'].iloc[k]:.1f}s", fontsize=7,
+                    ha="center", color=cmap(j / max(len(steps) - 1, 1)))
+    if readout:  # above the axes, clear of the road
+        r = trace.iloc[last]
+        dec = _decision_text(trace.iloc[last if plan_step is None else plan_step], w)
+        ax.text(0.0, 1.02, f"t = {r['t']:5.2f} s   v = {r['ev_v']:5.2f} m/s"
+                + (f"\nplan: {dec}" if dec else ""), transform=ax.transAxes, fontsize=8,
+                va="bottom", ha="left", family="monospace")
+    ax.set_xlim(lo, hi)
+    ax.set_ylim(-0.5, 2 * w + 0.5)
+    ax.set_ylabel("y [m]")
+
+
+def plot_episode(trace: pd.DataFrame, cfg: Config, title: str = "", occupancy=None,
+                 snapshot_k: int | None = None, n_snapshots: int = 6,
+                 plans: EpisodePlans | None = None):
+    """Road with EV/SV boxes at snapshot times and their paths, one step's occupancies (and
+    predicted paths, given ``plans``), and below it EV speed, acceleration (with bounds),
+    lateral position and steering over time.
+
+    occupancy: optional f[K, S, N+1, 2] occupancy boxes of the planner's policy.
+    Returns the matplotlib figure.
+    """
+    sc = cfg.scenario
+    n_sv = n_svs_of(trace)
+    colors = vehicle_colors(n_sv)
     branch = "sv0_P_opt" in trace.columns
     nrows = 7 if branch else 5
     fig = new_figure(figsize=(11, 2.0 * nrows + 1))
     gs = fig.add_gridspec(nrows, 1, height_ratios=[2.2] + [1] * (nrows - 1))
     ax = fig.add_subplot(gs[0])
-    x_all = np.concatenate([trace["ev_x"].to_numpy()] +
-                           [trace[f"sv{s}_x"].to_numpy() for s in range(n_sv)])
-    lo, hi = np.nanmin(x_all) - 10, np.nanmax(x_all) + 10
-    ax.axhline(0, color="k", lw=1.5)
-    ax.axhline(2 * w, color="k", lw=1.5)
-    ax.plot([lo, sc.x_ter_m], [w, w], "k--", lw=1)
-    ax.plot([sc.x_ter_m, sc.x_ter_m], [0, w], "k", lw=2.5)
-    ax.fill_between([sc.x_ter_m, max(hi, sc.x_ter_m + 5)], 0, w, color="0.85")
     snaps = np.linspace(0, len(trace) - 1, n_snapshots).round().astype(int)
-    cmap = matplotlib.colormaps["viridis"]
-    # the EV red, SV 0 and 1 as in the paper's figures, further SVs from a qualitative map
-    palette = ["tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown", "tab:pink",
-               "tab:olive", "tab:cyan"]
-    colors = {"ev": "tab:red", **{s: palette[s % len(palette)] for s in range(n_sv)}}
-    ax.plot(trace["ev_x"], trace["ev_y"], color=colors["ev"], lw=1, label="EV path")
-    for s in range(n_sv):
-        ax.plot(trace[f"sv{s}_x"], np.full(len(trace), 1.5 * w), color=colors.get(s, "0.4"),
-                lw=0.8, alpha=0.6)
-    for j, i in enumerate(snaps):
-        a = 0.25 + 0.75 * j / max(len(snaps) - 1, 1)
-        r = trace.iloc[i]
-        ax.add_patch(Rectangle((r["ev_x"] - veh.length_m / 2, r["ev_y"] - veh.width_m / 2),
-                               veh.length_m, veh.width_m, angle=0.0, color=colors["ev"], alpha=a))
-        for s in range(n_sv):
-            ax.add_patch(Rectangle((r[f"sv{s}_x"] - veh.length_m / 2, 1.5 * w - veh.width_m / 2),
-                                   veh.length_m, veh.width_m, color=colors.get(s, "0.4"), alpha=a))
-        ax.text(r["ev_x"], r["ev_y"] - 1.6, f"{r['t']:.1f}s", fontsize=7, ha="center",
-                color=cmap(j / max(len(snaps) - 1, 1)))
-    if occupancy is not None:
+    k0 = None
+    if occupancy is not None or plans is not None:
         k0 = snapshot_k if snapshot_k is not None else int(snaps[len(snaps) // 2])
-        k0 = min(k0, occupancy.shape[0] - 1)
-        y0, y1 = cfg.reachability.occupancy_y_m
-        for s in range(occupancy.shape[1]):
-            for i in range(1, occupancy.shape[2], 4):
-                bl, bh = occupancy[k0, s, i]
-                ax.add_patch(Rectangle((bl, y0), bh - bl, y1 - y0, fill=False,
-                                       ec=colors.get(s, "0.4"), lw=0.6, alpha=0.5))
-        ax.set_title(f"{title}  (occupancies at t = {k0 * sc.dt_s:.2f} s)", fontsize=10)
+        k0 = min(k0, (occupancy if occupancy is not None else plans.x_pred).shape[0] - 1)
+    draw_scene(ax, trace, cfg, snaps, occupancy=occupancy, plan_step=k0, plans=plans,
+               label_times=True)
+    if k0 is not None:
+        what = "occupancies" if occupancy is not None else "prediction"
+        ax.set_title(f"{title}  ({what} at t = {k0 * sc.dt_s:.2f} s)", fontsize=10)
     else:
         ax.set_title(title, fontsize=10)
-    ax.set_xlim(lo, hi)
-    ax.set_ylim(-0.5, 2 * w + 0.5)
-    ax.set_ylabel("y [m]")
     t = trace["t"]
     panels = [("ev_v", "v [m/s]"), ("ev_a", "a [m/s²]"), ("ev_y", "y [m]"), ("delta", "δ [rad]")]
     for r, (col, label) in enumerate(panels, start=1):
