@@ -318,8 +318,6 @@ def episode_cmd(config_path, planner, seed, index, replay, from_dir, point, epis
 def run_cmd(sweep_path, out_dir, episodes, executor, workers, scheduler, dask_local, dask_batch,
             resume, overwrite, fmt, traces, quiet, sets):
     """Run the study SWEEP_PATH into --out, then print its Table-III summary and draw it."""
-    from pathlib import Path
-
     from mcjax.plots import summary_figure
     from mcjax.stats import render, table3
     from mcjax.study import run_study
@@ -328,11 +326,12 @@ def run_cmd(sweep_path, out_dir, episodes, executor, workers, scheduler, dask_lo
     if scheduler or dask_local:
         executor = "dask"
     sw = load_sweep(sweep_path, episodes, _overrides(sets))
+    # the figure is drawn into the output before it completes, and recorded as mcjax's
     df = run_study(sw, out_dir, executor=executor, workers=workers, scheduler=scheduler,
                    dask_local=dask_local, dask_batch=dask_batch, resume=resume,
-                   overwrite=overwrite, traces=traces, fmt=fmt, quiet=quiet)
+                   overwrite=overwrite, traces=traces, fmt=fmt, quiet=quiet,
+                   figures={"summary.png": summary_figure})
     click.echo(render(table3(df), "markdown", "3"))
-    summary_figure(df, Path(out_dir) / "summary.png")
     click.echo(f"wrote {out_dir}/episodes/ ({len(df)} rows), manifest.json, summary.png")
 
 

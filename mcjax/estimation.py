@@ -666,7 +666,7 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
     score = _score(opts, event, columns)
     inputs = input_hashes(sweep, points)
     options = {"traces": False, "format": "parquet"}
-    out = OutputDir(out_dir, resume=resume, overwrite=overwrite)
+    out = OutputDir(out_dir, resume=resume, overwrite=overwrite, kind="estimate")
     previous = out.check()
     if previous is not None:
         if previous.get("kind") != "estimate":

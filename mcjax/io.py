@@ -79,8 +79,12 @@ COMPACT_PART = "part-0000000000.parquet"  # sorts first: its rows win over dupli
 TMP_TAG = ".mcjax-"  # atomic_write's temp files are named .NAME.mcjax-XXXXXXXX.tmp
 SWAP_JOURNAL = ".mcjax-swap"  # in a staging folder: the swap into DIR is under way
 OLD = ".mcjax-old"  # in a staging folder: the old output's entries, removed after the swap
-# what a run writes into DIR; anything else there is the user's and is never touched
-OWN_ENTRIES = {MANIFEST, "episodes", "steps", "episodes.csv", "summary.png", QUARANTINE, LOCK}
+# every name an output of mcjax may hold in DIR; which of them an output holds is recorded
+# in its manifest ("entries"): a name it does not record is the user's and is never touched
+FIGURES = {"run": "summary.png", "estimate": "estimate.png"}
+OWN_ENTRIES = {MANIFEST, "episodes", "steps", "episodes.csv", QUARANTINE, LOCK,
+               *FIGURES.values()}
+KINDS = ("run", "estimate")
 DATASETS = ("episodes", "steps")
 # the packages whose versions shape the results: a resume refuses to mix them
 DEPENDENCIES = ("mcjax", "python", "jax", "jaxlib", "casadi", "numpy", "scipy", "pandas",
@@ -207,7 +211,30 @@ def provenance() -> dict[str, Any]:
 
 # the manifest's fields that mcjax reads back, with their types
 _MANIFEST_TYPES = {"sweep": dict, "points": list, "status": str, "counts": dict,
-                   "inputs": dict, "format": int, "options": dict}
+                   "inputs": dict, "format": int, "options": dict, "entries": list,
+                   "kind": str}
+
+
+def output_entries(kind: str, options: dict, figures=()) -> list[str]:
+    """The names an output of ``kind`` with ``options`` (traces, format) writes into DIR,
+    its ``figures`` included."""
+    names = {MANIFEST, "episodes", QUARANTINE, LOCK, *figures}
+    if options.get("traces"):
+        names.add("steps")
+    if options.get("format") == "csv":
+        names.add("episodes.csv")
+    return sorted(names)
+
+
+def recorded_entries(manifest: dict) -> set[str]:
+    """The names of DIR that ``manifest``'s output wrote (an older manifest records none:
+    those its kind and options write)."""
+    rec = manifest.get("entries")
+    if isinstance(rec, list):
+        return {n for n in rec if n in OWN_ENTRIES}
+    kind = manifest.get("kind", "run")
+    return set(output_entries(kind, manifest.get("options") or {},
+                              [FIGURES[kind]] if kind in FIGURES else []))
 
 
 def read_manifest(root: str | Path) -> dict[str, Any] | None:
@@ -329,11 +356,63 @@ def _printable(raw: bytes, limit: int = 160) -> str:
     return (text + ("…" if len(raw) > limit else "")) or "unknown"
 
 
+_LOCK_TEXT = re.compile(r"pid [0-9]+ on host [^\n]{0,255}, since [0-9T:+\-]+\n?")
+
+
+def _lock_problem(st: os.stat_result, text: bytes | None) -> str | None:
+    """Why a lock file is not one mcjax may reopen and write (None: it is): it must be a
+    regular file with a single name (a hard link is another name of a user's file) holding
+    nothing or the text of an mcjax lock (docs/design.md §4.4)."""
+    if stat.S_ISLNK(st.st_mode):
+        return "is a symbolic link"
+    if stat.S_ISDIR(st.st_mode):
+        return "is a directory"
+    if not stat.S_ISREG(st.st_mode):
+        return "is not a regular file"
+    if st.st_nlink != 1:
+        return f"has {st.st_nlink} names (a hard link to another file)"
+    if text is not None and text and (len(text) > 4096 or not _LOCK_TEXT.fullmatch(
+            text.decode(errors="replace"))):
+        return "holds text mcjax did not write"
+    return None
+
+
+def _lock_refusal(what: str, path: Path, problem: str) -> OutputError:
+    return OutputError(f"{what}: its lock file {str(path)!r} {problem}; mcjax never writes "
+                       "through or replaces it (remove it yourself if no mcjax run uses the "
+                       "directory)")
+
+
+def check_lock_file(path: Path, what: str) -> None:
+    """Refuse now, before anything moves, a lock file mcjax would not reopen."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return
+    except OSError as e:
+        raise _lock_refusal(what, path, f"cannot be examined ({e.strerror})") from None
+    text = None
+    if stat.S_ISREG(st.st_mode) and st.st_nlink == 1:
+        try:
+            fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+        except OSError as e:
+            raise _lock_refusal(what, path, f"cannot be opened ({e.strerror})") from None
+        try:
+            text = os.pread(fd, 4097, 0)
+        finally:
+            os.close(fd)
+    problem = _lock_problem(st, text)
+    if problem:
+        raise _lock_refusal(what, path, problem)
+
+
 class DirLock:
     """An exclusive ``flock`` on ``DIR/.mcjax.lock`` holding the holder's pid, host and start
     time. The OS releases it when the holder dies; the text it leaves behind then marks the
-    lock as stale. The file is opened without following a symbolic link and must be a
-    regular file; it is never unlinked while a run may wait on it."""
+    lock as stale. The file is created new (exclusively, no link followed); an existing one
+    is reopened without following a link and used only if it is a regular file with a
+    single name holding an mcjax lock's text (or nothing); it is never unlinked while a run
+    may wait on it."""
 
     def __init__(self, root: Path):
         self.path = Path(root) / LOCK
@@ -343,19 +422,20 @@ class DirLock:
     def acquire(self, what: str) -> None:
         import fcntl
 
-        flags = os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC
+        base = os.O_RDWR | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC
         try:
-            fd = os.open(self.path, flags, 0o666 & ~_UMASK)
+            try:
+                fd = os.open(self.path, base | os.O_CREAT | os.O_EXCL, 0o666 & ~_UMASK)
+            except FileExistsError:
+                fd = os.open(self.path, base)
         except OSError as e:
             kind = {errno.ELOOP: "is a symbolic link", errno.EISDIR: "is a directory"}.get(
                 e.errno, f"cannot be opened ({e.strerror})")
-            raise OutputError(f"{what}: its lock file {str(self.path)!r} {kind}; mcjax never "
-                              "follows or replaces it (remove it yourself if no mcjax run "
-                              "uses the directory)") from None
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise _lock_refusal(what, self.path, kind) from None
+        problem = _lock_problem(os.fstat(fd), None)
+        if problem:
             os.close(fd)
-            raise OutputError(f"{what}: its lock file {str(self.path)!r} is not a regular "
-                              "file; mcjax never replaces it (remove it yourself)")
+            raise _lock_refusal(what, self.path, problem)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as e:
@@ -365,7 +445,13 @@ class DirLock:
                 raise OutputError(f"{what}: in use by another mcjax run ({holder}); one run "
                                   "per output directory at a time") from None
             raise OutputError(f"{what}: cannot lock ({e.strerror})") from None
-        old = os.pread(fd, 4096, 0)
+        old = os.pread(fd, 4097, 0)
+        # checked again under the lock: the file is this one, and holds only a lock's text
+        problem = _lock_problem(os.fstat(fd), old)
+        if problem:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            os.close(fd)
+            raise _lock_refusal(what, self.path, problem)
         self.stale = _printable(old) if old.strip() else None
         text = (f"pid {os.getpid()} on host {socket.gethostname()}, since "
                 f"{datetime.now(UTC).isoformat(timespec='seconds')}\n").encode()
@@ -456,10 +542,32 @@ def _remove_own(root: Path) -> list[Path]:
     return foreign
 
 
+def _name_max(d: Path) -> int:
+    """The longest file name (bytes) the file system of ``d`` (or its nearest existing
+    ancestor) allows."""
+    try:
+        while not d.exists() and d.parent != d:
+            d = d.parent
+        return int(os.pathconf(d, "PC_NAME_MAX"))
+    except (OSError, ValueError):
+        return 255
+
+
+def staging_of(root: Path) -> Path:
+    """Where an ``--overwrite`` of ``root`` builds its new output: ``.NAME.mcjax-new`` beside
+    it, or, when that name is longer than the file system allows, a fixed-length name made
+    of the output's name's hash (the staging name never needs more room than the output's)."""
+    name = f".{root.name}.mcjax-new"
+    if len(name.encode()) > _name_max(root.parent):
+        digest = hashlib.sha256(root.name.encode()).hexdigest()[:16]
+        name = f".mcjax-new-{digest}"
+    return root.parent / name
+
+
 def leftovers(root: str | Path) -> list[str]:
     """One line per leftover of an interrupted ``--overwrite`` beside ``root``."""
     r = Path(os.path.realpath(root))
-    st = r.parent / f".{r.name}.mcjax-new"
+    st = staging_of(r)
     if not st.is_dir() or st.is_symlink():
         return []
     foreign = _walk_own(st)[2]
@@ -475,18 +583,31 @@ def leftovers(root: str | Path) -> list[str]:
 
 
 def _resolve_out(given: str | Path) -> Path:
-    """``--out`` with symbolic links and ``..`` resolved, before anything is named."""
+    """``--out`` with symbolic links and ``..`` resolved, before anything is named; a name
+    longer than the file system allows is refused here, in one line."""
     p = Path(given).expanduser()
-    if p.is_symlink() and not p.exists():
-        raise OutputError(f"--out {str(given)!r}: a symbolic link to a missing directory "
-                          f"({os.readlink(p)!r}); mcjax does not create the target of a link")
-    r = Path(os.path.realpath(p))
+    longest = _name_max(p.parent)
+    for part in p.parts:
+        if len(part.encode()) > longest:
+            raise OutputError(f"--out: the name {part[:40]!r}… is {len(part.encode())} "
+                              f"bytes, longer than the file system allows ({longest})")
+    try:
+        if p.is_symlink() and not p.exists():
+            raise OutputError(f"--out {str(given)!r}: a symbolic link to a missing directory "
+                              f"({os.readlink(p)!r}); mcjax does not create the target of a "
+                              "link")
+        r = Path(os.path.realpath(p))
+    except OSError as e:
+        raise OutputError(f"--out {str(given)[:200]!r}: {e.strerror}") from None
     if r.parent == r:
         raise OutputError(f"--out {str(given)!r}: the file system root cannot be an output")
     return r
 
 
 # ----------------------------------------------------------------------------- output dir
+
+
+_A_KIND = {"run": "a plain run", "estimate": "an estimate"}
 
 
 class OutputDir:
@@ -498,10 +619,18 @@ class OutputDir:
     run that must not leave anything behind; :meth:`close` releases the locks.
     """
 
-    def __init__(self, root: str | Path, resume: bool = False, overwrite: bool = False):
+    def __init__(self, root: str | Path, resume: bool = False, overwrite: bool = False,
+                 kind: str = "run", entries: list[str] | None = None):
         self.given = str(root)
         self.root = _resolve_out(root)
         self.resume, self.overwrite = resume, overwrite
+        if kind not in KINDS:
+            raise OutputError(f"kind {kind!r}: not an output kind of mcjax ({', '.join(KINDS)})")
+        # what this output is and which names of DIR it writes (docs/design.md §4.4)
+        self.kind = kind
+        self.entries = sorted(entries if entries is not None else output_entries(
+            kind, {}, [FIGURES[kind]] if kind == "estimate" else []))
+        self._old_entries: set[str] = set()
         self.work = self.root
         self._locks: list[DirLock] = []
         self._created = False
@@ -527,7 +656,7 @@ class OutputDir:
 
     @property
     def staging(self) -> Path:
-        return self.root.parent / f".{self.root.name}.mcjax-new"
+        return staging_of(self.root)
 
     # ------------------------------------------------------------------ preconditions
     def check(self) -> dict[str, Any] | None:
@@ -558,7 +687,22 @@ class OutputDir:
             if not (self.resume or self.overwrite):
                 raise OutputError(f"--out {self.label}: exists and is not empty (use --resume "
                                   "to continue it or --overwrite to replace it)")
+            was = manifest.get("kind", "run")
+            if was not in KINDS:
+                raise OutputError(f"--out {self.label}: its manifest names the kind {was!r}, "
+                                  "which this mcjax does not know; mcjax never writes into it")
+            if self.resume and was != self.kind:
+                raise OutputError(
+                    f"--resume {self.label}: holds {_A_KIND[was]} (mcjax {was}), not "
+                    f"{_A_KIND[self.kind]}; rows of two kinds never mix (use `mcjax {was} ... "
+                    "--resume`, --overwrite to replace it, or another --out)")
             self.verify = _verifies(r, manifest)
+            if not self._pending_swap:
+                self._old_entries = recorded_entries(manifest)
+                self._check_own_tree()
+        check_lock_file(r / LOCK, f"--out {self.label}")
+        if st.is_dir() and not st.is_symlink():
+            check_lock_file(st / LOCK, repr(str(st)))
         check_writable(r / ".probe" if r.is_dir() else r, "--out")
         if st.exists() and (st.is_symlink() or not st.is_dir()):
             raise OutputError(f"{str(st)!r}: exists and is not mcjax's staging directory "
@@ -577,6 +721,32 @@ class OutputDir:
             for line in leftovers(r):
                 log.warning(line.removeprefix("note: "))
         return manifest if self.resume else None
+
+    def _check_own_tree(self) -> None:
+        """Before anything moves: mcjax's names in DIR that its manifest does not record are
+        the user's (refused if this run would write them, untouched otherwise); inside the
+        recorded ones, a link or an entry mcjax did not write is refused (docs/design.md
+        §4.4: nothing is written, moved or deleted through a name mcjax did not create)."""
+        r = self.root
+        for name in sorted(OWN_ENTRIES - self._old_entries):
+            if name in self.entries and name != LOCK and os.path.lexists(r / name):
+                raise OutputError(
+                    f"--out {self.label}: {name!r} is not recorded as written by mcjax (its "
+                    f"manifest does not name it), so it is yours; mcjax never writes over it "
+                    "(move it away, or choose another --out)")
+        try:
+            foreign = [f for f in _walk_own(r)[2]
+                       if f.relative_to(r).parts[0] in self._old_entries]
+        except OSError as e:
+            raise OutputError(f"--out {self.label}: {e.filename!r} cannot be read "
+                              f"({e.strerror})") from None
+        if foreign:
+            f = foreign[0]
+            what = ("a symbolic link" if f.is_symlink() else "not written by mcjax")
+            raise OutputError(
+                f"--out {self.label}: {str(f)!r} is {what}; mcjax never moves, writes or "
+                "deletes through it or beside it in its own folders (move it out of "
+                f"{str(f.relative_to(r).parts[0])!r} yourself); nothing was changed")
 
     # ------------------------------------------------------------------ life cycle
     def open(self) -> None:
@@ -627,17 +797,28 @@ class OutputDir:
         self._locks.append(lock)
         return lock
 
+    @property
+    def swapping(self) -> bool:
+        """An overwrite's swap is under way (its journal written): only the next run may
+        finish it; nothing is removed."""
+        return self.work != self.root and (self.work / SWAP_JOURNAL).exists()
+
     def finish(self) -> None:
-        """The run completed: an overwrite swaps its new output in (mcjax's own entries
-        only) and removes the old one."""
+        """The run completed: an overwrite swaps its new output in (the entries the old
+        manifest records, no other) and removes the old one."""
         if self.work != self.root:
-            atomic_write(self.work / SWAP_JOURNAL, lambda t: Path(t).write_text("2\n"))
+            names = sorted(n for n in self._old_entries - {LOCK}
+                           if os.path.lexists(self.root / n))
+            text = "\n".join(["2", *names]) + "\n"
+            atomic_write(self.work / SWAP_JOURNAL, lambda t: Path(t).write_text(text))
             _complete_swap(self.root, self.work)
             self.work = self.root
 
     def abort(self, wrote_rows: bool) -> None:
         """A run that failed or was interrupted: an overwrite's staging directory is removed
         (DIR stays as it was); a fresh DIR without rows is removed again."""
+        if self.swapping:  # the next run finishes the swap; removing anything could lose both
+            return
         if self.work != self.root:
             for f in _remove_own(self.work):
                 log.warning("kept %s: not written by mcjax", f)
@@ -666,6 +847,11 @@ class OutputDir:
         return read_manifest(self.work)
 
     def write_manifest(self, manifest: dict[str, Any]) -> None:
+        """Write ``manifest`` (updated in place: the names this output writes, its kind)."""
+        if manifest.setdefault("kind", self.kind) != self.kind:
+            raise OutputError(f"--out {self.label}: a manifest of kind {manifest['kind']!r} "
+                              f"for an output of kind {self.kind!r}")
+        manifest["entries"] = list(self.entries)
         text = json.dumps(manifest, indent=2, default=str)
         atomic_write(self.work / MANIFEST, lambda t: Path(t).write_text(text))
 
@@ -808,9 +994,13 @@ def _complete_swap(root: Path, staging: Path) -> None:
     ``root`` (the manifest last). Then the staging folder (mcjax's files only) is removed."""
     journal = staging / SWAP_JOURNAL
     old = staging / OLD
-    if journal.read_text().strip() == "2":
+    lines = journal.read_text().split()
+    if lines and lines[0] == "2":
         old.mkdir(exist_ok=True)
-        names = sorted((n for n in OWN_ENTRIES - {LOCK} if (root / n).exists()
+        # the journal names the old output's recorded entries (an older one: none, then
+        # mcjax's names)
+        listed = set(lines[1:]) & OWN_ENTRIES if len(lines) > 1 else OWN_ENTRIES
+        names = sorted((n for n in listed - {LOCK} if (root / n).exists()
                         and not (root / n).is_symlink()), key=lambda n: n != MANIFEST)
         for n in names:
             os.rename(root / n, old / n)

@@ -26,7 +26,8 @@ import hashlib
 import json
 import logging
 import time
-from collections.abc import Iterator
+import uuid
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -40,6 +41,7 @@ from mcjax.io import (
     OutputError,
     code_fingerprint,
     file_sha256,
+    output_entries,
     provenance,
     row_keys,
     versions,
@@ -178,13 +180,15 @@ class StudyPlan:
 
 
 def plan_study(sweep: Sweep, out_dir: str | Path, *, resume: bool = False,
-               overwrite: bool = False, traces: bool = False, fmt: str = "parquet"
-               ) -> StudyPlan:
-    """Step 1 of a run: check everything, touch nothing."""
+               overwrite: bool = False, traces: bool = False, fmt: str = "parquet",
+               figures: tuple[str, ...] = ()) -> StudyPlan:
+    """Step 1 of a run: check everything, touch nothing. ``figures``: the names of the
+    figures the run draws into its output."""
     points = sweep.points()
     inputs = input_hashes(sweep, points)
     options = {"traces": bool(traces), "format": fmt}
-    out = OutputDir(out_dir, resume=resume, overwrite=overwrite)
+    out = OutputDir(out_dir, resume=resume, overwrite=overwrite, kind="run",
+                    entries=output_entries("run", options, figures))
     previous = out.check()
     _check_resume(previous, sweep, inputs, options, out.label)
     # workers build the first point's planners while phase 1 starts; the others lazily, on
@@ -296,7 +300,9 @@ def failed_run(e: BaseException, out: OutputDir, wrote: bool, manifest: dict,
     """
     err = e
     if isinstance(e, OSError):
-        then = ("the old output is left as it was" if out.work != out.root else
+        then = (f"the swap of the new output into it was interrupted; the next `mcjax "
+                f"{command}` on it finishes the swap" if out.swapping else
+                "the old output is left as it was" if out.work != out.root else
                 f"rows written so far are kept; fix it and `mcjax {command} ... --resume` "
                 "continues" if wrote else "nothing was kept")
         err = OutputError(f"--out {out.label}: {e.strerror or e} while writing "
@@ -324,7 +330,9 @@ def run_manifest(sweep: Sweep, points, executor: str, workers: int, inputs: dict
     ``status``."""
     return {
         "format": FORMAT,
-        **({"kind": kind} if kind is not None else {}),
+        "kind": kind or "run",
+        # the identity every part carries (docs/design.md §4.4); a resume keeps it
+        "run_id": (previous or {}).get("run_id") or uuid.uuid4().hex,
         "sweep": sweep.to_dict(),
         "points": [{"point": p.index, "params": p.params,
                     "config_hash": config_hash(p.config), "config": to_dict(p.config)}
@@ -352,9 +360,11 @@ def run_study(sweep: Sweep, out_dir: str | Path, *, executor: str = "process",
               workers: int | None = None, scheduler: str | None = None,
               dask_local: int | None = None, dask_batch: int = 4, resume: bool = False,
               overwrite: bool = False, traces: bool = False, fmt: str = "parquet",
-              quiet: bool = False, flush_rows: int = 50, flush_s: float = 10.0):
+              quiet: bool = False, flush_rows: int = 50, flush_s: float = 10.0,
+              figures: dict[str, Callable] | None = None):
     """Run ``sweep`` into ``out_dir``; returns the final episode DataFrame. ``dask_batch``:
-    episodes per Dask task.
+    episodes per Dask task. ``figures``: name -> ``draw(df, path)``, drawn into the output
+    when the run completes and recorded in its manifest as mcjax's.
 
     The run is complete only when every expected (point, planner, episode) row is there and
     every row was computed by a worker running this process's code and dependency versions.
@@ -363,8 +373,9 @@ def run_study(sweep: Sweep, out_dir: str | Path, *, executor: str = "process",
     :class:`IncompleteRun` error, and ``--resume`` computes them."""
     from mcjax.executors import make_executor
 
+    figures = figures or {}
     plan = plan_study(sweep, out_dir, resume=resume, overwrite=overwrite, traces=traces,
-                      fmt=fmt)
+                      fmt=fmt, figures=tuple(figures))
     out, old, total = plan.out, plan.previous, len(plan.expected)
     out.open()
     ex = None
@@ -409,6 +420,8 @@ def run_study(sweep: Sweep, out_dir: str | Path, *, executor: str = "process",
             raise IncompleteRun(f"--out {out.label}: {len(missing)} of {total} episodes have "
                                 f"no row ({why}{'; ...' if len(col.infra) > 1 else ''}); they "
                                 f"are not counted as planner failures; {then}")
+        for name, draw in figures.items():
+            draw(df, out.work / name)
         manifest.update({"status": "complete", "finished": _now(), "wall_s": round(wall, 2),
                          "counts": counts})
         out.write_manifest(manifest)

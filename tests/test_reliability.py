@@ -535,14 +535,6 @@ def test_rule_1f_a_lock_file_mcjax_did_not_write(tmp_path, complete_run, kind):
     # a relative --out: the lines' length is mcjax's, not that of pytest's tmp_path
     r = _mcjax("run", sweep, "--out", "out", "--resume", "--executor", "serial", "--quiet",
                cwd=tmp_path)
-    if kind == "garbage":
-        assert r.returncode == 0, r.stderr[-2000:]  # a stale lock, taken over
-        assert "stale lock" in r.stderr
-        lines = r.stderr.splitlines()
-        assert max(map(len, lines)) <= 300, max(lines, key=len)
-        assert all(c.isprintable() for ln in lines for c in ln), r.stderr
-        assert lock.is_file() and not lock.is_symlink()
-        return
     _one_line_error(r, ".mcjax.lock")
     assert "Traceback" not in r.stderr
     assert secret.decode().strip() not in r.stdout + r.stderr
@@ -550,8 +542,11 @@ def test_rule_1f_a_lock_file_mcjax_did_not_write(tmp_path, complete_run, kind):
     if kind == "symlink":
         assert lock.is_symlink() and os.readlink(lock) == str(target)
         assert target.read_bytes() == secret
-    else:
+    elif kind == "directory":
         assert lock.is_dir() and (lock / "inside.txt").read_bytes() == secret
+    else:  # not an mcjax lock's text: refused, never taken over (docs/design.md §4.4)
+        assert "did not write" in r.stderr
+        assert all(c.isprintable() for c in r.stderr.strip()), r.stderr
 
 
 def _leftover_staging(R: Path, new_out: Path) -> Path:
@@ -1949,6 +1944,172 @@ def test_7_ctrl_c_while_the_console_script_is_stuck_in_an_import_is_one_line(tmp
 
 
 # ===== Round 3, rule 1: never write through a name mcjax did not create
+
+
+def _refused_untouched(r, out: Path, before: dict[str, bytes], needle: str) -> None:
+    """One line naming ``needle``, no traceback, and ``out`` byte for byte as it was."""
+    _one_line_error(r, needle)
+    assert "Traceback" not in r.stderr
+    assert _tree(out) == before
+
+
+@pytest.mark.parametrize("how", ["run", "resume", "overwrite"])
+def test_r3_1a_a_hard_linked_lock_file_is_never_written(tmp_path, complete_run, new_run, how):
+    """A user's file hard-linked into the output as its lock: a second name of the user's
+    file, not a link to follow; opening it for writing truncated the user's bytes."""
+    sweep, src = complete_run
+    theirs = tmp_path / "thesis.tex"
+    data = b"\\documentclass{article} % months of work\n" * 50
+    theirs.write_bytes(data)
+    if how == "run":
+        out = tmp_path / "out"
+        out.mkdir()
+    else:
+        out = _copy(src, tmp_path / "out")
+        (out / ".mcjax.lock").unlink()
+    os.link(theirs, out / ".mcjax.lock")
+    before = _tree(out)
+    flags = {"run": [], "resume": ["--resume"], "overwrite": ["--overwrite"]}[how]
+    r = _mcjax("run", new_run[0] if how == "overwrite" else sweep, "--out", out, *flags,
+               "--executor", "serial", "--quiet")
+    _refused_untouched(r, out, before, "hard link")
+    assert ".mcjax.lock" in r.stderr
+    assert theirs.read_bytes() == data and os.stat(theirs).st_nlink == 2
+
+
+def _estimate_args(sweep: Path, out: Path, *flags) -> list:
+    return ["estimate", sweep, "--out", out, *flags, "--executor", "serial", "--quiet"]
+
+
+ESTIMATE_TABLE = ('[estimate]\nevent = "min_box_sv0 < 5.0"\nper_level = 50\nbatch = 50\n'
+                  'budget = 100\nmax_levels = 1\nrel_error = 0.5\n')
+
+
+@pytest.fixture(scope="module")
+def complete_estimate(tmp_path_factory):
+    """A finished tiny estimate (100 episodes of dmpc, 4 steps), with its figure."""
+    d = tmp_path_factory.mktemp("estimate")
+    sweep = _sweep(d, 2, name="e", extra=ESTIMATE_TABLE)
+    r = _mcjax(*_estimate_args(sweep, d / "out"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (d / "out" / "estimate.png").is_file()
+    return sweep, d / "out"
+
+
+@pytest.mark.parametrize("figure", ["estimate.png", "summary.png"])
+def test_r3_1b_a_users_figure_in_an_output_is_never_written_over(tmp_path, complete_run,
+                                                                 complete_estimate, figure):
+    """A name in mcjax's list that the folder's manifest does not record is the user's:
+    their estimate.png in a plain run's folder (mcjax estimate --overwrite), their
+    summary.png in an estimate's folder (mcjax run --overwrite)."""
+    if figure == "estimate.png":
+        sweep, src = complete_estimate[0], complete_run[1]
+        args = _estimate_args
+    else:
+        sweep, src = complete_run[0], complete_estimate[1]
+        args = lambda s, o, *f: ["run", s, "--out", o, *f, "--executor", "serial",  # noqa: E731
+                                 "--quiet"]
+    out = _copy(src, tmp_path / "out")
+    (out / figure).write_bytes(b"\x89PNG my own figure")
+    before = _tree(out)
+    r = _mcjax(*args(sweep, out, "--overwrite"))
+    _refused_untouched(r, out, before, repr(figure))
+    assert _staging_folders(tmp_path) == []
+
+
+def test_r3_1b_a_users_figure_not_written_by_the_run_stays_where_it_is(tmp_path,
+                                                                       complete_run, new_run):
+    """A user's estimate.png in a plain run's folder is no name the run writes: an
+    overwrite by another run keeps it, byte for byte."""
+    _, src = complete_run
+    out = _copy(src, tmp_path / "out")
+    (out / "estimate.png").write_bytes(b"\x89PNG my own figure")
+    r = _mcjax("run", new_run[0], "--out", out, "--overwrite", "--executor", "serial",
+               "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (out / "estimate.png").read_bytes() == b"\x89PNG my own figure"
+    assert _keys(mcjax.load(out)) == NEW_KEYS and (out / "summary.png").is_file()
+
+
+@pytest.mark.parametrize("where", ["episodes/README.txt", "episodes/planner=dmpc/notes.txt",
+                                   "quarantine/notes.txt"])
+@pytest.mark.parametrize("how", ["resume", "overwrite"])
+def test_r3_1c_a_users_file_inside_an_mcjax_folder_is_refused_before_anything_moves(
+        tmp_path, complete_run, new_run, where, how):
+    sweep = complete_run[0] if how == "resume" else new_run[0]
+    out = _copy(complete_run[1], tmp_path / "out")
+    (out / where).parent.mkdir(exist_ok=True)
+    (out / where).write_bytes(b"the user's own notes\n")
+    before = _tree(out)
+    r = _mcjax("run", sweep, "--out", out, f"--{how}", "--executor", "serial", "--quiet")
+    _refused_untouched(r, out, before, where.rsplit("/", 1)[-1])
+    assert "not written by mcjax" in r.stderr
+    assert _staging_folders(tmp_path) == []
+
+
+def test_r3_1c_a_nested_output_under_an_unrecorded_name_is_never_moved(tmp_path, complete_run,
+                                                                       new_run):
+    """OUT/steps/ holding another output, in a run without traces (which records no
+    steps/): the user's. An overwrite without traces leaves it alone; one with traces
+    would write it: refused before anything moves."""
+    _, src = complete_run
+    out = _copy(src, tmp_path / "out")
+    _copy(new_run[1], out / "steps")
+    before = _tree(out)
+    r = _mcjax("run", new_run[0], "--out", out, "--overwrite", "--traces", "--executor",
+               "serial", "--quiet")
+    _refused_untouched(r, out, before, "'steps'")
+    nested = _tree(out / "steps")
+    r = _mcjax("run", new_run[0], "--out", out, "--overwrite", "--executor", "serial",
+               "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert _tree(out / "steps") == nested and _keys(mcjax.load(out)) == NEW_KEYS
+
+
+@pytest.mark.parametrize("link", ["episodes", "episodes/planner=dmpc",
+                                  "episodes/planner=dmpc/part"])
+@pytest.mark.parametrize("how", ["resume", "overwrite"])
+def test_r3_1d_a_link_in_an_output_is_refused_before_anything_moves(tmp_path, complete_run,
+                                                                    new_run, link, how):
+    """A link where mcjax keeps its data (the dataset, a planner folder, a part) points at a
+    user's folder or file: a resume moved the user's file into quarantine, an overwrite
+    deleted it, or stopped with the old manifest and figure gone."""
+    sweep = complete_run[0] if how == "resume" else new_run[0]
+    out = _copy(complete_run[1], tmp_path / "out")
+    user = tmp_path / "user"
+    if link == "episodes/planner=dmpc/part":
+        part = _part(out)
+        user.mkdir()
+        shutil.move(part, user / part.name)
+        (out / link).parent.joinpath(part.name).symlink_to(user / part.name)
+        (user / "notes.txt").write_bytes(b"mine\n")
+    else:
+        shutil.move(out / link, user)
+        (user / "part-0000000001.parquet").write_bytes(b"the user's, by that name\n")
+        (out / link).symlink_to(user)
+    before, theirs = _tree(out), _tree(user)
+    r = _mcjax("run", sweep, "--out", out, f"--{how}", "--executor", "serial", "--quiet")
+    _refused_untouched(r, out, before, "symbolic link")
+    assert _tree(user) == theirs
+    assert _staging_folders(tmp_path) == []
+
+
+def test_r3_1e_an_out_whose_staging_name_would_be_too_long(tmp_path, complete_run, new_run):
+    """An --out name of 250 bytes: ``.NAME.mcjax-new`` would not fit in a file name; the
+    staging folder takes a fixed-length name instead."""
+    out = _copy(complete_run[1], tmp_path / ("o" * 250))
+    r = _mcjax("run", new_run[0], "--out", out, "--overwrite", "--executor", "serial",
+               "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert _keys(mcjax.load(out)) == NEW_KEYS
+    assert sorted(p.name for p in tmp_path.iterdir()) == [out.name]
+
+
+def test_r3_1e_an_out_name_too_long_itself_is_one_line(tmp_path):
+    out = tmp_path / ("o" * 300)
+    r = _mcjax("run", _sweep(tmp_path, 1), "--out", out, "--executor", "serial", "--quiet")
+    _one_line_error(r, "longer than the file system allows")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.toml"]
 
 
 # ===== Round 3, rule 2: every part carries its run's identity, and the manifest is verified
