@@ -197,7 +197,7 @@ def animate_episode(trace: pd.DataFrame, cfg: Config, path: str | Path, *, occup
     Returns the number of frames written."""
     from tqdm import tqdm
 
-    from mcjax.io import _UMASK
+    from mcjax.io import _UMASK, OutputError
 
     target = check_animation_target(path)
     fps = check_fps(fps) or 1.0 / cfg.scenario.dt_s
@@ -233,17 +233,33 @@ def animate_episode(trace: pd.DataFrame, cfg: Config, path: str | Path, *, occup
         finish()
         abort = None
         os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp creates 0600; the usual permissions
-        # link, not rename: a file that appeared under the name meanwhile is never replaced
-        os.link(tmp, target)
+        _place(tmp, target)
     except FileExistsError:
         raise ConfigError(f"--animate {str(target)!r}: appeared while the animation was "
                           "drawn; left as it is (nothing written)") from None
+    except OSError as e:  # a full disk, a folder gone: one line, nothing left behind
+        raise OutputError(f"--animate {str(target)!r}: {e.strerror or e} while writing; "
+                          "nothing written") from None
     finally:
         if abort is not None:  # stopped part way: the encoder goes too
             abort()
         if os.path.exists(tmp):
             os.unlink(tmp)
     return n
+
+
+def _place(tmp: str, target: Path) -> None:
+    """Give the finished temporary file the target's name, never replacing a file: a hard
+    link fails if the name exists (however it came to); where a file system has no hard
+    links, a rename after a last check."""
+    try:
+        os.link(tmp, target)
+    except FileExistsError:
+        raise
+    except OSError:
+        if os.path.lexists(target):
+            raise FileExistsError(str(target)) from None
+        os.rename(tmp, target)
 
 
 # ----------------------------------------------------------------------------- replay
@@ -257,7 +273,7 @@ class RecordedEpisode:
     cfg: Config
     traffic: object
     row: dict
-    label: str  # "DIR, point P, episode E"
+    label: str  # "sweep NAME, point P, episode E"
     provenance: str  # the run's mcjax version and commit
 
 
@@ -318,8 +334,8 @@ def recorded_episode(root: str | Path, point: int, planner: str, episode: int
     batch = traffic_batch(cfg, [episode], policies_of(planners), lean=True)
     traffic = task_traffic(batch, 0, get_spec(planner).occupancy)
     prov = f"mcjax {m.get('mcjax', '?')}, commit {str(m.get('git_commit') or '?')[:12]}"
-    return RecordedEpisode(cfg, traffic, row, f"{label}, point {point}, episode {episode}",
-                           prov)
+    name = f"sweep {sweep.get('name', '?')}, point {point}, episode {episode}"
+    return RecordedEpisode(cfg, traffic, row, name, prov)
 
 
 def _is_number(v) -> bool:

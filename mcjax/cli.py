@@ -264,12 +264,13 @@ def episode_cmd(config_path, planner, seed, index, replay, from_dir, point, epis
         bad = replay_mismatches(m, rec.row)
         if bad:
             more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
-            raise OutputError(f"--from {rec.label}: the replay of {planner} differs from the "
-                              f"recorded row: {bad[0]}{more}; the run was computed by "
-                              f"{rec.provenance}; nothing written")
-    src = (f"replay {replay}" if replay else f"{rec.label} (replayed)" if rec is not None
+            raise OutputError(f"--from {from_dir!r} ({rec.label}): the replay of {planner} "
+                              f"differs from the recorded row: {bad[0]}{more}; the run was "
+                              f"computed by {rec.provenance}; nothing written")
+    src = (f"replay {replay}" if replay else f"{rec.label}, replayed" if rec is not None
            else f"seed {cfg.run.seed}, episode {index or 0}")
-    click.echo(f"{planner} ({cfg.variant} variant), {src}:")
+    click.echo(f"{planner} ({cfg.variant} variant), {src}"
+               f"{f' from {from_dir}' if from_dir else ''}:")
     for k, v in m.items():
         click.echo(f"  {k:18s} {v:.4g}" if isinstance(v, float) else f"  {k:18s} {v}")
     if rec is not None:

@@ -116,6 +116,38 @@ def test_an_animation_never_replaces_a_file_and_leaves_nothing_when_drawing_fail
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dangling.gif", "mine.gif"]
 
 
+def test_no_hard_links_falls_back_to_a_rename_and_a_full_disk_is_one_error(
+        episode, tmp_path, monkeypatch):
+    import errno
+
+    import mcjax.animate as an
+    from mcjax.io import OutputError
+
+    cfg, res, _, _ = episode
+
+    def no_links(src, dst):
+        raise PermissionError(errno.EPERM, "Operation not permitted")
+
+    monkeypatch.setattr(an.os, "link", no_links)
+    an.animate_episode(res.trace, cfg, tmp_path / "a.gif", dpi=20, progress=False)
+    with Image.open(tmp_path / "a.gif") as im:
+        assert im.n_frames == STEPS + 1
+    real = an._gif_sink
+
+    def full_disk(*a):
+        grab, _, abort = real(*a)
+
+        def finish():
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        return grab, finish, abort
+
+    monkeypatch.setattr(an, "_gif_sink", full_disk)
+    with pytest.raises(OutputError, match="No space left on device while writing; nothing"):
+        an.animate_episode(res.trace, cfg, tmp_path / "b.gif", dpi=20, progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.gif"]
+
+
 def test_still_figure_and_frames_are_drawn_by_one_function(episode, monkeypatch):
     import mcjax.plots as plots
 
@@ -241,6 +273,17 @@ def test_replay_refuses_what_the_run_does_not_hold_in_one_line(tiny_run, tmp_pat
         r = _mcjax("episode", "--from", str(tiny_run), *args)
         assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
         assert what in r.stderr, r.stderr
+    # a row the replay does not reproduce (here: edited on its way in) stops the command
+    # before anything is written
+    edit = ("import dataclasses\nimport mcjax.animate as an\norig = an.recorded_episode\n"
+            "def edited(*a):\n    r = orig(*a)\n    return dataclasses.replace(r, row={**r.row, "
+            "'min_box_sv0': r.row['min_box_sv0'] + 0.5})\nan.recorded_episode = edited")
+    gif = tmp_path / "ep.gif"
+    r = _mcjax("episode", "--from", str(tiny_run), "--planner", "dmpc", "--episode", "1",
+               "--animate", str(gif), pre=edit)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert "differs from the recorded row: min_box_sv0 = " in r.stderr, r.stderr
+    assert r.stdout == "" and list(tmp_path.iterdir()) == []
     with pytest.raises(ConfigError, match="--episode 2: the run .* has episodes 0..1"):
         recorded_episode(tiny_run, 0, "dmpc", 2)
     with pytest.raises(ConfigError, match="--point 1: not a point"):
