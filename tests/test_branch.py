@@ -309,6 +309,31 @@ def test_relaxation_follows_its_order(vb_cfg):
         np.testing.assert_array_equal(lvl2["ubx"][k], lvl0["ubx"][k])
 
 
+def test_every_constraint_row_has_its_family(vb_planner):
+    """Counted by hand from docs/design.md §2.7.5 and §3.6: per mode branch and step 5
+    dynamics rows, 3 keep-out rows (the dual pair and 1'lambda >= 1), the comfort bound and
+    the lane end; per mode branch one terminal order; the braking branch per step 5
+    dynamics rows, comfort, lane end and lane 1, and one stop row."""
+    nm = vb_planner.nmpc
+    n, nb = nm.np_, nm.n_branches
+    assert len(nm.row_family) == len(nm.lbg)
+    count: dict = {}
+    for fam, b in nm.row_family:
+        count[fam, b] = count.get((fam, b), 0) + 1
+    want = {}
+    for b in range(nb):
+        want.update({("dynamics", b): 5 * n, ("keepout", b): 3 * n, ("comfort", b): n,
+                     ("lane_end", b): n, ("order", b): 1})
+    want.update({("dynamics", "fb"): 5 * n, ("comfort", "fb"): n, ("lane_end", "fb"): n,
+                 ("fallback_lane1", "fb"): n, ("fallback_stop", "fb_stop"): 1})
+    assert count == want
+    # the order rows are the terminal rows, the stop row the fallback's
+    assert [i for i, (f, _) in enumerate(nm.row_family) if f == "order"] == [
+        int(nm._rows[("term", b)][0, 0]) for b in range(nb)]
+    assert [i for i, (f, _) in enumerate(nm.row_family) if f == "fallback_stop"] == [
+        int(nm._rows["fb_stop"][0, 0])]
+
+
 def _stop_x(cfg, x, v):
     """Where the EV at x, v stops: constant speed over the shared steps, then braking at
     ``branch.fallback_brake_mps2`` (docs/design.md §3.6, "a way out kept reachable")."""

@@ -343,23 +343,27 @@ class BranchNMPC(SolveCycle):
 
         rows = VariableLayout()
         g, lbg, ubg = [], [], []
+        # each row's constraint family (dynamics, keepout, comfort, lane_end, order,
+        # fallback_lane1, fallback_stop) and branch: what a trace groups violations by
+        self.row_family: list[tuple[str, int | str]] = []
 
-        def row(name, expr, lo, hi):
+        def row(name, expr, lo, hi, family):
             g.append(expr)
             lbg.append(lo)
             ubg.append(hi)
             rows.add(name, 1)
+            self.row_family.append((family, name[1] if isinstance(name, tuple) else name))
 
         def state_rows(name, xk, sa):
             """Dynamics are added by the caller; here: comfort and the lane end."""
-            row(name, xk[4] + sa - a_min, 0.0, ca.inf)  # a >= a_min - slack
+            row(name, xk[4] + sa - a_min, 0.0, ca.inf, "comfort")  # a >= a_min - slack
             if br.road == "lane_end":
                 floor = lane_end_floor(xk[0] + x0[0], cfg, lambda z: 1 / (1 + ca.exp(-z)))
-                row(name, xk[1] - floor, 0.0, ca.inf)
+                row(name, xk[1] - floor, 0.0, ca.inf, "lane_end")
             else:  # the spec's super-ellipse, its residual scaled to about metres
                 xc, yc, rx, ry, pe, level = br.ellipse
                 ell = ((xk[0] + x0[0] - xc) / rx) ** int(pe) + ((xk[1] - yc) / ry) ** int(pe)
-                row(name, (rx / pe) * (ell - level), 0.0, ca.inf)
+                row(name, (rx / pe) * (ell - level), 0.0, ca.inf, "lane_end")
 
         cost = 0
         for b in range(nb):
@@ -369,16 +373,16 @@ class BranchNMPC(SolveCycle):
             for k in range(n):
                 uk, xk = w[us[k]], w[xs[k]]
                 for e in ca.vertsplit(xk - f(prev, uk)):
-                    row(("rows", b), e, 0.0, 0.0)
+                    row(("rows", b), e, 0.0, 0.0, "dynamics")
                 col = b * n + k
                 lk = w[lam[k]]
                 gd = dual_collision(ca, xk[0], xk[1], lk, box[0, col] - x0[0],
                                     box[1, col] - x0[0], y_lo, y_hi, c.d_min_m)
-                row(("rows", b), gd[0] + w[sig[k][0]], 0.0, ca.inf)
-                row(("rows", b), gd[1], 0.0, ca.inf)
+                row(("rows", b), gd[0] + w[sig[k][0]], 0.0, ca.inf, "keepout")
+                row(("rows", b), gd[1], 0.0, ca.inf, "keepout")
                 # sum(lambda) >= 1: no degenerate lambda = 0, and the maximum of the dual
                 # distance is the signed distance (a slack measures penetration)
-                row(("rows", b), ca.sum1(lk) - 1, 0.0, ca.inf)
+                row(("rows", b), ca.sum1(lk) - 1, 0.0, ca.inf, "keepout")
                 state_rows(("rows", b), xk, w[sa[k][0]])
                 jb += q_d * uk[0] ** 2 + q_e * uk[1] ** 2
                 cost += pen[b] * w[sig[k][0]] + br.comfort_penalty * w[sa[k][0]]
@@ -389,7 +393,8 @@ class BranchNMPC(SolveCycle):
             # (``order[b]`` = 1), the EV ends at least as fast as it, so that constant speeds
             # keep the order (braking in front of an SV is what the horizon cannot see)
             sig_t = w[lay[("sigT", b)][0][0]]
-            row(("term", b), order[b] * (v_sv_end[b] - prev[3]) - sig_t, -ca.inf, 0.0)
+            row(("term", b), order[b] * (v_sv_end[b] - prev[3]) - sig_t, -ca.inf, 0.0,
+                "order")
             cost += pen[b] * sig_t
         us, xs, sa = lay[("u", "fb")], lay[("x", "fb")], lay[("sa", "fb")]
         prev = x0_rel
@@ -397,13 +402,15 @@ class BranchNMPC(SolveCycle):
         for k in range(n):
             uk, xk = w[us[k]], w[xs[k]]
             for e in ca.vertsplit(xk - f(prev, uk)):
-                row(("rows", "fb"), e, 0.0, 0.0)
+                row(("rows", "fb"), e, 0.0, 0.0, "dynamics")
             state_rows(("rows", "fb"), xk, w[sa[k][0]])
-            row(("rows", "fb"), fb_on * (xk[1] - y_fb), -ca.inf, 0.0)  # stays in lane 1
+            row(("rows", "fb"), fb_on * (xk[1] - y_fb), -ca.inf, 0.0,  # stays in lane 1
+                "fallback_lane1")
             cost += 1e-3 * (uk[0] ** 2 + uk[1] ** 2) + br.comfort_penalty * w[sa[k][0]]
             prev = xk
         stop = prev[0] + x0[0] + prev[3] ** 2 / (2 * br.fallback_brake_mps2)
-        row("fb_stop", fb_on * (stop - sc.x_ter_m), -ca.inf, 0.0)  # can stop before the end
+        row("fb_stop", fb_on * (stop - sc.x_ter_m), -ca.inf, 0.0,  # can stop before the end
+            "fallback_stop")
         rows.freeze()
         self._nlp = {"x": w, "p": ca.vertcat(x0, v_nom, cw, pen, ca.vec(box), order, v_sv_end,
                                              fb_on),
