@@ -32,7 +32,7 @@ from concurrent.futures.process import BrokenProcessPool
 
 from mcjax.contracts import Task, TaskResult, WorkerSetup
 from mcjax.io import worker_fingerprint
-from mcjax.stop import check_stop
+from mcjax.stop import check_stop, noting_sigint, users_interrupt
 
 __all__ = ["run_task", "failure_row", "SerialExecutor", "ProcessExecutor", "DaskExecutor",
            "ExecutorError", "make_executor"]
@@ -78,7 +78,9 @@ def _planner(cfg_key: str, cfg, planner: str, n_svs: int):
     def build():
         try:
             return build_planner(cfg, planner, n_svs)
-        except Exception as e:  # noqa: BLE001 - a plugin's constructor may raise anything
+        except BaseException as e:  # noqa: BLE001 - a plugin's constructor may raise anything
+            if users_interrupt(e):  # the user's Ctrl-C goes on; SystemExit etc. are its own
+                raise
             msg = " ".join(str(e).split())[:300]
             raise PluginFailure(f"planner {planner!r}: its constructor raised "
                                 f"{type(e).__name__}: {msg}") from None
@@ -125,6 +127,9 @@ def init_worker(setup: WorkerSetup | None = None, watchdog_dir: str | None = Non
         _WATCHDOG_DIR = watchdog_dir
         signal.signal(signal.SIGINT, signal.SIG_IGN)
     setup = setup or WorkerSetup()
+    from mcjax import metrics
+
+    metrics._KINDS.clear()  # a new run: its metric columns' kinds are learnt afresh
     with contextlib.suppress(Exception):
         _prepare(setup.modules, setup.import_paths, setup.user_metrics)
         for key, data, planner, n_svs in setup.planners:
@@ -217,6 +222,13 @@ def _run_task(task: Task) -> TaskResult:
     except Exception as e:  # noqa: BLE001 - one episode's crash is that episode's failure
         msg = f"{type(e).__name__}: {e} | {traceback.format_exc(limit=3)}"
         return TaskResult.of(task, row=failure_row(task, msg))
+    except BaseException as e:  # SystemExit, KeyboardInterrupt, ... raised by plugin code
+        if users_interrupt(e):
+            raise
+        msg = " ".join(str(e).split())[:300]
+        return TaskResult.of(task, fatal=(
+            f"planner {task.planner!r}: raised {type(e).__name__}{': ' + msg if msg else ''} "
+            "during the episode (plugin code must not exit or interrupt the run)"))
     finally:
         if timer is not None:
             timer.cancel()
@@ -241,9 +253,10 @@ class SerialExecutor:
         init_worker(setup)
 
     def run(self, tasks: Iterable[Task], on_result: Callable[[TaskResult], None]) -> None:
-        for t in tasks:
-            check_stop()
-            on_result(run_task(t))
+        with noting_sigint():  # plugin code runs here: a Ctrl-C is told from its own
+            for t in tasks:
+                check_stop()
+                on_result(run_task(t))
 
     def close(self, kill: bool = False) -> None:
         pass

@@ -14,10 +14,15 @@ A sweep file names extra metrics by ``module:function`` (``metrics = ["mypkg.m:f
 are imported in every worker and appear as columns. A user metric's columns are its own: a
 name or a returned column that is already a row's column (:func:`column_clash`: the key
 ``point, planner, episode``, the bookkeeping ``failed, error, init_draws``, a config key,
-i.e. a swept parameter, or a built-in metric's) is refused, at load by the sweep and at run
-time by :func:`compute_metrics` (:class:`MetricError`). The same code computes the metrics of a
-running episode and of a saved trace (:meth:`EpisodeLog.from_trace`), so any metric can be
-recomputed from a trace.
+i.e. a swept parameter, a built-in metric's, or one an estimate adds, ``log_weight, stage,
+level, z_sha``) is refused, at load by the sweep (its name, and the columns it returns for a
+synthetic episode, :func:`probe_columns`) and at run time by :func:`compute_metrics`
+(:class:`MetricError`). A metric's value is a number, a boolean or a string, one kind per
+column over the run. A metric that raises (anything: SystemExit and KeyboardInterrupt too,
+but not the user's own Ctrl-C) is not its episode's planner failure: the run stops in one
+line naming the metric, the rows written so far kept (docs/design.md §4.4). The same code
+computes the metrics of a running episode and of a saved trace
+(:meth:`EpisodeLog.from_trace`), so any metric can be recomputed from a trace.
 
 Outcome definitions (docs/design.md §3.5), with y_2 the lane-2 centre, l/w the vehicle length
 and width and x_ter the end of lane 1:
@@ -55,6 +60,7 @@ from typing import Any
 import numpy as np
 
 from mcjax.config import Config, ConfigError
+from mcjax.stop import users_interrupt
 
 __all__ = [
     "EpisodeLog",
@@ -69,6 +75,9 @@ __all__ = [
     "column_clash",
     "KEY_COLUMNS",
     "BOOKKEEPING_COLUMNS",
+    "WEIGHT_COLUMNS",
+    "value_kind",
+    "column_owner",
     "step_geometry",
     "box_distance",
     "FAILURE_CAUSES",
@@ -80,6 +89,10 @@ FAILURE_CAUSES = ("collision_sv", "lane_end", "not_in_lane2")
 # the key of a row (mcjax.io.KEY) and its bookkeeping
 KEY_COLUMNS = ("point", "planner", "episode")
 BOOKKEEPING_COLUMNS = ("failed", "error", "init_draws")
+# the columns an estimate adds to each row (mcjax.estimation: its stage and level, the
+# importance weight and the digest of the episode's inputs); reserved in a plain run too,
+# where a column of that name would make the rows look weighted
+WEIGHT_COLUMNS = ("log_weight", "stage", "level", "z_sha")
 
 MetricFn = Callable[["EpisodeLog", Config], Any]
 _REGISTRY: dict[str, MetricFn] = {}
@@ -144,7 +157,9 @@ def resolve_metric(spec: str) -> str:
     mod, _, attr = spec.partition(":")
     try:
         fn = getattr(importlib.import_module(mod), attr)
-    except Exception as e:  # noqa: BLE001 - the user's module may raise anything on import
+    except BaseException as e:  # noqa: BLE001 - the user's module may raise anything on import
+        if users_interrupt(e):  # the user's Ctrl-C goes on; SystemExit etc. are its own
+            raise
         msg = " ".join(str(e).split())[:300]
         raise ConfigError(f"metrics = {spec!r}: cannot import ({type(e).__name__}: {msg})"
                           ) from None
@@ -460,6 +475,8 @@ def column_clash(col: str) -> str | None:
         return f"is a key column ({', '.join(KEY_COLUMNS)})"
     if col in BOOKKEEPING_COLUMNS:
         return f"is a bookkeeping column of every row ({', '.join(BOOKKEEPING_COLUMNS)})"
+    if col in WEIGHT_COLUMNS:
+        return f"is a column of an estimate's rows ({', '.join(WEIGHT_COLUMNS)})"
     if col in BUILTIN:
         return "is a built-in metric's name"
     fixed, per_sv = _builtin_shapes()
@@ -470,6 +487,77 @@ def column_clash(col: str) -> str | None:
     if col in _config_columns():
         return "is a config key (the column of a swept parameter)"
     return None
+
+
+def value_kind(v: Any) -> str | None:
+    """The kind of one metric value as a column stores it: ``"bool"``, ``"number"`` or
+    ``"str"``; None for a missing value (None or NaN), which any column may hold. Anything
+    else (a list, an object) has no column type: ValueError."""
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return None
+    if isinstance(v, (bool, np.bool_)):
+        return "bool"
+    if isinstance(v, (int, float, np.integer, np.floating)):
+        return "number"
+    if isinstance(v, str):
+        return "str"
+    raise ValueError(type(v).__name__)
+
+
+def column_owner(col: str, names: Iterable[str]) -> str | None:
+    """The metric among ``names`` whose scalar or per-SV column ``col`` is, if any."""
+    names = set(names)
+    m = _PER_SV.fullmatch(col)
+    return col if col in names else m.group(1) if m and m.group(1) in names else None
+
+
+# per process: the kind of each user metric column seen so far, so that a column that is a
+# number in one episode and a string in the next is refused naming its metric, before the
+# rows reach a parquet part (which cannot hold both)
+_KINDS: dict[str, tuple[str, str]] = {}
+
+
+def _checked(name: str, cols: dict[str, Any]) -> dict[str, Any]:
+    """A user metric's columns, each one plain value of a fixed kind (:func:`value_kind`);
+    numpy scalars as Python values."""
+    out = {}
+    for col, v in cols.items():
+        try:
+            kind = value_kind(v)
+        except ValueError:
+            raise MetricError(f"metric {name!r}: column {col[:80]!r} holds a value of type "
+                              f"{type(v).__name__} ({repr(v)[:60]}); a metric's value is a "
+                              "number, a boolean or a string") from None
+        if kind is not None:
+            was = _KINDS.setdefault(col, (kind, name))
+            if was[0] != kind:
+                raise MetricError(f"metric {name!r}: column {col[:80]!r} is a {kind} here but "
+                                  f"was a {was[0]} in an earlier episode (one kind per column)")
+        out[col] = v.item() if isinstance(v, np.generic) else v
+    return out
+
+
+def probe_columns(name: str, cfg: Config) -> list[str] | None:
+    """The columns metric ``name`` gives a synthetic two-step episode of ``cfg``'s scenario
+    (the EV and the SVs at their initial states, every per-step column zero), so that a
+    sweep refuses a returned column that is already taken when it loads, before any episode
+    runs. None when the metric cannot be probed this way (it raises on the synthetic episode,
+    or returns something that is not a column): the check at run time remains."""
+    from mcjax.episode import STEP_COLUMNS
+
+    sc = cfg.scenario
+    k, n = 2, sc.n_svs
+    ev = np.tile(np.asarray(sc.ev_init, float), (k + 1, 1))
+    sv_x = np.tile(np.asarray(sc.sv_x0_m, float)[:n], (k + 1, 1))
+    sv_v = np.tile(np.asarray(sc.sv_v0_mps, float)[:n], (k + 1, 1))
+    log = EpisodeLog(sc.dt_s, ev, sv_x, sv_v, np.full_like(sv_x, sc.lane_center_m(1)),
+                     {c: np.zeros(k) for c in STEP_COLUMNS})
+    try:
+        return [c for c in _columns(name, _REGISTRY[name](log, cfg), n) if isinstance(c, str)]
+    except BaseException as e:  # noqa: BLE001 - user code on an episode it was not written for
+        if users_interrupt(e):
+            raise
+        return None
 
 
 def _columns(name: str, value: Any, n_svs: int) -> dict[str, Any]:
@@ -497,7 +585,16 @@ def compute_metrics(log: EpisodeLog, cfg: Config, names: tuple[str, ...] | None 
             raise MetricError(f"metric {name!r}: not registered in this process (a metric "
                               "registered only in a notebook or script does not reach the "
                               "workers: name it as 'module:function' in the sweep's metrics)")
-        cols = _columns(name, _REGISTRY[name](log, cfg), log.n_svs)
+        try:
+            value = _REGISTRY[name](log, cfg)
+        except BaseException as e:  # noqa: BLE001 - user code may raise anything
+            if users_interrupt(e):
+                raise
+            msg = " ".join(str(e).split())[:300]
+            raise MetricError(f"metric {name!r}: raised {type(e).__name__}"
+                              f"{': ' + msg if msg else ''} (a metric's failure is not the "
+                              "planner's; the run stops)") from None
+        cols = _columns(name, value, log.n_svs)
         for col in cols:
             if not isinstance(col, str):
                 raise MetricError(f"metric {name!r}: column {col!r} is not a string")
@@ -508,5 +605,5 @@ def compute_metrics(log: EpisodeLog, cfg: Config, names: tuple[str, ...] | None 
             if why:
                 raise MetricError(f"metric {name!r}: column {col[:80]!r} {why}")
             owner[col] = name
-        out.update(cols)
+        out.update(cols if name in BUILTIN else _checked(name, cols))
     return out

@@ -19,6 +19,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from mcjax.stop import users_interrupt
+
 __all__ = ["entry_point_names", "load_entry_points", "sv_model_names", "note_sv_model",
            "BUILTIN_SV_MODELS", "Param", "validate_table", "table_defaults", "resolve_plugins",
            "plugin_keys", "plugin_provenance", "import_modules"]
@@ -48,7 +50,9 @@ def load_entry_points(group: str) -> None:
     for ep in _entry_points(group):
         try:
             obj = ep.load()
-        except Exception as e:  # noqa: BLE001 - a third-party package
+        except BaseException as e:  # noqa: BLE001 - a third-party package may even exit
+            if users_interrupt(e):
+                raise
             log.warning("entry point %s = %s (group %s) failed to load: %s: %s", ep.name,
                         ep.value, group, type(e).__name__, e)
             continue
@@ -297,7 +301,9 @@ def import_modules(modules: Sequence[str], paths: Sequence[str] = ()) -> None:
     for m in modules:
         try:
             importlib.import_module(m)
-        except Exception as e:  # noqa: BLE001 - the user's module may raise anything
+        except BaseException as e:  # noqa: BLE001 - the user's module may raise anything
+            if users_interrupt(e):  # the user's Ctrl-C goes on; SystemExit etc. are its own
+                raise
             msg = " ".join(str(e).split())[:300]
             raise ConfigError(f"modules = {m!r}: cannot import ({type(e).__name__}: {msg})"
                               ) from None

@@ -240,6 +240,7 @@ class _Collector:
         self.mine = worker_fingerprint()
         self.params_of = {p.index: p.params for p in plan.points}
         self.rows: list[dict] = []
+        self.kinds: dict[str, dict | None] = {}  # user columns' kinds (None: not a user's)
         self.traces: list = []
         self.infra: list[str] = []
         self.wrote = False
@@ -250,6 +251,28 @@ class _Collector:
             self.remaining[k[0]] += 1
         self.bar = tqdm(total=len(plan.expected), initial=len(done), disable=quiet, unit="ep",
                         dynamic_ncols=True, desc=plan.sweep.name)
+
+    def _check_kinds(self, row: dict) -> None:
+        """A user metric's column keeps one kind (number, boolean, string) over the run, as
+        a parquet column must; workers check it among their own episodes, this across
+        them."""
+        from mcjax.metrics import column_clash, column_owner, value_kind
+
+        for col, v in row.items():
+            if col not in self.kinds:
+                self.kinds[col] = None if column_clash(col) else {}
+            seen = self.kinds[col]
+            kind = value_kind(v) if seen is not None else None
+            if kind is None:
+                continue
+            first = seen.setdefault("kind", kind)
+            if first != kind:
+                names = self.plan.sweep.metric_names
+                who = column_owner(col, names)
+                who = (f"metric {who!r}" if who else "a user metric (one of "
+                       f"{', '.join(map(repr, names))})")
+                raise UserCodeError(f"{who}: column {col[:80]!r} is a {kind} in one episode "
+                                    f"but a {first} in another (one kind per column)")
 
     def flush(self) -> None:
         if self.rows or self.traces:
@@ -274,6 +297,7 @@ class _Collector:
         if infra is not None:
             self.infra.append(f"{where}: {infra}")
             return
+        self._check_kinds(res.row)
         row = {**self.params_of[res.point], **res.row}
         self.rows.append(row)
         self.failures += bool(row.get("failed"))

@@ -218,8 +218,10 @@ def from_data(raw: dict[str, Any], source: str = "sweep",
         if key not in known:
             raise ConfigError(f"{key}: unknown config key in grid/zip (nor a declared "
                               "parameter of a planner, metric or SV model of this sweep)")
+    points = sw.points()  # validates every point now, before any work starts
+    _probe_metrics(sw, points[0].config, swept)
     seen: set = set()
-    for pt in sw.points():  # validates every point now, before any work starts
+    for pt in points:
         if pt.config.distribution not in seen:  # and every distribution file it names
             load_distribution(pt.config.distribution)
             seen.add(pt.config.distribution)
@@ -228,6 +230,24 @@ def from_data(raw: dict[str, Any], source: str = "sweep",
                 read_values(path, key)
                 seen.add((key, path))
     return sw
+
+
+def _probe_metrics(sw: Sweep, cfg: Config, swept: set[str]) -> None:
+    """A user metric's returned columns (:func:`mcjax.metrics.probe_columns`) refused now if
+    one is already taken (a key, bookkeeping, weight, swept-parameter or built-in column, or
+    another user metric's): not after the episodes ran."""
+    from mcjax.metrics import column_clash, probe_columns
+
+    owner: dict[str, str] = {}
+    for spec, name in zip(sw.metrics, sw.metric_names, strict=True):
+        for col in probe_columns(name, cfg) or ():
+            why = ("is a swept parameter's column" if col in swept else
+                   f"is also a column of metric {owner[col]!r}" if col in owner else
+                   column_clash(col))
+            if why:
+                raise ConfigError(f"metrics = {spec!r}: returns a column {col[:80]!r} that {why} "
+                                  "(rename the column)")
+            owner[col] = name
 
 
 def input_files(cfg: Config) -> dict[str, str]:

@@ -2124,4 +2124,260 @@ def test_r3_1e_an_out_name_too_long_itself_is_one_line(tmp_path):
 # ===== Round 3, rule 5: user code is contained
 
 
+# user code that exits, interrupts or fails --------------------------------------------------
+# A planner without a solver (fast episodes) and user metrics that break the contract, in a
+# module beside the sweep (named in its ``modules``, so that every worker imports it).
+
+USER_CODE = """
+    import itertools
+
+    import numpy as np
+
+    from mcjax.planners import PlannerSpec, StepPlan, register_planner
+
+
+    class Coast:
+        def __init__(self, cfg, n_svs):
+            self.n = cfg.nmpc.horizon
+
+        def reset(self):
+            pass
+
+        def plan(self, obs):
+            x = np.tile(np.asarray(obs.ev, float)[:, None], (1, self.n + 1))
+            return StepPlan(np.zeros(2), x, None)
+
+
+    class ExitsInPlan(Coast):
+        def plan(self, obs):
+            raise SystemExit(0)
+
+
+    class ExitsWhenBuilt:
+        def __init__(self, cfg, n_svs):
+            raise SystemExit(0)
+
+
+    for name, cls in (("sl_coast", Coast), ("sl_exits_in_plan", ExitsInPlan),
+                      ("sl_exits_when_built", ExitsWhenBuilt)):
+        register_planner(PlannerSpec(name=name, build=cls, occupancy="estimated"))
+
+
+    def exits(log, cfg):
+        raise SystemExit(0)
+
+
+    def interrupts(log, cfg):
+        raise KeyboardInterrupt
+
+
+    def fails(log, cfg):
+        raise ValueError("no such lane")
+
+
+    def an_object(log, cfg):
+        return {"sl_obj": object()}
+
+
+    def a_list(log, cfg):
+        return {"sl_list": [1, "a"]}
+
+
+    _calls = itertools.count()
+
+
+    def str_or_number(log, cfg):  # a string in one call, a number in the next
+        return "wide" if next(_calls) % 2 else 1.0
+
+
+    def dict_str_or_number(log, cfg):
+        return {"sl_kind": "wide" if next(_calls) % 2 else 1.0}
+
+
+    def weighted(log, cfg):
+        return {"log_weight": 0.0}
+
+
+    def staged(log, cfg):
+        return {"sl_fine": 1.0, "stage": "estimate"}
+
+
+    def keyed(log, cfg):
+        return {"point": 7}
+
+
+    def fine(log, cfg):
+        return {"sl_fine": 2.0}
+"""
+
+
+def _user_sweep(tmp_path: Path, metrics="", planners='["sl_coast"]', episodes=2,
+                name="u") -> Path:
+    if not (tmp_path / "sl_user.py").exists():
+        _module(tmp_path, "sl_user", USER_CODE)
+    extra = 'modules = ["sl_user"]\n' + (f'metrics = {metrics}\n' if metrics else "")
+    return _sweep(tmp_path, episodes, name=name, extra=extra, planners=planners)
+
+
+def _one_line(r, needle):
+    """One line naming the plugin, a non-zero exit, no traceback."""
+    assert r.returncode not in (0, 1), (r.returncode, r.stderr[-2000:])
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mcjax: error: "), r.stderr[-2000:]
+    assert needle in lines[0], lines[0]
+
+
+@pytest.mark.parametrize("executor,metric,raised", [
+    (("--executor", "serial"), "interrupts", "KeyboardInterrupt"),
+    (("--workers", "1"), "exits", "SystemExit"),
+    pytest.param(("--dask-local", "1"), "exits", "SystemExit", marks=pytest.mark.slow),
+])
+def test_a_metric_that_exits_or_interrupts_stops_the_overwrite_in_one_line_old_output_kept(
+        tmp_path, complete_run, executor, metric, raised):
+    """Before: SystemExit(0) from a metric ended `mcjax run` with exit 0 and nothing
+    written (on every executor), and the staging folder was left as the old output's
+    replacement; KeyboardInterrupt was taken for the user's Ctrl-C."""
+    if "--dask-local" in executor:
+        pytest.importorskip("distributed")
+    out = _copy(complete_run[1], tmp_path / "out")
+    before = _tree(out)
+    sweep = _user_sweep(tmp_path, f'["sl_user:{metric}"]')
+    r = _mcjax("run", sweep, "--out", out, "--overwrite", "--quiet", *executor,
+               env={"PYTHONPATH": str(tmp_path)})
+    _one_line(r, f"metric '{metric}': raised {raised}")
+    assert _tree(out) == before
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
+
+
+def test_a_metric_that_exits_stops_an_estimate_in_one_line(tmp_path):
+    """Before: `mcjax estimate` exited 0 with no output at all."""
+    _module(tmp_path, "sl_user", USER_CODE)
+    sweep = tmp_path / "e.toml"
+    sweep.write_text('planners = ["sl_coast"]\nepisodes = 1\nseed = 3\nmodules = ["sl_user"]\n'
+                     'metrics = ["sl_user:exits"]\n[base]\nscenario.steps = 4\n[estimate]\n'
+                     'event = "min_d_sv0 < 4.0"\nper_level = 50\nbatch = 50\nbudget = 150\n'
+                     'max_levels = 2\n')
+    r = _mcjax("estimate", sweep, "--out", tmp_path / "o", "--executor", "serial", "--quiet",
+               env={"PYTHONPATH": str(tmp_path)})
+    _one_line(r, "metric 'exits': raised SystemExit")
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("planner,needle", [
+    ("sl_exits_in_plan", "planner 'sl_exits_in_plan': raised SystemExit"),
+    ("sl_exits_when_built", "planner 'sl_exits_when_built': its constructor raised SystemExit"),
+])
+def test_a_planner_that_exits_stops_the_run_naming_it(tmp_path, isolated, planner, needle):
+    """Before: SystemExit from a planner's constructor or step ended the run (and a script
+    calling mcjax.run) as if it had finished."""
+    from mcjax.study import UserCodeError
+
+    sweep = _user_sweep(tmp_path, planners=f'["{planner}"]')
+    with pytest.raises(UserCodeError) as e:
+        mcjax.run(sweep, tmp_path / "o", executor="serial")
+    assert needle in str(e.value) and "\n" not in str(e.value), str(e.value)
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_metric_failing_in_every_episode_stops_the_run_instead_of_failing_the_planner(
+        tmp_path, isolated):
+    """Before: the run was "complete", every row a planner failure without the built-in
+    columns. A metric's failure is not the planner's: the run stops naming the metric."""
+    from mcjax.study import UserCodeError
+
+    sweep = _user_sweep(tmp_path, '["sl_user:fails"]')
+    with pytest.raises(UserCodeError) as e:
+        mcjax.run(sweep, tmp_path / "o", executor="serial")
+    msg = str(e.value)
+    assert "metric 'fails': raised ValueError: no such lane" in msg and "\n" not in msg, msg
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("metric,column", [("weighted", "log_weight"), ("staged", "stage"),
+                                           ("keyed", "point")])
+def test_a_reserved_column_returned_by_a_metric_is_refused_when_the_sweep_loads(
+        tmp_path, isolated, metric, column):
+    """Before: a metric returning log_weight (or stage, level, z_sha) ran every episode;
+    only `mcjax report` then refused the rows as weighted."""
+    from mcjax.sweep import load_sweep
+
+    sweep = _user_sweep(tmp_path, f'["sl_user:{metric}"]')
+    with pytest.raises(ConfigError) as e:
+        load_sweep(sweep)
+    msg = str(e.value)
+    assert msg.startswith(f"metrics = 'sl_user:{metric}': ") and "\n" not in msg, msg
+    assert repr(column) in msg, msg
+    from mcjax.metrics import WEIGHT_COLUMNS, column_clash
+
+    # every column an estimate adds to its rows is reserved (checked on a real estimate's
+    # rows in tests/test_rare_estimate.py: stage, level, log_weight, z_sha)
+    assert set(WEIGHT_COLUMNS) == {"stage", "level", "log_weight", "z_sha"}
+    assert all(column_clash(c) for c in WEIGHT_COLUMNS)
+
+
+def test_a_reserved_column_is_refused_by_the_command_line_before_any_episode(tmp_path):
+    sweep = _user_sweep(tmp_path, '["sl_user:weighted"]')
+    r = _mcjax("run", sweep, "--out", tmp_path / "o", "--executor", "serial", "--quiet",
+               env={"PYTHONPATH": str(tmp_path)})
+    _one_line_error(r, "metrics = 'sl_user:weighted': returns a column 'log_weight'")
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("metric,column", [("an_object", "sl_obj"), ("a_list", "sl_list"),
+                                           ("str_or_number", "str_or_number"),
+                                           ("dict_str_or_number", "sl_kind")])
+def test_a_metric_returning_values_a_column_cannot_hold_stops_naming_it(tmp_path, isolated,
+                                                                        metric, column):
+    """Before: pyarrow's traceback when the rows were written (an object, a list, or a
+    column that is a string in one episode and a number in another)."""
+    from mcjax.study import UserCodeError
+
+    sweep = _user_sweep(tmp_path, f'["sl_user:{metric}"]', episodes=3)
+    with pytest.raises(UserCodeError) as e:
+        mcjax.run(sweep, tmp_path / "o", executor="serial")
+    msg = str(e.value)
+    assert f"metric {metric!r}: column {column!r}" in msg and "\n" not in msg, msg
+
+
+def test_a_column_of_two_kinds_across_workers_is_refused_by_the_collector():
+    """Each worker checks its own episodes; the main process checks across them."""
+    from types import SimpleNamespace
+
+    from mcjax.study import UserCodeError, _Collector
+
+    col = _Collector.__new__(_Collector)
+    col.kinds = {}
+    col.plan = SimpleNamespace(sweep=SimpleNamespace(metric_names=("gap", "other")))
+    base = {"point": 0, "planner": "dmpc", "episode": 0, "failed": False, "error": "",
+            "success": True, "approach": "ahead"}
+    col._check_kinds({**base, "gap_sv1": 1.5, "free": None})
+    col._check_kinds({**base, "gap_sv1": float("nan"), "free": "x", "error": 3})
+    with pytest.raises(UserCodeError, match=r"metric 'gap': column 'gap_sv1' is a str"):
+        col._check_kinds({**base, "gap_sv1": "far"})
+    with pytest.raises(UserCodeError, match=r"one of 'gap', 'other'\): column 'free' is a bool"):
+        col._check_kinds({**base, "free": True})
+
+
+def test_a_users_ctrl_c_is_told_from_a_keyboard_interrupt_raised_by_plugin_code():
+    import threading
+
+    from mcjax import stop
+
+    assert not stop.users_interrupt(SystemExit(0))
+    # outside a run, on the main thread with Python's own handler: the user's
+    assert stop.users_interrupt(KeyboardInterrupt())
+    with stop.noting_sigint():  # in a serial run: only a SIGINT that arrived
+        assert not stop.users_interrupt(KeyboardInterrupt())
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+            _wait_until(lambda: False, 10, "the SIGINT raised KeyboardInterrupt")
+        assert stop.users_interrupt(KeyboardInterrupt())
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    seen = []
+    t = threading.Thread(target=lambda: seen.append(stop.users_interrupt(KeyboardInterrupt())))
+    t.start()
+    t.join()
+    assert seen == [False]  # no signal interrupts another thread: plugin code's
+
+
 # ===== Round 3, rule 6: resources and threads
