@@ -73,6 +73,17 @@ rare-estimates: $(STAMP)
 	$(BIN)/mcjax estimate sweeps/rare_near_miss.toml --out $(RARE)/near_miss_025 \
 	  --overwrite --event 'min_d_sv0 < 0.25' --quiet > /dev/null
 
+# docs/figures/episode.gif (README): IA-BMPC's episode 0 of sweeps/ia_bmpc.toml, run as a study
+# and then replayed from the run's recorded inputs (the replay checks the row's metrics)
+ANIM := results/animation
+.PHONY: animation
+animation: $(STAMP)
+	$(BIN)/mcjax run sweeps/ia_bmpc.toml --episodes 1 --out $(ANIM) --executor serial \
+	  --overwrite --quiet > /dev/null
+	rm -f docs/figures/episode.gif
+	$(BIN)/mcjax episode --from $(ANIM) --planner ia-bmpc --episode 0 --dpi 80 \
+	  --animate docs/figures/episode.gif > /dev/null
+
 bench: $(STAMP)
 	$(BIN)/mcjax bench traffic
 	$(BIN)/mcjax bench step
