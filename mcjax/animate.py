@@ -144,7 +144,8 @@ def _gif_sink(fig, tmp: str, fps: float, dpi: int, target: Path):
 
 def _mp4_sink(fig, tmp: str, fps: float, dpi: int, target: Path):
     """Raw RGB frames piped into imageio-ffmpeg's binary. Started by plain ``subprocess``
-    (no Python runs in the child before exec: this process has imported JAX)."""
+    (no Python runs in the child before exec: this process has imported JAX), in a process
+    group of its own so that a Ctrl-C reaches only mcjax, which then ends it."""
     import subprocess
 
     from mcjax.io import OutputError
@@ -160,7 +161,8 @@ def _mp4_sink(fig, tmp: str, fps: float, dpi: int, target: Path):
         [exe, "-hide_banner", "-loglevel", "error", "-y", "-f", "rawvideo", "-pix_fmt",
          "rgb24", "-s", f"{pw}x{ph}", "-r", f"{fps:g}", "-i", "-", "-an", "-c:v", "libx264",
          "-pix_fmt", "yuv420p", "-f", "mp4", tmp],
-        stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=log)
+        stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=log,
+        process_group=0)  # not stopped by the terminal's Ctrl-C: this process stops it
 
     def grab():
         fig.canvas.draw()
@@ -198,6 +200,7 @@ def animate_episode(trace: pd.DataFrame, cfg: Config, path: str | Path, *, occup
     from tqdm import tqdm
 
     from mcjax.io import _UMASK, OutputError
+    from mcjax.stop import check_stop
 
     target = check_animation_target(path)
     fps = check_fps(fps) or 1.0 / cfg.scenario.dt_s
@@ -220,6 +223,7 @@ def animate_episode(trace: pd.DataFrame, cfg: Config, path: str | Path, *, occup
                    disable=not progress, dynamic_ncols=True)
         try:
             for k in range(n):
+                check_stop()  # Ctrl-C / SIGTERM of the command line: stop, leave nothing
                 ax.clear()
                 draw_scene(ax, trace, cfg, [k], occupancy=occupancy,
                            plan_step=k if k < n - 1 else None, plans=plans, window_m=window,

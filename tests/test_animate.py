@@ -116,6 +116,30 @@ def test_an_animation_never_replaces_a_file_and_leaves_nothing_when_drawing_fail
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dangling.gif", "mine.gif"]
 
 
+@pytest.mark.parametrize("suffix", [".gif", ".mp4"])
+def test_a_stop_request_while_drawing_leaves_nothing(episode, tmp_path, monkeypatch, suffix):
+    import signal
+
+    import mcjax.animate as an
+    from mcjax import stop
+
+    if suffix == ".mp4":
+        pytest.importorskip("imageio_ffmpeg", reason="imageio-ffmpeg not installed")
+    cfg, res, _, _ = episode
+    real, calls = an.draw_scene, []
+
+    def ctrl_c_after_two(*a, **k):  # as the command line's handler records a Ctrl-C
+        calls.append(1)
+        if len(calls) == 2:
+            monkeypatch.setitem(stop._STOP, "signal", signal.SIGINT)
+        return real(*a, **k)
+
+    monkeypatch.setattr(an, "draw_scene", ctrl_c_after_two)
+    with pytest.raises(KeyboardInterrupt):
+        an.animate_episode(res.trace, cfg, tmp_path / f"ep{suffix}", dpi=20, progress=False)
+    assert len(calls) == 2 and list(tmp_path.iterdir()) == []
+
+
 def test_no_hard_links_falls_back_to_a_rename_and_a_full_disk_is_one_error(
         episode, tmp_path, monkeypatch):
     import errno
