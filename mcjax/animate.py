@@ -219,8 +219,10 @@ def animate_episode(trace: pd.DataFrame, cfg: Config, path: str | Path, *, occup
     abort = None
     try:
         grab, finish, abort = sink(fig, tmp, fps, dpi, target)
+        # into a log (no terminal): an update every few seconds, not one a frame
         bar = tqdm(total=n, unit="frame", desc=f"animate {target.name}", file=sys.stderr,
-                   disable=not progress, dynamic_ncols=True)
+                   disable=not progress, dynamic_ncols=True,
+                   mininterval=0.1 if sys.stderr.isatty() else 5.0)
         try:
             for k in range(n):
                 check_stop()  # Ctrl-C / SIGTERM of the command line: stop, leave nothing
