@@ -254,6 +254,8 @@ def splitting(scores: Scores, shape: tuple[int, int], threshold: float,
                 continue
             dead = np.flatnonzero(m[r] <= lv)                                     # (A2)
             kk = len(dead)
+            if kk < k:   # (A1) makes K_i >= k; fewer would loop without progress
+                raise RuntimeError(f"splitting: level {lv!r} killed {kk} < k = {k}")
             if kk == n:
                 ln.end = "extinct"
                 ln.levels.append(lv)
