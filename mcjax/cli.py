@@ -226,10 +226,14 @@ def episode_cmd(config_path, planner, seed, index, replay, from_dir, point, epis
                               f"{(given or ['--index'])[0]} cannot be combined with it")
         if episode_no is None:
             raise ConfigError(f"--from {from_dir!r}: needs --episode E")
-    try:
-        spec = get_spec(planner)
-    except KeyError as e:
-        raise ConfigError(str(e.args[0])) from None
+    def planner_spec():
+        try:
+            return get_spec(planner)
+        except KeyError as e:
+            raise ConfigError(str(e.args[0])) from None
+
+    if from_dir is None:  # a run's planner may come from the run's modules, imported below
+        spec = planner_spec()
     for opt, path in (("--trace-out", trace_out), ("--plot", plot_path)):
         if path:  # before any work: an unwritable target fails now, not after the episode
             _check_suffix(opt, path)
@@ -239,7 +243,7 @@ def episode_cmd(config_path, planner, seed, index, replay, from_dir, point, epis
     rec = None
     if from_dir is not None:
         rec = recorded_episode(from_dir, point, planner, episode_no)
-        cfg, traffic = rec.cfg, rec.traffic
+        cfg, traffic, spec = rec.cfg, rec.traffic, planner_spec()
     else:
         ov = _overrides(sets)
         if seed is not None:

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -20,11 +22,11 @@ from mcjax.config import ConfigError, load_config
 STEPS = 4  # a 4-step episode: rows k = 0..4, one frame each
 
 
-def _mcjax(*args, pre: str = ""):
+def _mcjax(*args, pre: str = "", env: dict | None = None):
     """The command line in a fresh process; ``pre`` runs first (e.g. to hide a module)."""
     code = f"{pre}\nimport sys\nfrom mcjax.cli import main\nsys.argv[0] = 'mcjax'\nmain()"
-    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,
-                          env={**__import__("os").environ, "MCJAX_CODEGEN": "0"})
+    return subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True,
+                          text=True, env={**os.environ, "MCJAX_CODEGEN": "0", **(env or {})})
 
 
 @pytest.fixture(scope="module")
@@ -314,6 +316,30 @@ def test_replay_refuses_what_the_run_does_not_hold_in_one_line(tiny_run, tmp_pat
         recorded_episode(tiny_run, 1, "dmpc", 0)
     with pytest.raises(ConfigError, match="no manifest.json"):
         recorded_episode(tmp_path, 0, "dmpc", 0)
+
+
+@pytest.mark.slow
+def test_replay_of_a_plugin_planners_episode_imports_the_runs_modules(tmp_path):
+    # a planner, an SV model and a parameter table from a module beside the sweep: the
+    # replay imports the run's modules before it looks the planner up
+    d = tmp_path / "study"
+    d.mkdir()
+    shutil.copy(Path(__file__).parent / "data" / "plugins" / "ext_plugins.py", d)
+    sweep = d / "s.toml"
+    sweep.write_text('modules = ["ext_plugins"]\nplanners = ["slow_merge"]\nepisodes = 2\n'
+                     'seed = 1\n[base]\nscenario.steps = 4\n'
+                     'traffic.models = ["cruise", "cruise"]\nslow_merge.margin = 2.5\n')
+    out = tmp_path / "o"
+    r = _mcjax("run", sweep, "--out", out, "--executor", "serial", "--quiet")
+    assert r.returncode == 0, r.stderr
+    r = _mcjax("episode", "--from", out, "--planner", "slow_merge", "--episode", "1",
+               "--json", env={"PYTHONPATH": str(d)})
+    assert r.returncode == 0, r.stderr
+    assert "replay matches the recorded row" in r.stdout
+    import mcjax
+
+    row = mcjax.load(out).query("episode == 1").iloc[0]
+    assert json.loads(r.stdout.strip().splitlines()[-1])["final_speed"] == row["final_speed"]
 
 
 def test_replay_mismatches_names_a_changed_metric_and_ignores_wall_times():
