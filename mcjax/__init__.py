@@ -23,8 +23,14 @@ process pool and on Dask they come from an importable module: the sweep's ``modu
 
 from __future__ import annotations
 
+import threading
+
 __version__ = "0.1.0"
 __all__ = ["run", "load", "load_traces", "load_sweep", "manifest"]
+
+# one run at a time in a process: CasADi's solvers and the serial executor's caches are not
+# thread-safe (two threads running at once crashed the process); a second call waits
+_ONE_RUN = threading.RLock()
 
 
 def run(sweep, out_dir, *, episodes: int | None = None, overrides: dict | None = None,
@@ -37,7 +43,8 @@ def run(sweep, out_dir, *, episodes: int | None = None, overrides: dict | None =
     ``sweep``: a sweep file's path, the data of one (a dict, as in a sweep file) or a
     :class:`mcjax.sweep.Sweep`; ``episodes`` and dotted ``overrides`` apply on top (like
     ``--episodes`` and ``--set``). The options are those of ``mcjax run``; errors are
-    :class:`mcjax.config.ConfigError` (bad input) or :class:`mcjax.io.OutputError`."""
+    :class:`mcjax.config.ConfigError` (bad input) or :class:`mcjax.io.OutputError`. Calls
+    from several threads run one after the other."""
     from pathlib import Path
 
     from mcjax.config import apply_overrides
@@ -45,26 +52,27 @@ def run(sweep, out_dir, *, episodes: int | None = None, overrides: dict | None =
     from mcjax.sweep import Sweep, from_data
     from mcjax.sweep import load_sweep as _load_sweep
 
-    if isinstance(sweep, (str, Path)):
-        sw = _load_sweep(sweep, episodes, overrides)
-    elif isinstance(sweep, dict):
-        raw = dict(sweep)
-        if episodes is not None:
-            raw["episodes"] = episodes
-        if overrides:
-            raw["base"] = apply_overrides(raw.get("base", {}), overrides)
-        sw = from_data(raw, raw.get("name", "sweep"))
-    elif isinstance(sweep, Sweep):
-        if episodes is not None or overrides:
-            raise TypeError("run: episodes/overrides apply to a sweep file or its data, "
-                            "not to a Sweep object")
-        sw = sweep
-    else:
-        raise TypeError(f"run: sweep must be a path, a dict or a Sweep, not "
-                        f"{type(sweep).__name__}")
-    return run_study(sw, out_dir, executor=executor, workers=workers, scheduler=scheduler,
-                     dask_local=dask_local, dask_batch=dask_batch, resume=resume,
-                     overwrite=overwrite, traces=traces, fmt=fmt, quiet=quiet)
+    with _ONE_RUN:
+        if isinstance(sweep, (str, Path)):
+            sw = _load_sweep(sweep, episodes, overrides)
+        elif isinstance(sweep, dict):
+            raw = dict(sweep)
+            if episodes is not None:
+                raw["episodes"] = episodes
+            if overrides:
+                raw["base"] = apply_overrides(raw.get("base", {}), overrides)
+            sw = from_data(raw, raw.get("name", "sweep"))
+        elif isinstance(sweep, Sweep):
+            if episodes is not None or overrides:
+                raise TypeError("run: episodes/overrides apply to a sweep file or its data, "
+                                "not to a Sweep object")
+            sw = sweep
+        else:
+            raise TypeError(f"run: sweep must be a path, a dict or a Sweep, not "
+                            f"{type(sweep).__name__}")
+        return run_study(sw, out_dir, executor=executor, workers=workers, scheduler=scheduler,
+                         dask_local=dask_local, dask_batch=dask_batch, resume=resume,
+                         overwrite=overwrite, traces=traces, fmt=fmt, quiet=quiet)
 
 
 def load(out_dir):

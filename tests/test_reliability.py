@@ -2381,3 +2381,48 @@ def test_a_users_ctrl_c_is_told_from_a_keyboard_interrupt_raised_by_plugin_code(
 
 
 # ===== Round 3, rule 6: resources and threads
+
+
+# two runs at once in one process ---------------------------------------------------------
+
+THREADS = """
+import json, sys, threading
+import mcjax
+
+out = {}
+
+
+def go(i):
+    try:
+        df = mcjax.run({"planners": ["dmpc"], "episodes": 2, "seed": 3,
+                        "base": {"scenario": {"steps": 4}}}, f"{sys.argv[1]}/o{i}",
+                       executor="serial")
+        timing = [c for c in df.columns if "_ms_" in c]  # wall times differ between runs
+        out[i] = df.drop(columns=["error", *timing]).sort_values("episode").to_json()
+    except Exception as e:  # noqa: BLE001
+        out[i] = f"{type(e).__name__}: {e}"
+
+
+threads = [threading.Thread(target=go, args=(i,)) for i in range(2)]
+for t in threads:
+    t.start()
+for t in threads:
+    t.join()
+print(json.dumps(out))
+"""
+
+
+def test_two_threads_calling_mcjax_run_at_once_both_work(tmp_path):
+    """Before: the process died of a segmentation fault in CasADi (or one run raised)."""
+    r = subprocess.run([sys.executable, "-c", THREADS, str(tmp_path)], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, f"exit {r.returncode} (a signal if negative): {r.stderr[-2000:]}"
+    out = json.loads(r.stdout.splitlines()[-1])
+    from io import StringIO
+
+    a, b = (pd.read_json(StringIO(out[k])) for k in ("0", "1"))
+    assert len(a) == 2 and not a["failed"].any(), out
+    pd.testing.assert_frame_equal(a, b)  # the same sweep and seed: the same rows
+    for i in range(2):
+        assert _manifest(tmp_path / f"o{i}")["status"] == "complete"
+
