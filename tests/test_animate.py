@@ -142,6 +142,43 @@ def test_a_stop_request_while_drawing_leaves_nothing(episode, tmp_path, monkeypa
     assert len(calls) == 2 and list(tmp_path.iterdir()) == []
 
 
+def _processes_naming(text: str) -> list[str]:
+    out = []
+    for d in Path("/proc").iterdir():
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if text in cmd and "pytest" not in cmd:
+            out.append(cmd)
+    return out
+
+
+@pytest.mark.slow
+def test_ctrl_c_while_drawing_an_mp4_exits_130_and_leaves_no_file_and_no_encoder(tmp_path):
+    import signal
+    import time
+
+    pytest.importorskip("imageio_ffmpeg", reason="imageio-ffmpeg not installed")
+    code = "import sys\nfrom mcjax.cli import main\nsys.argv[0] = 'mcjax'\nmain()"
+    p = subprocess.Popen([sys.executable, "-c", code, "episode", "--set", "scenario.steps=30",
+                          "--animate", str(tmp_path / "ep.mp4"), "--dpi", "30"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                         env={**os.environ, "MCJAX_CODEGEN": "0"}, process_group=0)
+    seen, deadline = b"", time.monotonic() + 300
+    while b"frame" not in seen and time.monotonic() < deadline:  # the progress bar is up
+        chunk = os.read(p.stderr.fileno(), 256)
+        if not chunk:
+            break
+        seen += chunk
+    assert b"frame" in seen, seen.decode(errors="replace")
+    os.killpg(p.pid, signal.SIGINT)  # as a terminal's Ctrl-C: to the whole process group
+    err = p.communicate(timeout=120)[1].decode(errors="replace")
+    assert p.returncode == 130, err[-500:]
+    assert list(tmp_path.iterdir()) == []
+    assert _processes_naming(str(tmp_path)) == []
+
+
 def test_no_hard_links_falls_back_to_a_rename_and_a_full_disk_is_one_error(
         episode, tmp_path, monkeypatch):
     import errno
