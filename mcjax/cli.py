@@ -380,10 +380,13 @@ def run_cmd(sweep_path, out_dir, episodes, executor, workers, scheduler, dask_lo
 @click.option("--json", "as_json", is_flag=True,
               help="End with one JSON object per (point, planner).")
 @click.option("--quiet", is_flag=True)
+@click.option("--progress", is_flag=True,
+              help="A progress bar on stderr (episodes against the budget, ETA) even when "
+                   "stderr is no terminal (it is shown on a terminal anyway; --quiet: none).")
 @set_option
 def estimate_cmd(sweep_path, out_dir, event, score, threshold, direction, rel_error, budget,
                  per_level, batch, alpha, block_steps, method, executor, workers, scheduler,
-                 dask_local, dask_batch, resume, overwrite, as_json, quiet, sets):
+                 dask_local, dask_batch, resume, overwrite, as_json, quiet, progress, sets):
     """Estimate a rare failure event's probability (importance sampling adapted by
     cross-entropy or design points, or subset simulation) for every point and planner of
     SWEEP_PATH, into --out."""
@@ -401,7 +404,8 @@ def estimate_cmd(sweep_path, out_dir, event, score, threshold, direction, rel_er
         "alpha": alpha, "block_steps": block_steps, "method": method})
     results = run_estimate(sw, out_dir, opts, executor=executor, workers=workers,
                            scheduler=scheduler, dask_local=dask_local, dask_batch=dask_batch,
-                           resume=resume, overwrite=overwrite, quiet=quiet)
+                           resume=resume, overwrite=overwrite, quiet=quiet,
+                           progress=progress or sys.stderr.isatty())
     from pathlib import Path
 
     from mcjax.estimation import report_lines

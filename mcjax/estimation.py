@@ -28,11 +28,12 @@ digest) and computes only the episodes that have no row yet. The manifest (``kin
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -78,7 +79,15 @@ SUBSET_MIN_FAILURES = 20
 # from this many independent replicates on, subset simulation's interval is their spread
 # (Student's t); below, Au & Beck's per-run c.o.v., which understates the error
 SUBSET_MIN_REPLICATES = 4
+# what the known-answer ladder (docs/rare_events.md §1) shows subset simulation's interval
+# at: 4 replicates of 250 episodes a level, p down to 1e-5 (below, its coverage fell short);
+# an interval outside it carries a "coverage not validated" warning (docs/design.md §6.6)
+SUBSET_VALIDATED_PER_LEVEL = 250
+SUBSET_VALIDATED_P = 1e-5
+NOT_VALIDATED = "coverage not validated: "
 _Z95 = 1.959963984540054
+# the start of the warning that the score was undefined in every episode
+UNDEFINED_SCORE = "the score "
 
 
 class EstimateError(ConfigError):
@@ -172,6 +181,10 @@ def options_from(table: dict[str, Any], given: dict[str, Any]) -> EstimateOption
         raise _bad("batch", o.batch, "must be >= 50")
     if o.budget < o.per_level + o.batch:
         raise _bad("budget", o.budget, f"must be >= per_level + batch = {o.per_level + o.batch}")
+    least = 2 * o.per_level - round(o.per_level * SUBSET_P0) + o.batch
+    if o.method == "subset-is" and o.budget < least:
+        raise _bad("budget", o.budget, f"must be >= {least} with method subset-is (its first "
+                   "level and one MCMC level, then one batch)")
     if o.block_steps < 1:
         raise _bad("block_steps", o.block_steps, "must be >= 1")
     if o.method not in METHODS:
@@ -181,13 +194,61 @@ def options_from(table: dict[str, Any], given: dict[str, Any]) -> EstimateOption
     return o
 
 
-def _columns(sweep: Sweep, n_svs: int) -> list[str]:
-    """The columns an episode's row has (keys, bookkeeping, swept parameters, metrics)."""
-    from mcjax.metrics import BOOKKEEPING_COLUMNS, KEY_COLUMNS, builtin_columns
+def _kind(v: Any) -> str:
+    """An expression kind (mcjax.rare.event) of a row value."""
+    from mcjax.rare.event import ANY, BOOL, NUM, STR
 
-    per_sv = [f"{m}_sv{s}" for m in sweep.metric_names for s in range(n_svs)]
-    return [*KEY_COLUMNS, *BOOKKEEPING_COLUMNS, *builtin_columns(n_svs), *sweep.grid,
-            *sweep.zip, *sweep.metric_names, *per_sv]
+    if isinstance(v, (bool, np.bool_)):
+        return BOOL
+    if isinstance(v, (int, float, np.integer, np.floating)):
+        return NUM
+    return STR if isinstance(v, str) else ANY
+
+
+@functools.cache
+def _builtin_kinds() -> dict[str, str]:
+    """The kind of every built-in metric's column, from the built-ins run on the synthetic
+    episode of one SV and one step that also gives their column names (mcjax.metrics), so
+    the kinds cannot drift from the code: {column or per-SV stem: kind}."""
+    from mcjax.config import Config
+    from mcjax.metrics import _REGISTRY, BUILTIN, EpisodeLog
+
+    cfg = Config()
+    sc = cfg.scenario
+    log = EpisodeLog(sc.dt_s, np.tile(np.asarray(sc.ev_init, float), (2, 1)),
+                     np.full((2, 1), sc.sv_x0_m[0]), np.full((2, 1), sc.sv_v0_mps[0]),
+                     np.full((2, 1), sc.lane_center_m(1)))
+    out: dict[str, str] = {}
+    for name in BUILTIN:
+        value = _REGISTRY[name](log, cfg)
+        if isinstance(value, dict):
+            out.update({k: _kind(v) for k, v in value.items()})
+        elif np.ndim(value) == 1:
+            out[name] = _kind(np.asarray(value)[0].item())
+        else:
+            out[name] = _kind(value)
+    return out
+
+
+def _columns(sweep: Sweep, n_svs: int) -> dict[str, str]:
+    """The columns an episode's row has (keys, bookkeeping, swept parameters, metrics), each
+    with its kind for the expression checker (mcjax.rare.event): a user metric's is "any"."""
+    from mcjax.metrics import BOOKKEEPING_COLUMNS, KEY_COLUMNS, builtin_columns
+    from mcjax.rare.event import ANY, BOOL, NUM, STR
+
+    known = {"point": NUM, "planner": STR, "episode": NUM, "failed": BOOL, "error": STR,
+             "init_draws": NUM}
+    kinds = {c: known.get(c, ANY) for c in (*KEY_COLUMNS, *BOOKKEEPING_COLUMNS)}
+    built = _builtin_kinds()
+    for c in builtin_columns(n_svs):
+        kinds[c] = built.get(c, built.get(c.rsplit("_sv", 1)[0], ANY))
+    for pt in sweep.points():
+        for k, v in pt.params.items():
+            kinds[k] = _kind(v) if kinds.get(k, _kind(v)) == _kind(v) else ANY
+    for m in sweep.metric_names:
+        kinds[m] = ANY
+        kinds.update({f"{m}_sv{s}": ANY for s in range(n_svs)})
+    return kinds
 
 
 def _score(opts: EstimateOptions, event, columns: list[str]):
@@ -229,8 +290,10 @@ class _Run:
     """What every evaluation of one estimate run shares: the executor, the output, the
     rows already there (a resume), the buffer of new rows."""
 
-    def __init__(self, sweep, out: OutputDir, ex, existing: pd.DataFrame, meta, quiet: bool):
+    def __init__(self, sweep, out: OutputDir, ex, existing: pd.DataFrame, meta, quiet: bool,
+                 progress: _Progress | None = None):
         self.sweep, self.out, self.ex, self.meta, self.quiet = sweep, out, ex, meta, quiet
+        self.progress = progress or _Progress(0, False)
         self.mine = worker_fingerprint()
         self.existing: dict[tuple, dict] = {}
         if len(existing):
@@ -241,6 +304,52 @@ class _Run:
         self.new_rows = 0
         self.reused = 0
         self.started = time.monotonic()
+
+
+    def say(self, line: str, detail: bool = False) -> None:
+        """A line on stderr (none with quiet; a per-level ``detail`` line gives way to the
+        progress bar, which shows the same)."""
+        if not self.quiet and not (detail and self.progress.bar is not None):
+            self.progress.write(line)
+
+
+class _Progress:
+    """The progress bar of an estimate on stderr (tqdm): episodes done (computed or read
+    from the rows) against the budgets of every point and planner, with an ETA; a
+    (point, planner) that ends below its budget takes the rest off the total."""
+
+    def __init__(self, total: int, enabled: bool):
+        self.bar = None
+        if enabled:
+            import sys
+
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, unit="episode", file=sys.stderr, dynamic_ncols=True,
+                            smoothing=0.05, desc="estimate")
+
+    def update(self, n: int) -> None:
+        if self.bar is not None and n:
+            self.bar.update(n)
+
+    def shrink(self, n: int) -> None:
+        if self.bar is not None and n > 0:
+            self.bar.total = max(self.bar.n, self.bar.total - n)
+            self.bar.refresh()
+
+    def write(self, line: str) -> None:
+        if self.bar is not None:
+            import sys
+
+            self.bar.write(line, file=sys.stderr)
+        else:
+            import click
+
+            click.echo(line, err=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 class _ClosedLoop:
@@ -261,6 +370,7 @@ class _ClosedLoop:
         self.cfg_data = to_dict(point.config)
         self.policy = get_spec(planner).occupancy
         self.level: int | None = None  # the row's level, if not the call's number
+        self.defined = 0  # episodes whose score was defined (not NaN)
 
     def __call__(self, z: np.ndarray, log_w: np.ndarray | None) -> np.ndarray:
         from mcjax.stop import check_stop
@@ -292,6 +402,7 @@ class _ClosedLoop:
             else:
                 rows[i] = old
                 run.reused += 1
+        run.progress.update(n - len(todo))
         infra: list[str] = []
         if todo:
             meta = {"stage": self.stage, "level": level}
@@ -332,6 +443,7 @@ class _ClosedLoop:
                        "z_sha": shas[i]}
                 rows[i] = row
                 fresh.append(row)
+                run.progress.update(1)
 
             try:
                 run.ex.run(tasks(), on_result)
@@ -346,19 +458,32 @@ class _ClosedLoop:
                 f"{self.stage} level {level} have no row ({infra[0]}); they are not counted as "
                 "planner failures; `mcjax estimate ... --resume` computes them")
         df = pd.DataFrame(rows)
-        _say(run.quiet, f"  point {self.pt.index} {self.planner} {self.stage} {level}: {n} "
-             f"episodes ({len(todo)} run, {n - len(todo)} from the rows)")
+        run.say(f"  point {self.pt.index} {self.planner} {self.stage} {level}: {n} "
+                f"episodes ({len(todo)} run, {n - len(todo)} from the rows)", detail=True)
         if self.stage == "estimate":
             return self.event.evaluate(df).astype(np.float64)
+        self.defined += int(np.isfinite(self.score.values(df)).sum())
         if self.stage == "subset":
             return subset_margin(self.score, self.event, df)
-        return _defined(self.score.values(df), 0.0)
+        thr = self.score.oriented_threshold
+        return _defined(self.score.values(df), thr - 1.0, cap=thr - 1.0)
+
+    def undefined_warning(self) -> list[str]:
+        """One line when the score was undefined (NaN) in every episode this callback ran:
+        it then guided nothing (each counted as the least critical, below the threshold)."""
+        if self.defined or not self.evaluated:
+            return []
+        return [f"{UNDEFINED_SCORE}{self.score.text} is undefined (NaN) in every episode "
+                f"({self.evaluated} of the {self.stage} stage), so nothing guided the "
+                "adaptation: give a --score (with --threshold) defined in every episode, or "
+                "more scenario.steps if it needs the SVs beside the EV"]
 
 
 def _defined(s: np.ndarray, fallback: float, cap: float = math.inf) -> np.ndarray:
     """Scores with the undefined ones (NaN, e.g. a gap to an SV never beside the EV) set to
     the least critical value of the batch, at most ``cap``: below its smallest finite score
-    by its range plus 1; ``fallback`` when none is finite."""
+    by its range plus 1; ``fallback`` when none is finite. Callers pass a ``cap`` and a
+    ``fallback`` below the threshold: an undefined score never counts as past it."""
     bad = ~np.isfinite(s)
     if not bad.any():
         return s
@@ -399,6 +524,23 @@ class _SubsetLevels:
         m = self.ev(z, None)
         self.failures += int(np.sum(m >= self.thr))
         return m
+
+
+def adaptation_levels(opts: EstimateOptions) -> int:
+    """The adaptation's level cap of an importance-sampling estimate: at most half the
+    budget adapts (the estimate needs fresh episodes), and at least one estimation batch
+    is left, so that adaptation and estimation together never pass the budget (it is a hard
+    cap); ``options_from`` checked that one level and one batch fit."""
+    room = min(opts.budget // 2, opts.budget - opts.batch)
+    if opts.method == "subset-is":  # MCMC levels of per_level * (1 - p0) episodes each
+        return max(1, min(opts.max_levels, _mcmc_levels(room, opts.per_level)))
+    return max(1, min(opts.max_levels, room // opts.per_level))
+
+
+def estimation_budget(opts: EstimateOptions, adapted: int) -> int:
+    """The episodes the estimation of one planner may use: the budget less the ``adapted``
+    episodes its adaptation spent (at least one batch: :func:`adaptation_levels`)."""
+    return opts.budget - adapted
 
 
 def _mcmc_levels(episodes: int, n: int) -> int:
@@ -467,14 +609,17 @@ def combine_subset(runs: list[dict], failures: int, episodes: int) -> dict[str, 
     else:
         cov = float(np.sqrt(np.sum(covs ** 2)) / r) if np.all(np.isfinite(covs)) else math.inf
         q = _Z95
-        warns.append(f"{r} replicate{'s' if r > 1 else ''} (< {SUBSET_MIN_REPLICATES}): the "
-                     "interval is Au & Beck's, which takes chains and levels as independent "
-                     "and understates the error (docs/rare_events.md §1)")
+        dear = max(int(x.get("n_evaluated", 0)) for x in runs)
+        warns.append(f"{NOT_VALIDATED}{r} replicate{'s' if r > 1 else ''} (< "
+                     f"{SUBSET_MIN_REPLICATES}): the interval is Au & Beck's, which takes "
+                     "chains and levels as independent and understates the error "
+                     f"(docs/rare_events.md §1); raise --budget to about "
+                     f"{SUBSET_MIN_REPLICATES * dear} for {SUBSET_MIN_REPLICATES} replicates")
     if p > 0 and math.isfinite(cov):
         sl = math.sqrt(math.log1p(cov * cov))
-        lo, hi = p * math.exp(-q * sl), p * math.exp(q * sl)
-    else:
-        lo, hi = 0.0, math.inf
+        lo, hi = min(p * math.exp(-q * sl), 1.0), min(p * math.exp(q * sl), 1.0)
+    else:  # a probability's interval never leaves [0, 1]
+        lo, hi = 0.0, 1.0
     var = (cov * p) ** 2
     gain = p * (1 - p) / (var * episodes) if var > 0 and episodes else math.nan
     ess = 0.0
@@ -493,16 +638,57 @@ def combine_subset(runs: list[dict], failures: int, episodes: int) -> dict[str, 
                              "understates the error")
     if failures < SUBSET_MIN_FAILURES:
         warns.append(f"only {failures} failure episodes (< {SUBSET_MIN_FAILURES}): the last "
-                     "level's fraction rests on too few")
-    rel = (hi - lo) / (2 * p) if p > 0 and math.isfinite(hi) else math.inf
+                     "level's fraction rests on too few; raise --budget")
+    warns += _subset_unvalidated(runs, p)
+    rel = (hi - lo) / (2 * p) if p > 0 and math.isfinite(cov) else math.inf
     return {"p": p, "lo": lo, "hi": hi, "rel_half_width": rel, "cov": cov, "n": episodes,
             "n_spent": episodes, "failures": failures, "ess": ess, "max_share": None,
             "k_hat": None, "gain": gain, "replicates": r, "budget_ended": ended,
             "warnings": warns}
 
 
+def _subset_unvalidated(runs: list[dict], p: float) -> list[str]:
+    """One line for each way a subset-simulation interval leaves what the known-answer
+    ladder has shown (docs/design.md §6.6): more replicates than the ladder's (their count
+    chosen by stopping on their own spread), fewer episodes a level, or a p below the
+    ladder's rarest case at which coverage held."""
+    r = len(runs)
+    out = []
+    if r > SUBSET_MIN_REPLICATES:
+        out.append(f"{NOT_VALIDATED}{r} replicates, their count chosen by stopping on their "
+                   f"own spread (the ladder runs {SUBSET_MIN_REPLICATES}); compare with "
+                   "another --method")
+    small = min((int(x["n_per_level"]) for x in runs), default=SUBSET_VALIDATED_PER_LEVEL)
+    if small < SUBSET_VALIDATED_PER_LEVEL:
+        out.append(f"{NOT_VALIDATED}{small} episodes a level (the ladder shows "
+                   f"{SUBSET_VALIDATED_PER_LEVEL}; fewer bias p upwards); raise --per-level to "
+                   f"{SUBSET_VALIDATED_PER_LEVEL}")
+    if r and 0 < p < SUBSET_VALIDATED_P:
+        out.append(f"{NOT_VALIDATED}p = {p:.3g} is below {SUBSET_VALIDATED_P:g}, the rarest "
+                   "case at which the ladder's coverage held (rarer, it measured a bias); "
+                   "compare with another --method")
+    return out
+
+
+def subset_next_levels(left: int, runs: list[dict], n: int, max_levels: int) -> int:
+    """The level cap of the next subset-simulation replicate with ``left`` episodes of the
+    budget (0: none starts): the MCMC levels that fit (n plain draws, then n (1 - p0) a
+    level), and none unless the budget holds the dearest replicate so far, so a replicate
+    is never cut short only because it came later."""
+    levels = min(max_levels, _mcmc_levels(left, n))
+    if levels < 1 or (runs and left < max(int(x["n_evaluated"]) for x in runs)):
+        return 0
+    return levels
+
+
+def subset_done(replicates: int, rel_half_width: float, rel_error: float) -> bool:
+    """Subset simulation's replicates stop at SUBSET_MIN_REPLICATES or more (the interval
+    is then their spread's) once the relative half-width is at most ``rel_error``."""
+    return replicates >= SUBSET_MIN_REPLICATES and rel_half_width <= rel_error
+
+
 def _subset_one(run: _Run, pt, planner: str, score, event, dist, d: int,
-                opts: EstimateOptions, seed: int, quiet: bool) -> dict:
+                opts: EstimateOptions, seed: int) -> dict:
     """Subset simulation of one (point, planner): replicates until the relative half-width
     reaches ``rel_error`` or the next one would pass the budget."""
     from mcjax.rare.subset import SubsetConfig, subset_simulation
@@ -513,10 +699,8 @@ def _subset_one(run: _Run, pt, planner: str, score, event, dist, d: int,
     runs: list[dict] = []
     e: dict[str, Any] = {}
     for rep in range(10_000):
-        left = opts.budget - ev.evaluated
-        levels = min(opts.max_levels, _mcmc_levels(left, n))
-        # a replicate starts only if the budget holds the dearest one so far
-        if levels < 1 or (runs and left < max(x["n_evaluated"] for x in runs)):
+        levels = subset_next_levels(opts.budget - ev.evaluated, runs, n, opts.max_levels)
+        if levels < 1:
             break
         means: list[list[float]] = []
         counter.calls = 0  # the rows' levels count from 0 in every replicate
@@ -532,15 +716,19 @@ def _subset_one(run: _Run, pt, planner: str, score, event, dist, d: int,
                      "level_means": means,
                      "budget_cut": _budget_ended(res.reached, levels, opts.max_levels)})
         e = combine_subset(runs, counter.failures, ev.evaluated)
-        _say(quiet, f"  point {pt.index} {planner} subset replicate {rep}: p = {res.p:.3g} "
-             f"in {len(res.levels)} levels; combined ±{100 * e['rel_half_width']:.0f} %")
-        if len(runs) >= SUBSET_MIN_REPLICATES and e["rel_half_width"] <= opts.rel_error:
+        run.say(f"  point {pt.index} {planner} subset replicate {rep}: p = {res.p:.3g} "
+                f"in {len(res.levels)} levels; combined ±{100 * e['rel_half_width']:.0f} %",
+                detail=True)
+        if subset_done(len(runs), e["rel_half_width"], opts.rel_error):
             break
+    run.progress.shrink(opts.budget - ev.evaluated)
     return {"point": pt.index, "params": pt.params, "planner": planner, "method": "subset",
+            "reached": bool(e) and subset_done(len(runs), e["rel_half_width"], opts.rel_error),
             "event": opts.event, "score": score.to_dict(), "estimate": e, "subset": runs,
             "proposal": None, "episodes": ev.evaluated, "adaptation_episodes": 0,
             "adaptation_levels": max(len(x["levels"]) for x in runs) if runs else 0,
-            "ce_warnings": [], **_vs_plain_mc(e["p"], e["rel_half_width"], ev.evaluated)}
+            "ce_warnings": ev.undefined_warning(),
+            **_vs_plain_mc(e["p"], e["rel_half_width"], ev.evaluated)}
 
 
 def subset_from_rows(manifest: dict, df: pd.DataFrame, r: dict) -> dict[str, Any]:
@@ -617,6 +805,13 @@ def plain_mc_episodes(p: float, rel: float) -> float:
     return _Z95 ** 2 * (1 - p) / (p * rel ** 2)
 
 
+def warnings_of(r: dict, estimate_warnings) -> list[str]:
+    """Every warning of a result, the estimate's and the adaptation's, a cause that explains
+    the others first (the score undefined in every episode)."""
+    every = [*estimate_warnings, *r.get("ce_warnings", [])]
+    return sorted(every, key=lambda w: not w.startswith(UNDEFINED_SCORE))
+
+
 def summaries(results: list[dict]) -> list[dict[str, Any]]:
     """The JSON objects of ``--json`` (one per point and planner)."""
     out = []
@@ -631,8 +826,12 @@ def summaries(results: list[dict]) -> list[dict[str, Any]]:
             "max_share": e["max_share"], "k_hat": e["k_hat"], "gain_vs_mc": e["gain"],
             "plain_mc_episodes": r["plain_mc_episodes"],
             "episode_ratio_vs_mc": r["episode_ratio_vs_mc"],
+            "method": r.get("method", "design"),
+            "rel_error": e["rel_half_width"] if e["p"] and _finite(e["rel_half_width"])
+            else None,
+            "reached": bool(r.get("reached", False)),
             "trusted": not e["warnings"] and not r["ce_warnings"],
-            "warnings": list(e["warnings"]) + list(r["ce_warnings"]),
+            "warnings": warnings_of(r, e["warnings"]),
         })
     return out
 
@@ -646,12 +845,20 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
                  executor: str = "process", workers: int | None = None,
                  scheduler: str | None = None, dask_local: int | None = None,
                  dask_batch: int = 4, resume: bool = False, overwrite: bool = False,
-                 quiet: bool = False) -> list[dict[str, Any]]:
+                 quiet: bool = False, progress: bool = False) -> list[dict[str, Any]]:
     """Estimate P(event) for every point and planner of ``sweep`` into ``out_dir``; returns
-    the result records (the manifest's ``estimate.results``)."""
+    the result records (the manifest's ``estimate.results``). ``progress``: a progress bar
+    on stderr (episodes against the budgets, an ETA; none with ``quiet``)."""
     from mcjax.distribution import load_distribution
     from mcjax.executors import make_executor
-    from mcjax.rare import CEConfig, MixtureProposal, cross_entropy, run_until, time_block_basis
+    from mcjax.rare import (
+        CEConfig,
+        Limits,
+        MixtureProposal,
+        cross_entropy,
+        run_until,
+        time_block_basis,
+    )
     from mcjax.rare.axes import axis_mixture
     from mcjax.rare.design import design_point
     from mcjax.rare.event import parse_event
@@ -684,10 +891,7 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
                         first.config.scenario.n_svs) for p in sweep.planners),
         modules=sweep.modules, import_paths=sweep.import_paths, user_metrics=sweep.metrics)
     alpha = opts.alpha
-    # at most half the budget adapts: the estimate needs fresh episodes
-    levels = max(1, min(opts.max_levels, opts.budget // 2 // opts.per_level))
-    if opts.method == "subset-is":  # MCMC levels of per_level * (1 - p0) episodes each
-        levels = max(1, min(opts.max_levels, _mcmc_levels(opts.budget // 2, opts.per_level)))
+    levels = adaptation_levels(opts)
     ce_cfg = CEConfig(n_per_level=opts.per_level, alpha=alpha,
                       method=opts.method if opts.method in ("ce", "ice") else "ce",
                       max_levels=levels)
@@ -709,7 +913,8 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
                       "adaptation": []})
         out.write_manifest(manifest)
         meta = row_meta(manifest)
-        run = _Run(sweep, out, ex, existing, meta, quiet)
+        bar = _Progress(opts.budget * len(points) * len(sweep.planners), progress and not quiet)
+        run = _Run(sweep, out, ex, existing, meta, quiet, bar)
         t0 = time.perf_counter()
         for pt in points:
             cfg = pt.config
@@ -718,9 +923,9 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
             if opts.method == "subset":
                 for planner in sweep.planners:
                     results.append(_subset_one(run, pt, planner, score, event, dist, lay.d,
-                                               opts, sweep.seed, quiet))
+                                               opts, sweep.seed))
                     out.write_manifest(manifest)
-                    _say(quiet, _line(results[-1]))
+                    run.say(_line(results[-1]))
                 continue
             basis = time_block_basis(lay.sv_index(), opts.block_steps, lay.d)
             adapted = {}
@@ -733,12 +938,15 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
                     if opts.method == "subset-is" else ev
                 ce = adapt(_key(sweep.seed, pt.index, j), guide, basis,
                            score.oriented_threshold, ce_cfg)
+                if ev.undefined_warning():
+                    ce = replace(ce, warnings=(*ev.undefined_warning(), *ce.warnings),
+                                 reached=tuple(False for _ in ce.reached))
                 adapted[planner] = (ce, ev.evaluated)
                 manifest["estimate"]["adaptation"].append(
                     {"point": pt.index, "planner": planner, **ce.to_dict()})
                 out.write_manifest(manifest)
-                _say(quiet, f"point {pt.index} {planner}: adapted in {len(ce.history)} levels, "
-                     f"{ev.evaluated} episodes" + "".join(f"; {w}" for w in ce.warnings))
+                run.say(f"point {pt.index} {planner}: adapted in {len(ce.history)} levels, "
+                        f"{ev.evaluated} episodes" + "".join(f"; {w}" for w in ce.warnings))
             props = [adapted[p][0].proposal for p in sweep.planners]
             final = props[0] if len(props) == 1 else combine(
                 props, [1.0 / len(props)] * len(props), alpha)
@@ -747,20 +955,25 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
             for planner in sweep.planners:
                 ce, used = adapted[planner]
                 ev = _ClosedLoop(run, pt, planner, "estimate", score, event, dist, ESTIMATE_BASE)
-                left = max(opts.batch, (opts.budget - used) // opts.batch * opts.batch)
+                left = estimation_budget(opts, used)
                 est = run_until(_key(sweep.seed, pt.index, 1_000_003), final, ev, 0.5,
                                 rel_error=opts.rel_error, budget=left, batch=opts.batch)
                 e = est.to_dict()
                 total = used + ev.evaluated
+                run.progress.shrink(opts.budget - total)
                 results.append({
                     "point": pt.index, "params": pt.params, "planner": planner,
+                    "method": opts.method,
+                    # run_until's target: the relative half-width with enough events seen
+                    "reached": bool(est.rel_half_width <= opts.rel_error
+                                    and est.failures >= Limits().min_failures),
                     "event": opts.event, "score": score.to_dict(), "estimate": e,
                     "proposal": final.to_dict(), "episodes": total,
                     "adaptation_episodes": used, "adaptation_levels": len(ce.history),
                     "ce_warnings": list(ce.warnings),
                     **_vs_plain_mc(est.p, est.rel_half_width, total)})
                 out.write_manifest(manifest)
-                _say(quiet, _line(results[-1]))
+                run.say(_line(results[-1]))
         wall = time.perf_counter() - t0
         df = out.compact(meta, run.requested)
         missing = run.requested - set(zip(df["point"].astype(int), df["planner"].astype(str),
@@ -789,16 +1002,15 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
             raise err from None
         raise
     finally:
+        if run is not None:
+            run.progress.close()
         if ex is not None:
             ex.close()
         out.close()
 
 
-def _say(quiet: bool, line: str) -> None:
-    if not quiet:
-        import click
-
-        click.echo(line, err=True)
+def _finite(x) -> bool:
+    return x is not None and math.isfinite(float(x))
 
 
 def _f(x) -> float:
@@ -809,7 +1021,7 @@ def _f(x) -> float:
 def _line(r: dict) -> str:
     e = {k: (_f(v) if k in ("p", "lo", "hi", "rel_half_width") else v)
          for k, v in r["estimate"].items()}
-    warn = e["warnings"] or r["ce_warnings"]
+    warn = warnings_of(r, e["warnings"])
     mc = r["plain_mc_episodes"]
     return (f"point {r['point']} {r['planner']}: p = {e['p']:.3g} [{e['lo']:.3g}, {e['hi']:.3g}]"
             f" (±{100 * e['rel_half_width']:.0f} %), {e['failures']} failures in "
@@ -826,6 +1038,7 @@ def report_lines(manifest: dict, df: pd.DataFrame) -> list[str]:
     the event), so a row changed after the run cannot hide."""
     from mcjax.rare.estimate import summarise
     from mcjax.rare.event import parse_event
+    from mcjax.rare.proposal import MixtureProposal
 
     est = manifest.get("estimate") or {}
     opts = est.get("options") or {}
@@ -841,7 +1054,7 @@ def report_lines(manifest: dict, df: pd.DataFrame) -> list[str]:
             s = subset_from_rows(manifest, df, r)
             lines.append(_report_row(r, s["p"], s["lo"], s["hi"], s["rel_half_width"],
                                      s["failures"], s["n"], s["ess"], "– (no weights) | –",
-                                     s["warnings"]))
+                                     warnings_of(r, s["warnings"])))
             continue
         g = rows[(rows["point"] == r["point"]) & (rows["planner"] == r["planner"])]
         if len(g) < 2:
@@ -852,10 +1065,10 @@ def report_lines(manifest: dict, df: pd.DataFrame) -> list[str]:
         n = int(r["estimate"]["n"])
         g, fail = g.iloc[-n:], fail[-n:]
         s = summarise(g["log_weight"].to_numpy(float), fail, 0.5,
-                      max_weight=1.0 / float(opts.get("alpha", 0.1)))
+                      max_weight=MixtureProposal.from_dict(r["proposal"]).max_weight)
         lines.append(_report_row(r, s.p, s.lo, s.hi, s.rel_half_width, s.failures,
                                  r["episodes"], s.ess, f"{s.max_share:.3f} | {s.k_hat:.2f}",
-                                 list(s.warnings) + list(r.get("ce_warnings", []))))
+                                 warnings_of(r, s.warnings)))
     return lines
 
 

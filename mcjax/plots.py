@@ -422,10 +422,12 @@ def estimate_figure(manifest: dict, df: pd.DataFrame, path: str | Path) -> None:
         w = np.exp(rows["log_weight"].to_numpy(float))
         v = parse_score(score["score"], rows.columns, score["threshold"],
                         score["direction"]).raw(rows)
-        ax3.scatter(v[~ev], w[~ev], s=6, color="0.6", label="no event")
-        ax3.scatter(v[ev], w[ev], s=10, color="C3", label=f"event ({int(ev.sum())})")
+        ok = np.isfinite(v) & np.isfinite(w) & (w > 0)  # a NaN or infinite score: no dot
+        ax3.scatter(v[~ev & ok], w[~ev & ok], s=6, color="0.6", label="no event")
+        ax3.scatter(v[ev & ok], w[ev & ok], s=10, color="C3", label=f"event ({int(ev.sum())})")
         ax3.axvline(score["threshold"], color="k", lw=1, ls="--")
-        ax3.set_yscale("log")
+        if ok.any():  # a log axis needs a positive value to scale
+            ax3.set_yscale("log")
         ax3.legend(fontsize=7)
     ax3.set(xlabel=score.get("score", "score"), ylabel="weight p/q",
             title="estimation episodes")

@@ -176,7 +176,7 @@ seed = 3
 [base]
 "scenario.steps" = 12
 [estimate]
-event = "min_d_sv0 < 4.0"
+event = "min_d_sv0 < 4.37"
 per_level = 50
 batch = 50
 budget = 250
@@ -219,15 +219,21 @@ def test_estimate_json_rows_and_manifest(tiny_run):
     man = read_manifest(d / "out")
     assert man["kind"] == "estimate" and man["status"] == "complete"
     assert (d / "out" / "estimate.png").stat().st_size > 10_000
+    seen = {}
     for o, res in zip(objs, man["estimate"]["results"], strict=True):
         g = df[(df.planner == o["planner"])]
         assert len(g) == o["episodes"]  # every episode used has its row
         est = g[g.stage == "estimate"].sort_values("episode").iloc[-res["estimate"]["n"]:]
         # p_hat recomputed from the rows alone: mean of w 1_event
-        y = np.exp(est.log_weight) * (est.min_d_sv0 < 4.0)
+        y = np.exp(est.log_weight) * (est.min_d_sv0 < 4.37)
         assert o["p_hat"] == pytest.approx(float(y.mean()), rel=1e-12)
         assert (np.exp(g.log_weight) <= 1 / 0.1 * (1 + 1e-12)).all()
+        assert (y > 0).sum() == o["failures"]
+        seen[o["planner"]] = (o["failures"], np.ptp(est.log_weight))
         assert (g[g.stage == "adapt"].episode < ESTIMATE_BASE).all()
+    # the fixture really sees weighted events: DMPC's estimate has events, of weights that
+    # are not all 1 (a proposal moved off the nominal law)
+    assert seen["dmpc"][0] > 0 and seen["dmpc"][1] > 0.1, seen
     # common random numbers: the estimation draws are the same for both planners
     e = df[df.stage == "estimate"]
     a = e[e.planner == "dmpc"].set_index("episode").z_sha
@@ -604,7 +610,7 @@ def test_an_axis_mixture_estimate_runs_end_to_end(tmp_path):
     assert len(labels) == 2 * lay.steps * lay.n_svs and {lb[-1] for lb in labels} == {"+", "-"}
     df = load(out)
     est = df[df.stage == "estimate"].sort_values("episode").iloc[-res["estimate"]["n"]:]
-    y = np.exp(est.log_weight) * (est.min_d_sv0 < 4.0)
+    y = np.exp(est.log_weight) * (est.min_d_sv0 < 4.37)
     assert o["p_hat"] == pytest.approx(float(y.mean()), rel=1e-12)
     assert o["episodes"] == len(df)
 

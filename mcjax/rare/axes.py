@@ -128,6 +128,7 @@ def axis_mixture(key, evaluate: Evaluate, basis: Basis | int, threshold: float, 
             break
     if not reached:
         warns.append(f"the axis mixture did not reach the threshold in {cfg.max_levels} "
-                     f"levels (last level {hist[-1].gamma:.4g} < {thr:.4g})")
+                     f"levels (last level {hist[-1].gamma:.4g} < {thr:.4g}); raise "
+                     "estimate.max_levels or --budget, or try --method subset")
     return CEResult(proposal=prop, history=tuple(hist), n_evaluated=used, reached=(reached,),
                     p_modes=(p_level,), warnings=tuple(warns))

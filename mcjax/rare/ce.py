@@ -354,7 +354,8 @@ def cross_entropy_repeats(keys, evaluate: Evaluate, basis: Basis | int,
                 last = hist[r][-1]
                 warns[r].append(f"mode {k}: CE stopped after {cfg.max_levels} levels below the "
                                 f"threshold (score 0.9-quantile {last.quantiles[1]:.4g} < "
-                                f"{thr[k]:.4g}); the proposal may not cover this mode")
+                                f"{thr[k]:.4g}); the proposal may not cover this mode (raise "
+                                "estimate.max_levels or --budget, or try --method subset)")
     out = []
     for r in range(R):
         share = p_modes[r] / p_modes[r].sum() if p_modes[r].sum() > 0 else np.full(K, 1.0 / K)

@@ -93,10 +93,12 @@ def design_point(key, evaluate: Evaluate, basis: Basis | int, threshold: float,
     if not reached:
         warns.append(f"mode 0: the design-point iteration did not settle in {cfg.max_levels} "
                      f"levels ({hist[-1].elite} of {n} failures at the last); the proposal "
-                     "may not cover the failure domain")
+                     "may not cover the failure domain (raise estimate.max_levels or --budget, "
+                     "or try --method subset)")
     if hist and hist[-1].smoothing < 0.1:
         warns.append(f"mode 0: the linear fit explains R^2 = {hist[-1].smoothing:.2f} of the "
-                     "score at the last level: the design point is a rough guide")
+                     "score at the last level: the design point is a rough guide (a score "
+                     "closer to the event, or --method subset, may do better)")
     prop = (MixtureProposal.nominal(basis) if not theta.any() else
             MixtureProposal(basis=basis, thetas=(tuple(theta),), alpha=cfg.alpha,
                             labels=("mode0",)))

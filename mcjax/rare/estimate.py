@@ -28,6 +28,11 @@ d = 255 time-block case; coverage, then the share of intervals wholly below / ab
 Hall's balances the two sides; the log-scale one does about as well here, the normal one
 lies below p in 4.0 % of the runs at 1e-5 (and fails the suite's 500-run check there).
 
+A probability's interval is clipped to [0, 1], and a batch without an event has no s.d. to
+build one from: every term lies in [0, 1/alpha], so an event has probability at least
+alpha p per draw, and its interval is [0, (1 - 0.025^(1/n)) / alpha] (E4, Clopper-Pearson's
+at 0 events scaled by the weights' bound, :func:`zero_event_bound`), never [0, 0].
+
 Diagnostics (Vehtari et al. 2024 for k-hat; Owen 2013, Ch. 9 for ESS): failures seen
 (>= 50), ESS of the failure weights (sum y)^2 / sum y^2, the largest failure weight's share
 of sum y, k-hat of the failure weights' tail (< 0.7), every weight below the proposal's
@@ -58,7 +63,8 @@ from mcjax.rare.pareto import pareto_khat
 from mcjax.rare.proposal import MixtureProposal
 
 __all__ = ["Limits", "Estimate", "summarise", "estimate", "estimate_repeats", "run_until",
-           "common_random_numbers", "CRNResult", "interval", "OfflineGain", "offline_gain"]
+           "common_random_numbers", "CRNResult", "interval", "probability_interval",
+           "zero_event_bound", "OfflineGain", "offline_gain"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -163,6 +169,36 @@ def interval(p: float, sd: float, skew: float, n: int, level: float = 0.95,
     return p - sd * t_hi, p - sd * t_lo
 
 
+def zero_event_bound(n: int, max_weight: float | None, level: float = 0.95) -> float:
+    """The upper end of a probability's interval when none of n draws was an event (E4).
+
+    Every term y = w 1_F lies in [0, M] with M the bound on the weights (1/alpha; 1 for
+    plain MC), so p = E_q[w 1_F] <= M P_q(F): a draw is an event with probability at least
+    p / M, and n draws without one have probability (1 - P_q(F))^n <= (1 - p / M)^n. For
+    every p above M (1 - a^(1/n)), a = (1 - level) / 2, that is below a: the interval
+    [0, M (1 - a^(1/n))] misses p with probability at most a, as Clopper and Pearson's
+    two-sided interval does at 0 events of n (which it is for M = 1). Capped at 1; without
+    a bound on the weights (``max_weight`` None) only 1 holds."""
+    if max_weight is None or not math.isfinite(max_weight) or n < 1:
+        return 1.0
+    a = (1.0 - level) / 2.0
+    return min(1.0, max_weight * -math.expm1(math.log(a) / n))
+
+
+def probability_interval(p: float, sd: float, skew: float, n: int, events: int,
+                         max_weight: float | None, level: float = 0.95) -> tuple[float, float]:
+    """The interval of a probability estimated from n terms y = w 1_F with ``events``
+    non-zero ones: Hall's (E2) clipped to [0, 1] (a probability's interval never leaves
+    it); with no event the zero-event bound (E4) instead of the degenerate [0, 0], and with
+    every draw an event of equal weights (sd = 0) its mirror image for 1 - p."""
+    if events == 0:
+        return 0.0, zero_event_bound(n, max_weight, level)
+    if sd == 0 and events == n:
+        return 1.0 - zero_event_bound(n, max_weight, level), 1.0
+    lo, hi = interval(p, sd, skew, n, level)
+    return min(max(lo, 0.0), 1.0), max(min(hi, 1.0), 0.0)
+
+
 def _scaled(y, xp=np):
     """y / max |y| (y itself when all zero): the scale-free copy shape statistics use."""
     top = xp.max(xp.abs(y))
@@ -207,12 +243,11 @@ def _finish(mo: Mapping[str, Any], log_w: np.ndarray, fail: np.ndarray,
     n = int(log_w.shape[0])
     p, var, skew = float(mo["p"]), float(mo["var"]), float(mo["skew"])
     sd = math.sqrt(max(var, 0.0))
-    lo, hi = interval(p, sd, skew, n, level)
-    lo = max(lo, 0.0)
+    nf = int(mo["failures"])
+    lo, hi = probability_interval(p, sd, skew, n, nf, max_weight, level)
     rel = (hi - lo) / (2 * p) if p > 0 else math.inf
     k_hat = pareto_khat(log_w[fail]) if fail.any() else math.nan
     gain = p * (1 - p) / var if var > 0 else math.nan
-    nf = int(mo["failures"])
     by_mode = tuple(int(v) for v in fail_modes.sum(axis=0))
     w = np.exp(log_w - np.max(log_w))
     ess_mode = []
@@ -223,32 +258,38 @@ def _finish(mo: Mapping[str, Any], log_w: np.ndarray, fail: np.ndarray,
     ess, share = float(mo["ess"]), float(mo["share"])
     warns = []
     if nf < limits.min_failures:
-        warns.append(f"failures seen: {nf} < {limits.min_failures}: too few for the interval")
+        warns.append(f"failures seen: {nf} < {limits.min_failures}: too few for the interval; "
+                     "raise --budget, or try another --method (subset needs no weights)")
     if nf and ess < limits.min_ess:
-        warns.append(f"ESS of the failure weights: {ess:.1f} < {limits.min_ess:g}")
+        warns.append(f"ESS of the failure weights: {ess:.1f} < {limits.min_ess:g}: a few "
+                     "weights carry the estimate; try another --method, or a larger --budget")
     if nf and share > limits.max_share:
         warns.append(f"largest failure weight's share: {share:.3f} > {limits.max_share:g}: one "
-                     "episode dominates (a missed failure mode?)")
+                     "episode dominates (a missed failure mode?); try --method subset, or "
+                     "--method axes for a union of modes")
     if math.isfinite(k_hat) and k_hat > limits.max_khat:
         warns.append(f"Pareto k-hat of the failure weights: {k_hat:.2f} > {limits.max_khat:g}: "
-                     "heavy weight tail, the interval is unreliable")
+                     "heavy weight tail, the interval is unreliable; try another --method or "
+                     "a larger --alpha")
     if max_weight is not None:
         top = float(np.exp(np.max(log_w)))
         if top > max_weight * (1 + 1e-9):
             warns.append(f"largest weight: {top:.4g} > the proposal's bound 1/alpha = "
-                         f"{max_weight:.4g}: the weights are not this proposal's")
+                         f"{max_weight:.4g}: the weights are not this proposal's (a defect: "
+                         "do not use the estimate, report it with the manifest)")
         # correct weights have Var_q(w) = E_p[w] - 1 <= 1/alpha - 1: a bound on the standard
         # error that wrong, heavy-tailed weights cannot inflate
         wse = math.sqrt(max(max_weight - 1.0, 0.0) / n)
     if wse > 0 and abs(wm - 1.0) > limits.mean_weight_z * wse:
         warns.append(f"mean weight: {wm:.4g}, {abs(wm - 1) / wse:.1f} standard errors from 1: "
-                     "the weights are wrong")
+                     "the weights are wrong (a defect, or far too few episodes: do not use "
+                     "the estimate; check with --method subset)")
     if len(by_mode) > 1:
         for k, (c, e) in enumerate(zip(by_mode, ess_mode, strict=True)):
             if e < limits.min_mode_ess:
                 warns.append(f"mode {k}: ESS {e:.1f} < {limits.min_mode_ess:g} ({c} failures "
                              "seen): its probability is not estimated (the proposal may miss "
-                             "this mode)")
+                             "this mode); try --method axes or subset")
     return Estimate(p=p, lo=lo, hi=hi, rel_half_width=rel, sd=sd, skewness=skew, n=n,
                     failures=nf, failures_by_mode=by_mode, ess_by_mode=tuple(ess_mode),
                     ess=ess, max_share=share,

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import ast
 import operator
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,51 +45,140 @@ _BIN = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
         ast.Div: operator.truediv}
 
 
-def _check(node: ast.AST, columns: frozenset[str], text: str, opt: str) -> None:
-    """Refuse anything but the allowed forms; every name must be a column."""
-    if isinstance(node, ast.Expression):
-        return _check(node.body, columns, text, opt)
-    if isinstance(node, ast.BoolOp):
-        for v in node.values:
-            _check(v, columns, text, opt)
-    elif isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.Not, ast.USub, ast.UAdd)):
-        _check(node.operand, columns, text, opt)
-    elif isinstance(node, ast.BinOp) and type(node.op) in _BIN:
-        _check(node.left, columns, text, opt)
-        _check(node.right, columns, text, opt)
-    elif isinstance(node, ast.Compare):
-        _check(node.left, columns, text, opt)
-        for op, right in zip(node.ops, node.comparators, strict=True):
-            if isinstance(op, (ast.In, ast.NotIn)):
-                if not (isinstance(right, (ast.Tuple, ast.List)) and all(
-                        isinstance(e, ast.Constant) for e in right.elts)):
-                    raise EventError(f"{opt} {text!r}: 'in' needs a list of constants, "
-                                     f"e.g. x in (\"a\", \"b\")")
-            elif type(op) not in _CMP:
-                raise EventError(f"{opt} {text!r}: comparison {type(op).__name__} is not "
-                                 "allowed")
-            else:
-                _check(right, columns, text, opt)
-    elif isinstance(node, ast.Call):
-        f = node.func.id if isinstance(node.func, ast.Name) else None
-        ok = not node.keywords and (f == "abs" and len(node.args) == 1 or
-                                    f in ("min", "max") and len(node.args) >= 2)
-        if not ok:
-            raise EventError(f"{opt} {text!r}: the only calls allowed are abs(x), "
-                             "min(x, y, ...) and max(x, y, ...)")
-        for a in node.args:
-            _check(a, columns, text, opt)
-    elif isinstance(node, ast.Name):
-        if node.id not in columns and node.id not in ("True", "False"):
-            near = sorted(c for c in columns if c.split("_")[0] == node.id.split("_")[0])[:8]
-            raise EventError(f"{opt} {text!r}: {node.id!r} is not a column of an episode's "
-                             f"row" + (f" (similar: {', '.join(near)})" if near else ""))
-    elif isinstance(node, ast.Constant):
-        if not isinstance(node.value, (int, float, str, bool)):
-            raise EventError(f"{opt} {text!r}: constant {node.value!r} is not allowed")
-    else:
-        raise EventError(f"{opt} {text!r}: {type(node).__name__} is not allowed (columns, "
-                         "constants, comparisons, and/or/not, + - * /, abs)")
+# an expression longer, or nested deeper, than this is refused before it is parsed or
+# walked (Python's parser and the recursive checks would otherwise end in a RecursionError)
+MAX_CHARS = 10_000
+MAX_DEPTH = 200
+
+# the kinds of a value the checker tracks: a column's kind comes from the row's schema
+# (a Mapping column -> kind given to parse_event); "any" is a column of unknown kind
+NUM, STR, BOOL, ANY = "number", "string", "boolean", "any"
+_FOLD = object()  # no constant value
+
+
+class _Checker:
+    """Refuse anything but the allowed forms; every name must be a column; values are
+    typed (a string column in arithmetic, a string compared with a number, a constant that
+    cannot be computed) and constant parts folded, all before any episode runs."""
+
+    def __init__(self, kinds: dict[str, str], text: str, opt: str):
+        self.kinds, self.text, self.opt = kinds, text, opt
+
+    def fail(self, why: str) -> EventError:
+        return EventError(f"{self.opt} {self.text!r}: {why}")
+
+    def what(self, node: ast.AST) -> str:
+        return ast.unparse(node)[:60]
+
+    def number(self, node: ast.AST, kind: str, use: str) -> None:
+        if kind == STR:
+            raise self.fail(f"{self.what(node)!r} is a string: {use} needs numbers")
+
+    def check(self, node: ast.AST) -> tuple[str, object]:
+        """(kind, constant value or _FOLD) of ``node``."""
+        if isinstance(node, ast.Expression):
+            return self.check(node.body)
+        if isinstance(node, ast.BoolOp):
+            for v in node.values:
+                k, _ = self.check(v)
+                if k == STR:
+                    raise self.fail(f"{self.what(v)!r} is a string, not a condition "
+                                    "(compare it, e.g. failure_cause == \"collision_sv\")")
+            return BOOL, _FOLD
+        if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.Not, ast.USub, ast.UAdd)):
+            k, c = self.check(node.operand)
+            if isinstance(node.op, ast.Not):
+                if k == STR:
+                    raise self.fail(f"{self.what(node.operand)!r} is a string, not a condition")
+                return BOOL, _FOLD
+            self.number(node.operand, k, "a sign")
+            if c is not _FOLD:
+                return NUM, (-c if isinstance(node.op, ast.USub) else +c)
+            return NUM, _FOLD
+        if isinstance(node, ast.BinOp) and type(node.op) in _BIN:
+            (kl, cl), (kr, cr) = self.check(node.left), self.check(node.right)
+            self.number(node.left, kl, "arithmetic")
+            self.number(node.right, kr, "arithmetic")
+            if isinstance(node.op, ast.Div) and cr is not _FOLD and cr == 0:
+                raise self.fail(f"{self.what(node)!r} divides by {self.what(node.right)!r}, "
+                                "which is 0")
+            if cl is not _FOLD and cr is not _FOLD:
+                v = _BIN[type(node.op)](cl, cr)
+                if not np.isfinite(float(v)):
+                    raise self.fail(f"the constant {self.what(node)!r} is not a finite number")
+                return NUM, v
+            return NUM, _FOLD
+        if isinstance(node, ast.Compare):
+            kl, _ = self.check(node.left)
+            left = node.left
+            for op, right in zip(node.ops, node.comparators, strict=True):
+                if isinstance(op, (ast.In, ast.NotIn)):
+                    if not (isinstance(right, (ast.Tuple, ast.List)) and all(
+                            isinstance(e, ast.Constant) for e in right.elts)):
+                        raise self.fail("'in' needs a list of constants, e.g. x in (\"a\", "
+                                        "\"b\")")
+                    for e in right.elts:
+                        self.comparable(left, kl, e, self.check(e)[0])
+                    continue
+                if type(op) not in _CMP:
+                    raise self.fail(f"comparison {type(op).__name__} is not allowed")
+                kr, _ = self.check(right)
+                self.comparable(left, kl, right, kr)
+                if kl == STR and kr == STR and type(op) not in (ast.Eq, ast.NotEq):
+                    raise self.fail(f"{self.what(left)} {_SYM[type(op)]} "
+                                    f"{self.what(right)} orders strings: compare them with "
+                                    "== or != (or 'in')")
+                left, kl = right, kr
+            return BOOL, _FOLD
+        if isinstance(node, ast.Call):
+            f = node.func.id if isinstance(node.func, ast.Name) else None
+            ok = not node.keywords and (f == "abs" and len(node.args) == 1 or
+                                        f in ("min", "max") and len(node.args) >= 2)
+            if not ok:
+                raise self.fail("the only calls allowed are abs(x), min(x, y, ...) and "
+                                "max(x, y, ...)")
+            for a in node.args:
+                self.number(a, self.check(a)[0], f"{f}()")
+            return NUM, _FOLD
+        if isinstance(node, ast.Name):
+            if node.id in ("True", "False"):
+                return BOOL, node.id == "True"
+            if node.id not in self.kinds:
+                near = sorted(c for c in self.kinds
+                              if c.split("_")[0] == node.id.split("_")[0])[:8]
+                raise self.fail(f"{node.id!r} is not a column of an episode's row"
+                                + (f" (similar: {', '.join(near)})" if near else ""))
+            return self.kinds[node.id], _FOLD
+        if isinstance(node, ast.Constant):
+            v = node.value
+            if isinstance(v, bool):
+                return BOOL, v
+            if isinstance(v, (int, float)):
+                return NUM, v
+            if isinstance(v, str):
+                return STR, _FOLD
+            raise self.fail(f"constant {v!r} is not allowed")
+        raise self.fail(f"{type(node).__name__} is not allowed (columns, constants, "
+                        "comparisons, and/or/not, + - * /, abs)")
+
+    def comparable(self, a: ast.AST, ka: str, b: ast.AST, kb: str) -> None:
+        if {ka, kb} == {STR, NUM}:
+            s, x = (a, b) if ka == STR else (b, a)
+            raise self.fail(f"{self.what(s)!r} is a string and {self.what(x)!r} a number: "
+                            "they never compare equal or in order")
+
+
+_SYM = {ast.Lt: "<", ast.LtE: "<=", ast.Gt: ">", ast.GtE: ">="}
+
+
+def _depth(tree: ast.AST) -> int:
+    """The nesting depth of ``tree``, walked without recursion."""
+    deepest, stack = 0, [(tree, 1)]
+    while stack:
+        node, d = stack.pop()
+        deepest = max(deepest, d)
+        stack.extend((c, d + 1) for c in ast.iter_child_nodes(node))
+    return deepest
 
 
 def _eval(node: ast.AST, df: pd.DataFrame):
@@ -157,17 +246,28 @@ class Event:
                                                                                "abs"}
 
 
-def parse_event(text: str, columns: Iterable[str], opt: str = "--event") -> Event:
-    """Check ``text`` against the row's ``columns``; :class:`EventError` (one line) if it
-    cannot be evaluated."""
+def parse_event(text: str, columns: Iterable[str] | Mapping[str, str],
+                opt: str = "--event") -> Event:
+    """Check ``text`` against the row's ``columns`` (names, or a mapping name -> kind:
+    "number", "string", "boolean" or "any", which types the expression too);
+    :class:`EventError` (one line) if it cannot be evaluated."""
     if not isinstance(text, str) or not text.strip():
         raise EventError(f"{opt} {text!r}: an expression over the row's columns is required "
                          "(e.g. failure_cause == \"collision_sv\")")
+    if len(text) > MAX_CHARS:
+        raise EventError(f"{opt} {text[:40]!r}...: {len(text)} characters, more than "
+                         f"{MAX_CHARS} (use min(...)/max(...) of fewer terms, or a metric)")
     try:
         tree = ast.parse(text.strip(), mode="eval")
     except SyntaxError as e:
         raise EventError(f"{opt} {text!r}: not an expression ({e.msg})") from None
-    _check(tree, frozenset(columns) | {"abs"}, text, opt)
+    except (RecursionError, MemoryError):
+        tree = None
+    if tree is None or _depth(tree) > MAX_DEPTH:
+        raise EventError(f"{opt} {text[:40]!r}...: nested more than {MAX_DEPTH} deep (write "
+                         "a flatter expression, e.g. min(a, b, c) instead of a chain)")
+    kinds = (dict(columns) if isinstance(columns, Mapping) else dict.fromkeys(columns, ANY))
+    _Checker(kinds, text, opt).check(tree)
     return Event(text.strip(), tree)
 
 
@@ -202,10 +302,14 @@ class Score:
         return {"score": self.text, "threshold": self.threshold, "direction": self.direction}
 
 
-def parse_score(text: str, columns: Iterable[str], threshold: float, direction: str,
-                opt: str = "--score") -> Score:
-    """A checked score expression (:class:`EventError` if it cannot be evaluated)."""
+def parse_score(text: str, columns: Iterable[str] | Mapping[str, str], threshold: float,
+                direction: str, opt: str = "--score") -> Score:
+    """A checked score expression (:class:`EventError` if it cannot be evaluated, or is a
+    string)."""
     e = parse_event(text, columns, opt)
+    kinds = (dict(columns) if isinstance(columns, Mapping) else dict.fromkeys(columns, ANY))
+    if _Checker(kinds, text, opt).check(e.tree)[0] == STR:
+        raise EventError(f"{opt} {text!r}: is a string; a score is a number (e.g. min_d_sv0)")
     return Score(e.text, e.tree, float(threshold), direction)
 
 

@@ -256,8 +256,8 @@ class MixtureProposal:
 
     @property
     def max_weight(self) -> float:
-        """The bound 1/alpha on every weight."""
-        return 1.0 / self.alpha
+        """The bound 1/alpha on every weight (1 for the nominal law: every weight is 1)."""
+        return 1.0 / self.alpha if self.thetas else 1.0
 
     def means(self) -> np.ndarray:
         """mu_j = B theta_j, f[J, d]."""

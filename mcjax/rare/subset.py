@@ -219,7 +219,8 @@ def subset_simulation(key, evaluate: Evaluate, d: int, threshold: float | list[f
                 break
             if gamma <= prev_gamma:
                 warns.append(f"level {lev}: gamma {gamma:.4g} did not rise above "
-                             f"{prev_gamma:.4g} (flat scores?)")
+                             f"{prev_gamma:.4g} (flat scores?): give a --score that varies "
+                             "with the inputs")
             prev_gamma = gamma
             # conditional sampling (S2) from the n p0 seeds above gamma
             seeds = z[order[:nc]]
@@ -251,14 +252,17 @@ def subset_simulation(key, evaluate: Evaluate, d: int, threshold: float | list[f
     p = math.exp(log_p) if math.isfinite(log_p) else 0.0
     if not reached:
         warns.append(f"{STOPPED_BELOW} {cfg.max_levels} levels below the "
-                     f"threshold (the last level's margin quantile {gamma:.4g} < 0)")
+                     f"threshold (the last level's margin quantile {gamma:.4g} < 0); raise "
+                     "estimate.max_levels or --budget")
     cov = math.sqrt(var) if math.isfinite(var) else math.inf
     if p > 0 and math.isfinite(cov):
         sl = math.sqrt(math.log1p(cov * cov))
-        lo, hi = p * math.exp(-1.959963984540054 * sl), p * math.exp(1.959963984540054 * sl)
-    else:
-        lo, hi = 0.0, math.inf
-        warns.append("no failure seen at the last level: the estimate is 0, no interval")
+        lo = min(p * math.exp(-1.959963984540054 * sl), 1.0)
+        hi = min(p * math.exp(1.959963984540054 * sl), 1.0)
+    else:  # a probability's interval never leaves [0, 1]
+        lo, hi = 0.0, 1.0
+        warns.append("no failure seen at the last level: the estimate is 0 and the interval "
+                     "[0, 1]; raise --budget or estimate.max_levels")
     return SubsetResult(p=p, cov=cov, lo=lo, hi=hi, n_evaluated=used, levels=tuple(levels),
                         reached=reached, warnings=tuple(warns), failure_lineages=fail_roots)
 
