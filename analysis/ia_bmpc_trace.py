@@ -207,7 +207,9 @@ def trace_episode(cfg: Config, episode: int, which: str = "failed") -> tuple[pd.
         for call in main[:2]:
             rec_row = {"k": st.k, "level": call.level, "ev_x": st.x0[0], "ev_y": st.x0[1],
                        "ev_v": st.x0[3], "gap_sv0_m": st.x0[0] - float(t["sv0_x"]),
-                       "fb": bool(st.prob[5]), "order_on": bool(np.any(st.prob[6])),
+                       "fb": bool(st.prob[5]),
+                       "order": ",".join(n for n, o in zip(branch_names(nm.n_svs),
+                                                           st.prob[6], strict=True) if o),
                        "hard": likely, "status": short(call.status),
                        "iter": call.iterations, "wall_ms": 1e3 * call.wall_s,
                        "solved_level": t["relax_level"]}

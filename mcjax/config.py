@@ -494,6 +494,9 @@ class BranchConfig:
     # predict speed targets, not the SV's own acceleration (a highD driver's 99th
     # percentile is 0.97 m/s^2); 0 = the spec's boxes
     accel_margin_mps2: float = 1.5
+    # the terminal speed order only in the branches whose mode box the EV can stay ahead of
+    # at its largest acceleration (false: in every branch of an SV the EV is ahead of)
+    order_reachable: bool = True
     # the keep mode (the SV does not react) is never relaxed either
     keep_hard: bool = False
     accel_emergency_mps2: float = -8.0

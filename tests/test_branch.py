@@ -15,11 +15,13 @@ from mcjax.planners.branch import (
     BranchNMPC,
     BranchPlanner,
     ev_constant_velocity,
+    front_max_accel,
     mode_probabilities,
     predict_modes,
     safety_speed,
     sv_tracking_affine,
     sv_weights,
+    terminal_order,
 )
 from mcjax.traffic.phase import episode_slice, traffic_batch
 
@@ -309,6 +311,53 @@ def test_relaxation_follows_its_order(vb_cfg):
         np.testing.assert_array_equal(lvl2["ubx"][k], lvl0["ubx"][k])
 
 
+@pytest.mark.parametrize("a0", [-3.0, 0.0, 2.5])
+def test_front_max_accel_is_the_plant_at_full_acceleration(a0):
+    """Against the plant: RK4 with the jerk that reaches a_max within the first step, then
+    none, from a turning state (p_x' = v, so the heading does not change p_x)."""
+    cfg = Config()
+    x = np.array([900.0, 3.0, 0.05, 28.0, a0])
+    dt, a_max = cfg.scenario.dt_s, cfg.nmpc.a_bounds_mps2[1]
+    xs = []
+    for k in range(10):
+        eta = (a_max - x[4]) / dt if k == 0 else 0.0
+        x = ev_step(x, np.array([0.02, eta]), dt, cfg.vehicle.lf_m, cfg.vehicle.lr_m)
+        xs.append(x[0])
+    np.testing.assert_allclose(front_max_accel(cfg, np.array([900.0, 3.0, 0.05, 28.0, a0]),
+                                               10), xs, rtol=0, atol=1e-9)
+
+
+def test_terminal_order_only_where_the_ev_can_stay_ahead():
+    """By hand: the EV in lane 2, 6 m ahead of SV 0 and 40 m ahead of SV 1. SV 0's keep box
+    front ends exactly d_min behind the EV's farthest reach at its last step (reachable);
+    its opt box 1 mm further at one step (not); its slow box far behind; SV 1 ahead of the
+    EV (no order at all). order_reachable = false: every branch of SV 0."""
+    cfg = Config()
+    x = np.array([930.0, 4.5, 0.0, 30.0, 0.0])
+    n, d_min = 10, cfg.nmpc.d_min_m
+    dt, a_max = cfg.scenario.dt_s, cfg.nmpc.a_bounds_mps2[1]
+    # the farthest reach by hand: a ramps 0 -> a_max over the first step, then stays
+    t = dt * np.arange(1, n + 1)
+    s1, v1 = 30 * dt + a_max * dt ** 2 / 6, 30 + a_max * dt / 2
+    reach = 930 + s1 + v1 * (t - dt) + a_max * (t - dt) ** 2 / 2
+    hi = np.empty((6, n))
+    hi[0] = reach - d_min - 0.5  # opt: half a metre behind the reach ...
+    hi[0, 4] = reach[4] - d_min + 1e-3  # ... but 1 mm too far at step 5
+    hi[1] = np.minimum(reach - d_min - 1.0, 924.0 + 4.3 + 30 * t)
+    hi[1, -1] = reach[-1] - d_min - 1e-9  # keep: just reachable at the last step
+    hi[2] = 900.0 + 15 * t
+    hi[3:] = 975.0 + 30 * t[None, :]
+    boxes = np.stack([hi - 8.6, hi], axis=-1)
+    sv_x = np.array([924.0, 970.0])
+    np.testing.assert_array_equal(terminal_order(cfg, x, sv_x, boxes), [0, 1, 1, 0, 0, 0])
+    old = cfg.replace(**{"branch.order_reachable": False})
+    np.testing.assert_array_equal(terminal_order(old, x, sv_x, boxes), [1, 1, 1, 0, 0, 0])
+    # in lane 1 (below the commit height) no order either way
+    low = np.array([930.0, 3.5, 0.0, 30.0, 0.0])
+    assert not terminal_order(cfg, low, sv_x, boxes).any()
+    assert not terminal_order(old, low, sv_x, boxes).any()
+
+
 def test_every_constraint_row_has_its_family(vb_planner):
     """Counted by hand from docs/design.md §2.7.5 and §3.6: per mode branch and step 5
     dynamics rows, 3 keep-out rows (the dual pair and 1'lambda >= 1), the comfort bound and
@@ -510,9 +559,9 @@ def ia_bmpc_fast(request, vb_cfg):
 def test_ia_bmpc_never_collides_nor_crosses_the_lane_end_fast(ia_bmpc_fast):
     """The fast version of test_ia_bmpc_never_collides_nor_crosses_the_lane_end: the same
     claims (docs/design.md §3.6) on 2 full-length episodes per scenario (measured: about
-    10 s of CPU for V-B, 17 s for the default scenario, whose episodes each rescue 4 steps;
-    the merge, the rescues and the lane end all fall in k = 9-30, and the late failure the
-    rescue level fixed was in lane 2, so the episodes keep their 51 steps). It can fail
+    10 s of CPU for V-B, 17 s for the default scenario; the merge, the rescues and the lane
+    end all fall in k = 9-30, and the late failure the rescue level fixed was in lane 2, so
+    the episodes keep their 51 steps). It can fail
     (measured on these episodes): with the authors' lane end (``branch.road =
     "super_ellipse"``) both default episodes cross it, and with every change of §3.6
     switched back (``road``, ``shared_steps = 1``, ``fallback = false``,

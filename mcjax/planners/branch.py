@@ -37,7 +37,9 @@ docs/studies.md, from sweeps/ia_bmpc.toml and sweeps/section5b.toml):
   could not abort until it does so on purpose;
 - **a terminal set invariant beyond the horizon**: past the lane line and ahead of an SV,
   every branch ends at least as fast as that SV in its mode, so that constant speeds keep
-  the order (braking in front of a faster SV is what a 2.5 s horizon cannot see);
+  the order (braking in front of a faster SV is what a 2.5 s horizon cannot see); with
+  ``branch.order_reachable``, only the branches whose mode box the EV can stay ahead of at
+  full acceleration (:func:`terminal_order`);
 - **acceleration margins**: every mode's box grows by ``accel_margin_mps2`` t^2/2 over the
   prediction. The modes are speed targets; the SVs of this scenario accelerate (SV 0 within
   ``traffic.lead_acc_window_mps2``) and never yield;
@@ -97,6 +99,8 @@ __all__ = [
     "sv_weights",
     "predict_modes",
     "branch_names",
+    "front_max_accel",
+    "terminal_order",
     "brake_plan",
     "signed_distance_dual",
     "rollout_inputs",
@@ -612,6 +616,40 @@ class BranchNMPC(SolveCycle):
 # ----------------------------------------------------------------------------- planner
 
 
+def front_max_accel(cfg: Config, x_ev: np.ndarray, n: int) -> np.ndarray:
+    """The largest x the EV's centre can reach at steps 1..n of the branch NLP: its
+    acceleration ramps from a_0 to a_max over the first step (the jerk is held within a
+    step) and stays there, the bound a <= a_max holding at every state. p_x' = v in the
+    model (Eq. 1), so the heading does not enter; the speed bound is not applied (an upper
+    bound then). Returns f[n]."""
+    dt, a_max = cfg.scenario.dt_s, cfg.nmpc.a_bounds_mps2[1]
+    v0, a0 = float(x_ev[3]), float(x_ev[4])
+    s1 = v0 * dt + a0 * dt * dt / 2 + (a_max - a0) * dt * dt / 6
+    v1 = v0 + (a0 + a_max) * dt / 2
+    t = dt * np.arange(n)  # time since the end of the first step
+    return float(x_ev[0]) + s1 + v1 * t + a_max * t * t / 2
+
+
+def terminal_order(cfg: Config, x_ev: np.ndarray, sv_x: np.ndarray,
+                   boxes: np.ndarray) -> np.ndarray:
+    """Where the terminal speed order holds (docs/design.md §3.6): branch (s, m) when the EV
+    is past the lane line (y > ``fallback_commit_y_m``) and a length ahead of SV s. With
+    ``branch.order_reachable``, only in the branches whose mode box the EV can stay ahead
+    of: at every step its farthest reach (:func:`front_max_accel`) is at least d_min past
+    the box's front. A mode the EV cannot outrun (the yielding mode keeps the SV exactly a
+    length behind the EV's constant-speed prediction, and its box grows by the margins) is
+    one it must let pass in lane 1, where ending faster than it runs into the lane end.
+    boxes: f[B, N, 2] [x_lo, x_hi]. Returns f[B] (1: the order holds)."""
+    br = cfg.branch
+    in2 = x_ev[1] > br.fallback_commit_y_m
+    ahead = x_ev[0] > np.asarray(sv_x, float) + cfg.vehicle.length_m
+    order = np.repeat(ahead & in2, 3)
+    if br.order_reachable:
+        front = front_max_accel(cfg, x_ev, boxes.shape[1])
+        order &= np.all(front[None, :] >= boxes[:, :, 1] + cfg.nmpc.d_min_m, axis=1)
+    return order.astype(float)
+
+
 class BranchPlanner:
     """IA-BMPC (docs/design.md §2.7): mode prediction + the branch NMPC; the target lane is
     always 2."""
@@ -656,9 +694,7 @@ class BranchPlanner:
         # past the lane line and ahead of an SV, must not end slower than it
         k_t = (1.0 - self.cfg.branch.k_sv * self.cfg.scenario.dt_s) ** n
         v_end = md.v_modes + (sv_v[:, None] - md.v_modes) * k_t  # f[S, M]
-        in2 = x_ev[1] > self.cfg.branch.fallback_commit_y_m
-        ahead = x_ev[0] > sv_x + self.cfg.vehicle.length_m
-        order = np.repeat(ahead & in2, 3).astype(float)
+        order = terminal_order(self.cfg, x_ev, sv_x, boxes)
         t_dec = time.perf_counter() - t0
         res, bsol = self.nmpc.solve(x_ev, v_nom, boxes, md.prob.reshape(-1), md.weight, fb,
                                     order, v_end.reshape(-1))
