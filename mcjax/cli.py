@@ -8,6 +8,7 @@ once.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import signal
@@ -51,6 +52,26 @@ def _fail(msg: str) -> None:
     sys.exit(2)
 
 
+# the commands that load JAX and the solvers (the others only read files)
+NEEDS_JAX = ("run", "estimate", "episode", "traffic", "bench")
+
+# errno -> the resource it names
+_RESOURCES = {errno.EFBIG: "the file-size limit (ulimit -f)",
+              errno.ENOSPC: "no space left on the device",
+              errno.EDQUOT: "the disk quota",
+              errno.ENOMEM: "out of memory (ulimit -v or the machine's memory)",
+              errno.EMFILE: "the open-files limit (ulimit -n)",
+              errno.EAGAIN: "the process or thread limit (ulimit -u) or memory"}
+
+
+def _os_error(e: OSError) -> str:
+    """An OSError as one line: what failed, on which file, and the resource it names."""
+    what = e.strerror or " ".join(str(e).split())[:200] or type(e).__name__
+    where = f" ({e.filename})" if getattr(e, "filename", None) else ""
+    res = _RESOURCES.get(e.errno)
+    return f"{what}{where}" + (f": {res}" if res else "")
+
+
 class _Group(click.Group):
     """Turns configuration and input errors into one clear line and exit code 2, and an
     interruption into one line and exit code 130 (Ctrl-C) or 143 (SIGTERM)."""
@@ -67,6 +88,14 @@ class _Group(click.Group):
         except click.ClickException as e:
             _fail(e.format_message().replace("\n", " "))
 
+    def resolve_command(self, ctx, args):
+        name, cmd, rest = super().resolve_command(ctx, args)
+        if name in NEEDS_JAX:  # before JAX loads: a limit it cannot start under is one line
+            from mcjax.executors import check_address_space
+
+            check_address_space(f"mcjax {name}")
+        return name, cmd, rest
+
     def invoke(self, ctx):
         from mcjax.executors import ExecutorError
         from mcjax.io import OutputError
@@ -79,6 +108,14 @@ class _Group(click.Group):
             sys.exit(3)
         except (ConfigError, FileNotFoundError, OutputError, ExecutorError) as e:
             _fail(str(e))
+        except MemoryError as e:  # pyarrow's and the solvers' (std::bad_alloc) too
+            msg = " ".join(str(e).split())[:200]
+            click.echo(f"mcjax: error: out of memory ({type(e).__name__}"
+                       f"{': ' + msg if msg else ''}; the address-space limit, ulimit -v, or "
+                       "the machine's memory); what was written so far is kept", err=True)
+            sys.exit(3)
+        except OSError as e:  # a resource of the system: one line naming it, never a traceback
+            _fail(_os_error(e))
         except KeyboardInterrupt as e:
             term = isinstance(e, Terminated)
             cmd = ctx.invoked_subcommand or "run"
@@ -433,12 +470,21 @@ def estimate_cmd(sweep_path, out_dir, event, score, threshold, direction, rel_er
               help="Paired differences A - B on the same episodes.")
 def report_cmd(out_dir, fmt, table, compare):
     """Print a study's Table III (or IV) with confidence intervals."""
-    from mcjax.io import leftovers, load, read_manifest
+    from pathlib import Path
+
+    from mcjax.io import KINDS, OutputError, leftovers, load, read_manifest, unreadable
     from mcjax.stats import paired, render, table3, table4
 
-    man = read_manifest(out_dir) or {}
-    df = load(out_dir)
-    for line in leftovers(out_dir):
+    try:  # everything is read (and verified) before anything is printed
+        man = read_manifest(out_dir) or {}
+        if man.get("kind", "run") not in KINDS:
+            raise OutputError(f"{out_dir!r}: its manifest names the kind {man['kind']!r}, "
+                              "which this mcjax does not know")
+        df = load(out_dir)
+        notes = leftovers(out_dir)
+    except OSError as e:
+        raise unreadable(Path(out_dir), e) from None
+    for line in notes:
         click.echo(line)
     status = man.get("status", "unknown")
     if man.get("kind") == "estimate":  # weighted rows: their own report, never Table III

@@ -35,7 +35,7 @@ from mcjax.io import worker_fingerprint
 from mcjax.stop import check_stop, noting_sigint, users_interrupt
 
 __all__ = ["run_task", "failure_row", "SerialExecutor", "ProcessExecutor", "DaskExecutor",
-           "ExecutorError", "make_executor"]
+           "ExecutorError", "make_executor", "check_address_space"]
 
 POLL_S = 0.25  # how often a waiting main process looks for a stop request
 
@@ -478,6 +478,29 @@ class DaskExecutor:
 
 class ExecutorError(RuntimeError):
     """An executor that cannot start (e.g. an unreachable Dask scheduler)."""
+
+
+# the address space a process running episodes needs before it starts: JAX's compiler
+# (XLA, LLVM) reserves about 2 GB of virtual memory as it loads (a tiny serial run dies at
+# 1.8 GB and completes at 2 GB on two cores), and every thread it starts, one or more per
+# core, reserves its stack; below that the process dies inside C++ (an abort or a
+# segmentation fault, sometimes a bad_alloc traceback), so it is refused first
+MIN_ADDRESS_SPACE_BYTES = 2_500 * 2**20
+ADDRESS_SPACE_PER_CORE_BYTES = 64 * 2**20
+
+
+def check_address_space(what: str = "a run") -> None:
+    """An address-space limit (``ulimit -v``, RLIMIT_AS) too small for JAX and the solvers
+    to start is one line naming it, an :class:`ExecutorError`, before anything loads."""
+    import resource
+
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    need = MIN_ADDRESS_SPACE_BYTES + ADDRESS_SPACE_PER_CORE_BYTES * (os.cpu_count() or 1)
+    if soft != resource.RLIM_INFINITY and soft < need:
+        raise ExecutorError(f"the address-space limit (ulimit -v) is {soft / 2**30:.2f} GiB; "
+                            f"{what} needs at least {need / 2**30:.2f} GiB on "
+                            f"{os.cpu_count() or 1} cores to load JAX and the solvers (raise "
+                            "it: ulimit -v unlimited)")
 
 
 CONNECT_TIMEOUT_S = 5.0

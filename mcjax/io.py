@@ -3,38 +3,48 @@ per-step traces, and a manifest with full provenance (docs/design.md §4.4).
 
 Layout of ``DIR``::
 
-    manifest.json                          resolved sweep, inputs by content hash, versions,
-                                           git commit, host, counts, status, output options
+    manifest.json                          kind, run id, resolved sweep, inputs by content
+                                           hash, versions, git commit, host, counts, status,
+                                           output options, the names it wrote, its digest
     episodes/planner=NAME/part-*.parquet   one row per (point, planner, episode)
     episodes/planner=NAME/.part-*.sha256   the checksum of each part (sha256 and size)
     steps/planner=NAME/part-*.parquet      with --traces: one row per step, with point and
                                            episode columns (and their checksums)
     episodes.csv                           with --format csv
-    quarantine/                            parts that failed their checksum and rows outside
-                                           the sweep, set aside (never read, never deleted)
+    summary.png / estimate.png             the figure of a run / of an estimate
+    quarantine/                            parts that failed their checksum or belong to
+                                           another output, and rows outside the sweep, set
+                                           aside (never read, never deleted)
     .mcjax.lock                            held (flock) by the run writing DIR
 
-The rules (each a precondition checked before anything is touched):
+The rules (docs/design.md §4.4; each a precondition checked before anything is touched):
 
-- mcjax deletes, moves or truncates only entries it created and named itself. ``--out`` is
-  resolved (symbolic links, ``..``) before anything is named; a directory mcjax did not
-  write (no manifest) is never resumed, overwritten or written into.
-- one run per directory at a time: an exclusive lock on ``DIR/.mcjax.lock`` (opened without
-  following links, a regular file only) naming the holder's pid and host; a stale lock left
-  by a dead run is taken over and reported.
-- ``--overwrite`` builds the new output beside the old one (``.DIR.mcjax-new``, never
-  inside it) and, once complete, swaps mcjax's own entries only: the old ones move into the
-  staging folder (the manifest first, so DIR is never a mix of two runs), the new ones into
-  DIR (the manifest last). The user's entries in DIR are never moved. A journal in the
-  staging folder lets the next run finish a swap that a kill interrupted; a staging folder
-  left by a killed build is reported and removed by the next ``--overwrite`` only when it
-  holds nothing but mcjax's own files.
+- nothing is written through a name mcjax did not create: every file is created new and
+  renamed into place; the lock is created exclusively or reopened without following a link,
+  and only if it is a regular file with one name holding an mcjax lock's text; a name of
+  mcjax's list that the manifest does not record (``entries``) is the user's, never written
+  or moved; inside the recorded entries a link or a user's entry is refused before anything
+  moves. ``--out`` is resolved (symbolic links, ``..``) before anything is named; a
+  directory mcjax did not write (no manifest) is never resumed, overwritten or written into.
+- one run per directory at a time: an exclusive lock on ``DIR/.mcjax.lock`` naming the
+  holder's pid and host; a stale lock left by a dead run is taken over and reported.
+- ``--overwrite`` builds the new output beside the old one (``.DIR.mcjax-new``, or a
+  fixed-length name when that would be too long; never inside it) and, once complete, swaps
+  the old output's recorded entries only: they move into the staging folder (the manifest
+  first, so DIR is never a mix of two runs), the new ones into DIR (the manifest last). A
+  journal in the staging folder, naming what moves, lets the next run finish a swap that a
+  kill interrupted; a staging folder left by a killed build is reported and removed by the
+  next ``--overwrite`` only when it holds nothing but mcjax's own files.
 - every byte read back is verified: each parquet file has a checksum recorded when it was
-  written (before it got its final name) and checked when it is read; a part that fails is
-  named in one line, and ``--resume`` sets it aside in ``quarantine/`` and recomputes its
-  rows.
-- every file is written to a temp file (``.NAME.mcjax-*.tmp``) and renamed; nothing partial
-  is ever left under its final name, and only those temp names are cleaned up.
+  written (before it got its final name) and checked when it is read, and carries its
+  output's identity (run id, kind, seed, configs, planner), compared with the manifest's; the
+  manifest carries its own digest; the rows are counted against the manifest's episodes. A
+  part that fails is named in one line, and ``--resume`` sets it aside in ``quarantine/``
+  and recomputes its rows.
+- one output kind per directory (``run``, ``estimate``), named by the manifest and checked
+  by every command first.
+- an OSError while reading an output is one line naming the path, never a partial answer.
+- temp files are named ``.NAME.mcjax-*.tmp``; only those are cleaned up.
 
 Resume: completed (point, planner, episode) keys are read back from the verified parts;
 when a run completes, each planner's episode parts are compacted into one file sorted by
@@ -74,7 +84,10 @@ KEY = ["point", "planner", "episode"]
 MANIFEST = "manifest.json"
 LOCK = ".mcjax.lock"
 QUARANTINE = "quarantine"
-FORMAT = 2  # 2: every parquet file has a checksum; 1 (no "format" key): none
+# 3: the manifest carries its digest and every part its output's identity; 2: every parquet
+# file has a checksum; 1 (no "format" key): none
+FORMAT = 3
+IDENTITY = "mcjax.identity"  # the parquet metadata key of a part's identity
 COMPACT_PART = "part-0000000000.parquet"  # sorts first: its rows win over duplicates
 TMP_TAG = ".mcjax-"  # atomic_write's temp files are named .NAME.mcjax-XXXXXXXX.tmp
 SWAP_JOURNAL = ".mcjax-swap"  # in a staging folder: the swap into DIR is under way
@@ -237,12 +250,42 @@ def recorded_entries(manifest: dict) -> set[str]:
                               [FIGURES[kind]] if kind in FIGURES else []))
 
 
+def manifest_digest(data: dict) -> str:
+    """sha256 of a manifest's content (its ``digest`` field left out), keys sorted."""
+    body = {k: v for k, v in data.items() if k != "digest"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":"),
+                                     default=str).encode()).hexdigest()
+
+
+def sealed(manifest: dict) -> dict:
+    """``manifest`` as mcjax writes it: plain JSON values and its digest, which a reader
+    checks (an edited status, format, version or a dropped field is noticed)."""
+    data = json.loads(json.dumps({k: v for k, v in manifest.items() if k != "digest"},
+                                 default=str))
+    data["digest"] = manifest_digest(data)
+    return data
+
+
+def identity(manifest: dict) -> dict[str, Any]:
+    """What every part of an output carries (its parquet metadata, with its planner) and
+    every reader compares with the manifest: the run id, the output kind, the seed and the
+    hash of the points' configs (docs/design.md §4.4)."""
+    configs = [str(p.get("config_hash")) for p in manifest.get("points") or []
+               if isinstance(p, dict)]
+    return {"run_id": manifest.get("run_id"), "kind": manifest.get("kind", "run"),
+            "seed": manifest.get("master_seed"),
+            "config": hashlib.sha256("\n".join(configs).encode()).hexdigest()}
+
+
 def read_manifest(root: str | Path) -> dict[str, Any] | None:
     """The manifest of an output directory, None if it has none; an unreadable or invalid
     one is an :class:`OutputError` that says what to do."""
     p = Path(root) / MANIFEST
-    if not p.is_file():
-        return None
+    try:
+        if not p.is_file():
+            return None
+    except OSError as e:
+        raise unreadable(p, e) from None
     way = ("if this is an mcjax output, restore manifest.json from a copy; otherwise choose "
            "another --out")
     try:
@@ -257,6 +300,17 @@ def read_manifest(root: str | Path) -> dict[str, Any] | None:
                                                                                 bool)):
             raise OutputError(f"{str(p)!r}: invalid manifest ({k} = "
                               f"{str(data[k])[:40]!r} is not a {t.__name__}); {way}")
+    fmt = data.get("format", 1)
+    if fmt > FORMAT:
+        raise OutputError(f"{str(p)!r}: written by a newer mcjax (format {fmt}; this one "
+                          f"reads {FORMAT} and older)")
+    if "digest" in data:
+        if data["digest"] != manifest_digest(data):
+            raise OutputError(f"{str(p)!r}: changed after mcjax wrote it (its digest does not "
+                              f"match its content: an edited field); {way}")
+    elif fmt >= 3:
+        raise OutputError(f"{str(p)!r}: its digest is missing (format {fmt} records one); "
+                          f"{way}")
     return data
 
 
@@ -318,22 +372,77 @@ def verify_file(path: Path) -> None:
     ok = _accepted(path)
     if ok is None:
         raise CorruptFile(path, "no checksum recorded (not written completely by mcjax)")
-    if _digest_file(path) not in ok:
+    try:
+        digest = _digest_file(path)
+    except OSError as e:
+        raise unreadable(path, e) from None
+    if digest not in ok:
         raise CorruptFile(path, "fails its checksum (the file changed after mcjax wrote it)")
 
 
-def _read_table(path: Path, verify: bool, columns: list[str] | None = None):
-    """A parquet file as a pyarrow Table, verified first."""
+def unreadable(path: Path, e: OSError) -> OutputError:
+    """An OSError while reading an output, as one line naming the path (docs/design.md
+    §4.4: unreadable is an error, never a part left out)."""
+    return OutputError(f"{str(getattr(e, 'filename', None) or path)!r}: cannot be read "
+                       f"({e.strerror or type(e).__name__}); nothing was read from the output "
+                       "(fix its permissions, or restore it from a copy)")
+
+
+class Expect:
+    """What a reader checks each part of an output against: whether the parts carry
+    checksums (``verify``), the identity the manifest gives them (None: an older output,
+    whose parts carry none; then a part that carries one means its manifest was edited)."""
+
+    def __init__(self, verify: bool, ident: dict | None, manifest_path: Path | None = None):
+        self.verify, self.ident, self.manifest_path = verify, ident, manifest_path
+
+    def check(self, path: Path, meta: dict | None) -> None:
+        raw = (meta or {}).get(IDENTITY.encode())
+        planner = path.parent.name.split("=", 1)[1] if "=" in path.parent.name else None
+        if self.ident is None:
+            if raw is not None and self.manifest_path is not None:
+                raise OutputError(f"{str(self.manifest_path)!r}: records no digest (an older "
+                                  "format) but its parts were written by this format: its "
+                                  "format or digest was edited; restore manifest.json from a "
+                                  "copy")
+            return
+        try:
+            got = json.loads(raw) if raw is not None else None
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            got = None
+        if not isinstance(got, dict):
+            raise CorruptFile(path, "carries no identity of this output (not written by its "
+                              "run)")
+        want = {**self.ident, "planner": planner}
+        for k in ("run_id", "kind", "seed", "config", "planner"):
+            if got.get(k) != want[k]:
+                raise CorruptFile(path, f"belongs to another output ({k} "
+                                  f"{str(got.get(k))[:16]!r}, this one's "
+                                  f"{str(want[k])[:16]!r})")
+
+
+def _read_table(path: Path, expect: Expect | bool, columns: list[str] | None = None):
+    """A parquet file as a pyarrow Table, verified first (its checksum, then its identity);
+    ``expect``: an :class:`Expect`, or whether to verify the checksum only."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    data = path.read_bytes()
-    if verify:
+    if not isinstance(expect, Expect):
+        expect = Expect(bool(expect), None)
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise unreadable(path, e) from None
+    if expect.verify:
         _verify_bytes(path, data)
     try:
-        return pq.read_table(pa.BufferReader(data), columns=columns)
+        table = pq.read_table(pa.BufferReader(data), columns=columns)
+    except MemoryError:
+        raise
     except Exception as e:  # noqa: BLE001 - pyarrow raises several kinds
         raise CorruptFile(path, f"unreadable part file ({type(e).__name__})") from None
+    expect.check(path, table.schema.metadata)
+    return table
 
 
 def _legacy_note(root: Path) -> None:
@@ -341,10 +450,35 @@ def _legacy_note(root: Path) -> None:
 
 
 def _verifies(root: Path, manifest: dict | None) -> bool:
-    """Whether the parquet files under ``root`` carry checksums (format 2)."""
-    if manifest is not None:
-        return int(manifest.get("format", 1)) >= FORMAT
-    return any(root.glob("*/planner=*/.part-*.sha256"))
+    """Whether the parquet files under ``root`` carry checksums (format 2 and later); a
+    manifest that says they do not while they do was edited (a downgrade skips no check)."""
+    sums = any(root.glob("*/planner=*/.part-*.sha256"))
+    if manifest is None:
+        return sums
+    if int(manifest.get("format", 1)) < 2 and sums:
+        raise OutputError(f"{str(root / MANIFEST)!r}: says its parts carry no checksums "
+                          f"(format {manifest.get('format', 1)}) but they do: its format was "
+                          "edited; restore manifest.json from a copy")
+    return int(manifest.get("format", 1)) >= 2
+
+
+def expect_of(root: Path, manifest: dict | None) -> Expect:
+    """How the parts under ``root`` are checked, from its verified manifest."""
+    verify = _verifies(root, manifest)
+    if manifest is None or "digest" not in manifest:
+        # an older manifest (no digest): its parts carry no identity either, or it was edited
+        # (checked before any part is read, so that a resume sets nothing aside)
+        if manifest is not None:
+            import pyarrow.parquet as pq
+
+            for p in [*part_files(root / "episodes"), *part_files(root / "steps")]:
+                try:
+                    meta = pq.read_schema(p).metadata or {}
+                except Exception:  # noqa: BLE001, S112 - a bad part is named when read
+                    continue
+                Expect(verify, None, root / MANIFEST).check(p, meta)
+        return Expect(verify, None, root / MANIFEST if manifest is not None else None)
+    return Expect(verify, identity(manifest))
 
 
 # ----------------------------------------------------------------------------- locking
@@ -636,7 +770,7 @@ class OutputDir:
         self._created = False
         self._fresh = True  # DIR empty or absent before this run
         self._pending_swap = False  # an earlier overwrite's complete output waits beside DIR
-        self.verify = True
+        self.expect = Expect(True, None)  # how parts read back are checked (check, manifest)
         self._part = int(time.time() * 1e3) % 10**10
         self._trace_parts = 0
 
@@ -696,7 +830,8 @@ class OutputDir:
                     f"--resume {self.label}: holds {_A_KIND[was]} (mcjax {was}), not "
                     f"{_A_KIND[self.kind]}; rows of two kinds never mix (use `mcjax {was} ... "
                     "--resume`, --overwrite to replace it, or another --out)")
-            self.verify = _verifies(r, manifest)
+            if self.resume:
+                self.expect = expect_of(r, manifest)
             if not self._pending_swap:
                 self._old_entries = recorded_entries(manifest)
                 self._check_own_tree()
@@ -704,6 +839,8 @@ class OutputDir:
         if st.is_dir() and not st.is_symlink():
             check_lock_file(st / LOCK, repr(str(st)))
         check_writable(r / ".probe" if r.is_dir() else r, "--out")
+        if self.overwrite and not self._fresh:
+            self._check_movable()
         if st.exists() and (st.is_symlink() or not st.is_dir()):
             raise OutputError(f"{str(st)!r}: exists and is not mcjax's staging directory "
                               "(remove it yourself)")
@@ -747,6 +884,24 @@ class OutputDir:
                 f"--out {self.label}: {str(f)!r} is {what}; mcjax never moves, writes or "
                 "deletes through it or beside it in its own folders (move it out of "
                 f"{str(f.relative_to(r).parts[0])!r} yourself); nothing was changed")
+
+    def _check_movable(self) -> None:
+        """Before any work: every folder of the old output that the swap moves or empties
+        can be changed (a permission found half-way would leave two outputs in one)."""
+        for name in sorted(self._old_entries - {LOCK}):
+            top = self.root / name
+            if not top.is_dir() or top.is_symlink():
+                continue
+            try:
+                folders = [top, *(p for p in top.rglob("*") if p.is_dir())]
+            except OSError as e:
+                raise unreadable(top, e) from None
+            for d in map(str, folders):
+                if not os.access(d, os.W_OK | os.X_OK):
+                    raise OutputError(f"--out {self.label}: {d!r} cannot be changed (no write "
+                                      "permission); --overwrite would stop half-way, so it "
+                                      "does not start: fix its permissions; nothing was "
+                                      "changed")
 
     # ------------------------------------------------------------------ life cycle
     def open(self) -> None:
@@ -852,7 +1007,8 @@ class OutputDir:
             raise OutputError(f"--out {self.label}: a manifest of kind {manifest['kind']!r} "
                               f"for an output of kind {self.kind!r}")
         manifest["entries"] = list(self.entries)
-        text = json.dumps(manifest, indent=2, default=str)
+        text = json.dumps(sealed(manifest), indent=2)
+        self.expect = Expect(True, identity(manifest))
         atomic_write(self.work / MANIFEST, lambda t: Path(t).write_text(text))
 
     # ------------------------------------------------------------------ episodes
@@ -879,9 +1035,9 @@ class OutputDir:
 
     def _trace_keys(self) -> set[tuple[int, str, int]]:
         out: set[tuple[int, str, int]] = set()
-        for p in sorted(self.steps_dir.glob("planner=*/part-*.parquet")):
+        for p in part_files(self.steps_dir):
             try:
-                t = _read_table(p, self.verify, columns=["point", "episode"])
+                t = _read_table(p, self.expect, columns=["point", "episode"])
             except CorruptFile as e:
                 self._quarantine(p, e.reason)
                 continue
@@ -907,8 +1063,8 @@ class OutputDir:
 
     def _read(self, d: Path, quarantine: bool = False) -> pd.DataFrame:
         if quarantine:
-            return _read_parts(d, self.verify, on_bad=self._quarantine)
-        return _read_parts(d, self.verify)
+            return _read_parts(d, self.expect, on_bad=self._quarantine)
+        return _read_parts(d, self.expect)
 
     def write_rows(self, rows: list[dict[str, Any]], metadata: dict[str, str],
                    traces: list[pd.DataFrame] | None = None) -> None:
@@ -922,14 +1078,14 @@ class OutputDir:
         for planner, part in df.groupby("planner", sort=True):
             self._part += 1
             path = self.episodes_dir / f"planner={planner}" / f"part-{self._part:010d}.parquet"
-            _write_parquet(part.drop(columns=["planner"]), path, metadata)
+            _write_parquet(part.drop(columns=["planner"]), path, _of_planner(metadata, planner))
 
     def _write_traces(self, traces: list[pd.DataFrame], metadata: dict[str, str]) -> None:
         df = pd.concat(traces, ignore_index=True)
         for planner, part in df.groupby("planner", sort=True):
             self._part += 1
             path = self.steps_dir / f"planner={planner}" / f"part-{self._part:010d}.parquet"
-            _write_parquet(part.drop(columns=["planner"]), path, metadata)
+            _write_parquet(part.drop(columns=["planner"]), path, _of_planner(metadata, planner))
 
     def read_episodes(self, quarantine: bool = False) -> pd.DataFrame:
         """The verified rows; with ``quarantine`` (a resume), a part that fails its checksum
@@ -963,13 +1119,13 @@ class OutputDir:
             # contains are removed: a kill in between leaves duplicates, which readers drop,
             # never a loss
             _write_parquet(part.drop(columns=["planner"]).reset_index(drop=True), target,
-                           metadata)
+                           _of_planner(metadata, str(planner)))
             for p in d.glob("part-*.parquet"):
                 if p != target:
                     p.unlink()
                     _sidecar(p).unlink(missing_ok=True)
         for d in sorted(self.steps_dir.glob("planner=*")):
-            _merge_trace_parts(d, metadata, self.verify)
+            _merge_trace_parts(d, metadata, self.expect)
         return load(self.work)
 
     def write_csv(self, df: pd.DataFrame) -> None:
@@ -1013,6 +1169,14 @@ def _complete_swap(root: Path, staging: Path) -> None:
         log.warning("kept %s: not written by mcjax", f)
 
 
+def _of_planner(metadata: dict[str, str], planner: str) -> dict[str, str]:
+    """A part's metadata: the run's, its identity completed with the part's planner."""
+    if IDENTITY not in metadata:
+        return metadata
+    return {**metadata, IDENTITY: json.dumps({**json.loads(metadata[IDENTITY]),
+                                              "planner": planner}, sort_keys=True)}
+
+
 def _write_parquet(df: pd.DataFrame, path: Path, metadata: dict[str, str]) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -1024,28 +1188,34 @@ def _write_parquet(df: pd.DataFrame, path: Path, metadata: dict[str, str]) -> No
     _write_checked(path, lambda t: pq.write_table(table, t, write_page_checksum=True))
 
 
-def _merge_trace_parts(d: Path, metadata: dict[str, str], verify: bool = True) -> None:
+def _merge_trace_parts(d: Path, metadata: dict[str, str], expect: Expect | bool = True
+                       ) -> None:
     """Stream a planner's trace parts into one file (one part in memory at a time), keeping
     the first copy of an episode written twice (a resume after a kill between a trace part
     and its episode rows)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
+    if not isinstance(expect, Expect):
+        expect = Expect(bool(expect), None)
     parts = sorted(d.glob("part-*.parquet"))
     if len(parts) <= 1:
         return
     target = d / COMPACT_PART
+    metadata = _of_planner(metadata, d.name.split("=", 1)[1])
     seen: set[tuple[int, int]] = set()
     # one schema for all parts: a column that was all-null in one part has another type in
     # the next (permissive promotion: null -> bool, int -> float, ...)
     schemas = []
     for p in parts:
-        if verify:
+        if expect.verify:
             verify_file(p)
         try:
-            schemas.append(pq.read_schema(p).remove_metadata())
+            schema = pq.read_schema(p)
         except Exception as e:  # noqa: BLE001 - pyarrow raises several kinds
             raise CorruptFile(p, f"unreadable part file ({type(e).__name__})") from None
+        expect.check(p, schema.metadata)
+        schemas.append(schema.remove_metadata())
     schema = pa.unify_schemas(schemas, promote_options="permissive")
     names = schema.names
     meta = {k.encode(): v.encode() for k, v in metadata.items()}
@@ -1054,7 +1224,7 @@ def _merge_trace_parts(d: Path, metadata: dict[str, str], verify: bool = True) -
     def write(tmp):
         with pq.ParquetWriter(tmp, schema, write_page_checksum=True) as writer:
             for p in parts:
-                t = _read_table(p, verify)
+                t = _read_table(p, expect)
                 keys = list(zip(t["point"].to_pylist(), t["episode"].to_pylist(), strict=True))
                 new = {k for k in set(keys) if k not in seen}
                 keep = pa.array([k in new for k in keys])
@@ -1073,17 +1243,38 @@ def _merge_trace_parts(d: Path, metadata: dict[str, str], verify: bool = True) -
             _sidecar(p).unlink(missing_ok=True)
 
 
-def _read_parts(episodes_dir: Path, verify: bool = True, on_bad=None) -> pd.DataFrame:
-    """All part files of the Hive-partitioned dataset, verified, with the ``planner`` column
-    back.
+def part_files(dataset: Path) -> list[Path]:
+    """Every part file of a dataset (``episodes/`` or ``steps/``), planner by planner. A
+    folder that cannot be listed is an error naming it, never a planner left out."""
+    try:
+        if not dataset.is_dir():
+            return []
+        subs = sorted(p for p in dataset.iterdir() if p.name.startswith("planner="))
+        out = []
+        for sub in subs:
+            try:
+                out += sorted(p for p in sub.iterdir() if _PART.fullmatch(p.name))
+            except OSError as e:
+                raise unreadable(sub, e) from None
+        return out
+    except OSError as e:
+        raise unreadable(dataset, e) from None
 
-    A part that fails its checksum or cannot be parsed raises :class:`CorruptFile` naming
-    it, or, with ``on_bad(path, reason)`` given, is handed to it (set aside) and skipped.
+
+def _read_parts(episodes_dir: Path, expect: Expect | bool = True, on_bad=None,
+                duplicates: list | None = None) -> pd.DataFrame:
+    """All part files of the Hive-partitioned dataset, verified, with the ``planner`` column
+    back; a key written twice (a kill between a compaction and the removal of its parts)
+    keeps its first row, and the number of rows dropped is appended to ``duplicates``.
+
+    A part that fails its checksum, cannot be parsed or belongs to another output raises
+    :class:`CorruptFile` naming it, or, with ``on_bad(path, reason)`` given, is handed to
+    it (set aside) and skipped.
     """
     frames = []
-    for p in sorted(episodes_dir.glob("planner=*/part-*.parquet")):
+    for p in part_files(episodes_dir):
         try:
-            df = _read_table(p, verify).to_pandas()
+            df = _read_table(p, expect).to_pandas()
         except CorruptFile as e:
             if on_bad is None:
                 raise
@@ -1093,23 +1284,74 @@ def _read_parts(episodes_dir: Path, verify: bool = True, on_bad=None) -> pd.Data
         frames.append(df)
     if not frames:
         return pd.DataFrame()
-    return pd.concat(frames, ignore_index=True).drop_duplicates(KEY, keep="first")
+    df = pd.concat(frames, ignore_index=True)
+    out = df.drop_duplicates(KEY, keep="first")
+    if duplicates is not None:
+        duplicates.append(len(df) - len(out))
+    return out
+
+
+def expected_keys(manifest: dict) -> set[tuple[int, str, int]] | None:
+    """The (point, planner, episode) keys a plain run's manifest expects (None: another
+    kind, whose episodes its adaptation decides)."""
+    if manifest.get("kind", "run") != "run":
+        return None
+    sweep = manifest.get("sweep") or {}
+    try:
+        return {(int(p["point"]), str(pl), e) for p in manifest.get("points") or []
+                for pl in sweep.get("planners") or [] for e in range(int(sweep["episodes"]))}
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def _check_rows(root: Path, manifest: dict, df: pd.DataFrame, dropped: int) -> None:
+    """The rows of a verified output against its manifest: none outside the expected
+    episodes; a complete output has every one, once, and as many rows as it counted."""
+    where = f"{str(root)!r}"
+    then = "(`mcjax run ... --resume` recomputes them; or restore the output from a copy)"
+    keys = row_keys(df) if len(df) else set()
+    expected = expected_keys(manifest)
+    if expected is not None:
+        outside = keys - expected
+        if outside:
+            raise OutputError(f"{where}: {len(outside)} rows lie outside the episodes its "
+                              f"manifest expects (e.g. {sorted(outside)[0]}); no rows of this "
+                              f"run {then}")
+    if manifest.get("status") != "complete":
+        return
+    missing = expected - keys if expected is not None else set()
+    counted = (manifest.get("counts") or {}).get("rows")
+    if missing or dropped or (isinstance(counted, int) and counted != len(df)):
+        what = (f"{len(missing)} of its {len(expected)} episodes have no row (e.g. "
+                f"{sorted(missing)[0]})" if missing else f"{dropped} rows appear twice"
+                if dropped else f"it holds {len(df)} rows, its manifest counted {counted}")
+        raise OutputError(f"{where}: complete by its manifest, but {what}: the parts were "
+                          f"changed after the run {then}")
 
 
 def load(root: str | Path) -> pd.DataFrame:
     """A study's episode rows as one DataFrame (``mcjax.load``), sorted by point, planner,
-    episode, with those three columns first; every part verified against its checksum."""
+    episode, with those three columns first; every part verified against its checksum and
+    its identity, and the rows against the manifest's episodes."""
     root = Path(root)
     manifest = read_manifest(root)
-    if not (root / "episodes").is_dir():
+    try:
+        has_rows = (root / "episodes").is_dir()
+    except OSError as e:
+        raise unreadable(root / "episodes", e) from None
+    if not has_rows:
         if manifest is not None:  # a run stopped before its first row
+            _check_rows(root, manifest, pd.DataFrame(columns=KEY), 0)
             return pd.DataFrame(columns=KEY)
         raise OutputError(f"{str(root)!r}: no episodes/ dataset and no {MANIFEST} (not an "
                           "mcjax output directory)")
-    verify = _verifies(root, manifest)
-    if not verify:
+    expect = expect_of(root, manifest)
+    if not expect.verify:
         _legacy_note(root)
-    out = _read_parts(root / "episodes", verify)
+    dropped: list[int] = []
+    out = _read_parts(root / "episodes", expect, duplicates=dropped)
+    if manifest is not None and expect.ident is not None:
+        _check_rows(root, manifest, out, sum(dropped))
     if out.empty:
         return out
     cols = KEY + [c for c in out.columns if c not in KEY]
@@ -1131,21 +1373,23 @@ def load_traces(root: str | Path, planner: str | list[str] | None = None,
     d = root / "steps"
     if not d.is_dir():
         raise OutputError(f"{str(root)!r}: no steps/ dataset (run the study with --traces)")
-    verify = _verifies(root, read_manifest(root))
-    if not verify:
+    expect = expect_of(root, read_manifest(root))
+    if not expect.verify:
         _legacy_note(root)
-    files = sorted(d.glob("planner=*/part-*.parquet"))
+    files = part_files(d)
     wanted = None if planner is None else {planner} if isinstance(planner, str) else set(planner)
     if wanted is not None:
         files = [f for f in files if f.parent.name.split("=", 1)[1] in wanted]
     schemas = []
     for f in files:
-        if verify:
+        if expect.verify:
             verify_file(f)
         try:
-            schemas.append(ds.dataset(str(f), format="parquet").schema.remove_metadata())
+            schema = ds.dataset(str(f), format="parquet").schema
         except Exception as e:  # noqa: BLE001 - pyarrow raises several kinds
             raise CorruptFile(f, f"unreadable part file ({type(e).__name__})") from None
+        expect.check(f, schema.metadata)
+        schemas.append(schema.remove_metadata())
     if not files:
         return pd.DataFrame()
     # the planners' files may differ in a column's type (all-null in one, bool in another):

@@ -7,8 +7,10 @@ from __future__ import annotations
 
 import contextlib
 import os
+import select
 import signal
 import threading
+import time
 
 __all__ = ["Terminated", "install_signal_handlers", "check_stop", "users_interrupt",
            "noting_sigint"]
@@ -20,6 +22,7 @@ class Terminated(KeyboardInterrupt):
 
 _STOP: dict[str, int | None] = {"signal": None}
 _NOTED = {"sigint": False}  # a SIGINT seen by :func:`noting_sigint`'s handler
+_WATCHER: dict[str, int | None] = {"fd": None}  # the wakeup fd of the signal watcher
 
 
 def install_signal_handlers() -> None:
@@ -27,7 +30,13 @@ def install_signal_handlers() -> None:
     safe point (:func:`check_stop`: between tasks and episode steps, while waiting for
     workers). Raising from the handler itself is not safe: it may land inside an import of
     JAX (a crash) or a garbage-collector callback (silently ignored). A second signal exits
-    at once (pool workers die with the process)."""
+    at once (pool workers die with the process).
+
+    Python runs a signal's handler only when the main thread is back in the interpreter; a
+    library call that never returns (pyarrow waiting for a thread it could not start under
+    ``ulimit -v``) would ignore both signals. So the signals also wake a watcher thread
+    (:func:`signal.set_wakeup_fd`), which exits the process itself on the second one, or
+    when no safe point was reached :data:`STOP_GRACE_S` after the first."""
 
     def handler(signum, frame):  # noqa: ARG001
         if _STOP["signal"] is not None:
@@ -36,6 +45,49 @@ def install_signal_handlers() -> None:
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+    _start_watcher()
+
+
+STOP_GRACE_S = 60.0  # a stop request not acted upon within this is acted upon by the watcher
+
+
+def _start_watcher() -> None:
+    if _WATCHER["fd"] is not None:
+        return
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+    try:
+        signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+    except ValueError:  # not the main thread: the handlers above are all there is
+        os.close(r)
+        os.close(w)
+        return
+    _WATCHER["fd"] = w
+
+    def exit_now(signum: int, why: str) -> None:
+        name = "terminated" if signum == signal.SIGTERM else "interrupted"
+        os.write(2, f"mcjax: {name} ({why}); rows written so far are kept (--resume "
+                    "continues)\n".encode())
+        os._exit(128 + signum)
+
+    def watch() -> None:
+        seen = 0
+        deadline = None
+        while True:
+            timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
+            ready, _, _ = select.select([r], [], [], timeout)
+            if not ready:  # the grace ran out: the main thread is stuck in a library call
+                exit_now(_STOP["signal"] or signal.SIGTERM,
+                         f"no safe point reached within {STOP_GRACE_S:g} s of the request")
+            for signum in os.read(r, 64):
+                if signum not in (signal.SIGINT, signal.SIGTERM):
+                    continue
+                seen += 1
+                if seen >= 2:
+                    exit_now(signum, "a second signal")
+                deadline = time.monotonic() + STOP_GRACE_S
+
+    threading.Thread(target=watch, name="mcjax-stop-watcher", daemon=True).start()
 
 
 def check_stop() -> None:

@@ -33,14 +33,16 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from mcjax.config import config_hash, to_dict
+from mcjax.config import ConfigError, config_hash, to_dict
 from mcjax.contracts import EpisodeTraffic, Task, TaskKey, TaskResult, WorkerSetup
 from mcjax.io import (
     FORMAT,
+    IDENTITY,
     OutputDir,
     OutputError,
     code_fingerprint,
     file_sha256,
+    identity,
     output_entries,
     provenance,
     row_keys,
@@ -184,6 +186,8 @@ def plan_study(sweep: Sweep, out_dir: str | Path, *, resume: bool = False,
                figures: tuple[str, ...] = ()) -> StudyPlan:
     """Step 1 of a run: check everything, touch nothing. ``figures``: the names of the
     figures the run draws into its output."""
+    if fmt not in ("parquet", "csv"):
+        raise ConfigError(f"fmt = {fmt!r}: the output format is 'parquet' or 'csv'")
     points = sweep.points()
     inputs = input_hashes(sweep, points)
     options = {"traces": bool(traces), "format": fmt}
@@ -373,11 +377,12 @@ def run_manifest(sweep: Sweep, points, executor: str, workers: int, inputs: dict
 
 def row_meta(manifest: dict) -> dict[str, str]:
     """The provenance every episode file carries (parquet key-value metadata): the manifest's
-    sweep, seed, input hashes and versions."""
+    sweep, seed, input hashes and versions, and the output's identity that every reader
+    checks (the part's planner is added when it is written)."""
     return {"mcjax.provenance": json.dumps(
         {k: manifest[k] for k in ("sweep", "master_seed", "inputs", "mcjax", "git_commit",
                                   "python", "jax", "casadi", "numpy", "host")},
-        default=str)}
+        default=str), IDENTITY: json.dumps(identity(manifest), sort_keys=True)}
 
 
 def run_study(sweep: Sweep, out_dir: str | Path, *, executor: str = "process",

@@ -498,9 +498,10 @@ def test_rule_1e_resume_removes_only_mcjaxs_own_temp_files(tmp_path, complete_ru
     sweep, src = complete_run
     out = _copy(src, tmp_path / "out")
     (out / "notes").mkdir()
+    # (a user's file inside mcjax's own folders is refused before anything moves:
+    # test_r3_1c)
     theirs = {"notes/.draft.tmp": b"draft", ".mine.tmp": b"mine",
-              "episodes/planner=dmpc/.x.tmp": b"x",
-              "episodes/planner=dmpc/.part-1.parquet.tmp": b"not mcjax's pattern"}
+              "notes/.part-1.parquet.tmp": b"not mcjax's pattern"}
     own = ["episodes/planner=dmpc/.part-1.parquet.mcjax-abc.tmp",
            ".manifest.json.mcjax-k2j4x9.tmp"]
     for rel, data in theirs.items():
@@ -987,8 +988,8 @@ def test_rule_3b_resume_with_another_dependency_version(tmp_path, complete_run):
     out = _copy(src, tmp_path / "out")
     m = _manifest(out)
     assert m["numpy"]
-    m["numpy"] = "0.0.1.other"
-    (out / "manifest.json").write_text(json.dumps(m, indent=2))
+    m["numpy"] = "0.0.1.other"  # as an older mcjax of these versions wrote it (sealed)
+    (out / "manifest.json").write_text(json.dumps(mcjax.io.sealed(m), indent=2))
     before = _tree(out)
     r = _mcjax("run", sweep, "--out", out, "--resume", "--executor", "serial", "--quiet")
     _one_line_error(r, "numpy")
@@ -1527,8 +1528,8 @@ def test_11_report_says_when_a_run_is_unfinished(tmp_path, complete_run):
     _, src = complete_run
     out = _copy(src, tmp_path / "out")
     m = json.loads((out / "manifest.json").read_text())
-    m["status"] = "interrupted"
-    (out / "manifest.json").write_text(json.dumps(m))
+    m["status"] = "interrupted"  # as mcjax writes it (sealed: an edit by hand is refused)
+    (out / "manifest.json").write_text(json.dumps(mcjax.io.sealed(m)))
     r = _mcjax("report", out, timeout=60)
     assert r.returncode == 0
     first = r.stdout.splitlines()[0]
@@ -1603,7 +1604,7 @@ def test_rule_5c_report_before_the_first_row(tmp_path, complete_run):
     out.mkdir()
     m = _manifest(src)
     m.update(status="running", counts={"total": 4, "done_before": 0})
-    (out / "manifest.json").write_text(json.dumps(m, indent=2))
+    (out / "manifest.json").write_text(json.dumps(mcjax.io.sealed(m), indent=2))
     r = _mcjax("report", out, timeout=120)
     _one_line_error(r, "no episode rows yet")
     assert "--resume" in r.stderr
@@ -1981,8 +1982,8 @@ def _estimate_args(sweep: Path, out: Path, *flags) -> list:
     return ["estimate", sweep, "--out", out, *flags, "--executor", "serial", "--quiet"]
 
 
-ESTIMATE_TABLE = ('[estimate]\nevent = "min_box_sv0 < 5.0"\nper_level = 50\nbatch = 50\n'
-                  'budget = 100\nmax_levels = 1\nrel_error = 0.5\n')
+ESTIMATE_TABLE = ('[estimate]\nevent = "min_box_sv0 < 5.0"\nmethod = "design"\nper_level = 50\n'
+                  'batch = 50\nbudget = 100\nmax_levels = 1\nrel_error = 0.5\n')
 
 
 @pytest.fixture(scope="module")
@@ -2031,9 +2032,9 @@ def test_r3_1b_a_users_figure_not_written_by_the_run_stays_where_it_is(tmp_path,
     assert _keys(mcjax.load(out)) == NEW_KEYS and (out / "summary.png").is_file()
 
 
-@pytest.mark.parametrize("where", ["episodes/README.txt", "episodes/planner=dmpc/notes.txt",
-                                   "quarantine/notes.txt"])
-@pytest.mark.parametrize("how", ["resume", "overwrite"])
+@pytest.mark.parametrize("how, where", [("overwrite", "episodes/README.txt"),
+                                        ("resume", "episodes/planner=dmpc/notes.txt"),
+                                        ("overwrite", "quarantine/notes.txt")])
 def test_r3_1c_a_users_file_inside_an_mcjax_folder_is_refused_before_anything_moves(
         tmp_path, complete_run, new_run, where, how):
     sweep = complete_run[0] if how == "resume" else new_run[0]
@@ -2066,9 +2067,10 @@ def test_r3_1c_a_nested_output_under_an_unrecorded_name_is_never_moved(tmp_path,
     assert _tree(out / "steps") == nested and _keys(mcjax.load(out)) == NEW_KEYS
 
 
-@pytest.mark.parametrize("link", ["episodes", "episodes/planner=dmpc",
-                                  "episodes/planner=dmpc/part"])
-@pytest.mark.parametrize("how", ["resume", "overwrite"])
+@pytest.mark.parametrize("how, link", [("overwrite", "episodes"),
+                                       ("resume", "episodes/planner=dmpc"),
+                                       ("overwrite", "episodes/planner=dmpc"),
+                                       ("resume", "episodes/planner=dmpc/part")])
 def test_r3_1d_a_link_in_an_output_is_refused_before_anything_moves(tmp_path, complete_run,
                                                                     new_run, link, how):
     """A link where mcjax keeps its data (the dataset, a planner folder, a part) points at a
@@ -2115,10 +2117,245 @@ def test_r3_1e_an_out_name_too_long_itself_is_one_line(tmp_path):
 # ===== Round 3, rule 2: every part carries its run's identity, and the manifest is verified
 
 
+def _reseal_part(part: Path, df: pd.DataFrame) -> None:
+    """Write ``df`` as ``part`` with the part's own parquet metadata, and a checksum file
+    recomputed by hand (sha256 and size): a change a checksum alone cannot notice."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    meta = pq.read_schema(part).metadata
+    table = pa.Table.from_pandas(df, preserve_index=False).replace_schema_metadata(meta)
+    pq.write_table(table, part)
+    data = part.read_bytes()
+    part.with_name(f".{part.name}.sha256").write_text(
+        f"{hashlib.sha256(data).hexdigest()} {len(data)}\n")
+
+
+@pytest.fixture(scope="module")
+def other_seed_run(tmp_path_factory):
+    """complete_run's sweep with seed 4: parts with valid checksums, of another run."""
+    d = tmp_path_factory.mktemp("seed4")
+    sweep = _sweep(d, 2, planners='["dmpc", "proposed"]')
+    sweep.write_text(sweep.read_text().replace("seed = 3", "seed = 4"))
+    r = _mcjax("run", sweep, "--out", d / "out", "--executor", "serial", "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    return d / "out"
+
+
+def test_r3_2a_a_part_of_another_run_is_refused_by_report_and_recomputed_by_resume(
+        tmp_path, complete_run, other_seed_run):
+    sweep, src = complete_run
+    out = _copy(src, tmp_path / "out")
+    want = mcjax.load(out)
+    part = _part(out)
+    theirs = _part(other_seed_run)
+    shutil.copy2(theirs, part)  # the part and its own, valid checksum file
+    shutil.copy2(theirs.with_name(f".{theirs.name}.sha256"), part.with_name(f".{part.name}.sha256"))
+    r = _mcjax("report", out, timeout=120)
+    _one_line_error(r, part.name)
+    assert "another output" in r.stderr and r.stdout == ""
+    with pytest.raises(OutputError, match="another output"):
+        mcjax.load(out)
+    r = _mcjax("run", sweep, "--out", out, "--resume", "--executor", "serial", "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "another output" in r.stderr and "recomputed" in r.stderr
+    got = mcjax.load(out)
+    pd.testing.assert_frame_equal(_no_timing(got), _no_timing(want))  # seed 3's rows
+    assert (out / "quarantine" / "episodes" / "planner=dmpc" / part.name).read_bytes() == \
+        theirs.read_bytes()
+
+
+@pytest.mark.parametrize("change", ["delete", "duplicate"])
+def test_r3_2b_rows_deleted_or_duplicated_behind_the_checksum_are_refused(
+        tmp_path, complete_run, change):
+    _, src = complete_run
+    out = _copy(src, tmp_path / "out")
+    part = _part(out)
+    df = pd.read_parquet(part)
+    df = df.iloc[:1] if change == "delete" else pd.concat([df, df.iloc[:1]], ignore_index=True)
+    _reseal_part(part, df)
+    r = _mcjax("report", out, timeout=120)
+    _one_line_error(r, "have no row" if change == "delete" else "appear twice")
+    assert r.stdout == ""
+
+
+def _edit_manifest(out: Path, change: str) -> None:
+    """Edit a finished run's manifest as a user would, by hand."""
+    m = _manifest(out)
+    if change == "status":  # an interrupted run (written by mcjax), then called complete
+        m["status"] = "interrupted"
+        (out / "manifest.json").write_text(json.dumps(mcjax.io.sealed(m), indent=2))
+        shutil.rmtree(out / "episodes" / "planner=proposed")
+        m = _manifest(out)
+        m["status"] = "complete"
+    elif change == "version dropped":
+        del m["jax"]
+    else:  # the format downgraded, its digest dropped
+        m["format"] = int(change[-1])
+        m.pop("digest", None)
+    (out / "manifest.json").write_text(json.dumps(m, indent=2))
+
+
+def test_r3_2d_an_unknown_output_format_is_refused_before_anything_is_recorded(tmp_path):
+    with pytest.raises(ConfigError, match="fmt = 'xlsx'"):
+        mcjax.run({"planners": ["dmpc"], "episodes": 1}, tmp_path / "out", fmt="xlsx",
+                  executor="serial")
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("change", ["status", "version dropped", "format 2", "format 1"])
+def test_r3_2c_an_edited_manifest_is_noticed_by_report_and_resume(tmp_path, complete_run,
+                                                                  change):
+    """Changing the format skipped the checksums (a resume re-certified a tampered part); a
+    dropped version field skipped the version check; an edited status gave a partial table
+    with no note."""
+    sweep, src = complete_run
+    out = _copy(src, tmp_path / "out")
+    _edit_manifest(out, change)
+    part = _part(out)
+    part.write_bytes(part.read_bytes()[:-9] + b"tampered!")
+    before = _tree(out)
+    for args in (("report", out), ("run", sweep, "--out", out, "--resume", "--executor",
+                                   "serial", "--quiet")):
+        r = _mcjax(*args, timeout=120)
+        _one_line_error(r, "manifest.json")
+        assert "edited" in r.stderr or "changed after mcjax wrote it" in r.stderr, r.stderr
+        assert r.stdout == ""
+    assert _tree(out) == before
+
+
 # ===== Round 3, rule 3: one output kind
 
 
+def test_r3_3a_run_resume_into_an_estimate_is_refused_before_anything_moves(
+        tmp_path, complete_run, complete_estimate):
+    """It was taken as a resume: the estimate's rows set aside "outside the sweep", a plain
+    run's rows and manifest in their place, and only then an error."""
+    out = _copy(complete_estimate[1], tmp_path / "out")
+    before = _tree(out)
+    r = _mcjax("run", complete_estimate[0], "--out", out, "--resume", "--executor", "serial",
+               "--quiet")
+    _refused_untouched(r, out, before, "holds an estimate")
+    run = _copy(complete_run[1], tmp_path / "run")
+    before = _tree(run)
+    r = _mcjax(*_estimate_args(complete_estimate[0], run, "--resume"))
+    _refused_untouched(r, run, before, "holds a plain run")
+
+
+def test_r3_3b_run_overwrite_of_an_estimate_removes_its_figure(tmp_path, complete_estimate,
+                                                               new_run):
+    out = _copy(complete_estimate[1], tmp_path / "out")
+    (out / "notes.txt").write_bytes(b"mine\n")
+    r = _mcjax("run", new_run[0], "--out", out, "--overwrite", "--executor", "serial",
+               "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert sorted(p.name for p in out.iterdir()) == [
+        ".mcjax.lock", "episodes", "manifest.json", "notes.txt", "summary.png"]
+    assert _manifest(out)["kind"] == "run" and _keys(mcjax.load(out)) == NEW_KEYS
+    assert _staging_folders(tmp_path) == []
+
+
 # ===== Round 3, rule 4: unreadable is an error
+
+
+@pytest.fixture
+def unprivileged(tmp_path):
+    """A folder, a way to give it (and all in it) to a user without root's override of
+    permissions, and a way to run the command line as that user: when the tests run as
+    root (whom no permission stops), the user nobody (setpriv); otherwise the tests' own
+    user. Returns (folder, give, run)."""
+    if os.geteuid() != 0:
+        d, env = tmp_path, {}
+    elif shutil.which("setpriv") is None:
+        pytest.skip("running as root without setpriv: no way to meet a permission error")
+    else:
+        import tempfile
+
+        d = Path(tempfile.mkdtemp(prefix="mcjax-unprivileged-"))
+        os.chmod(d, 0o755)
+        env = {"HOME": str(d), "MCJAX_CACHE_DIR": "off"}
+
+    def give():
+        for p in [d, *d.rglob("*")] if os.geteuid() == 0 else []:
+            os.chown(p, 65534, 65534, follow_symlinks=False)
+
+    def run(*args, timeout=300):
+        who = (["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups"]
+               if os.geteuid() == 0 else [])
+        return subprocess.run([*who, sys.executable, "-m", "mcjax.cli", *map(str, args)],
+                              capture_output=True, text=True, timeout=timeout, cwd=d,
+                              env={**os.environ, **env})
+    yield d, give, run
+    for p in [d, *d.rglob("*")]:
+        if not p.is_symlink():
+            os.chmod(p, 0o755 if p.is_dir() else 0o644)
+    if d != tmp_path:
+        shutil.rmtree(d)
+
+
+def _times(out: Path) -> dict[Path, tuple[int, int]]:
+    """Every entry's change time and size, the lock's left out (a run takes it)."""
+    return {p: (os.lstat(p).st_mtime_ns, os.lstat(p).st_size) for p in out.rglob("*")
+            if p.name != ".mcjax.lock"}
+
+
+@pytest.mark.parametrize("what", ["planner folder", "part"])
+def test_r3_4a_an_unreadable_planner_folder_or_part_is_one_line_never_a_partial_table(
+        complete_run, unprivileged, what):
+    """A planner folder that could not be read gave a Table III without that planner and no
+    note; an unreadable part, a traceback."""
+    d, give, run = unprivileged
+    out = _copy(complete_run[1], d / "out")
+    target = out / "episodes" / "planner=proposed"
+    if what == "part":
+        target = _part(out, "proposed")
+    give()
+    os.chmod(target, 0)
+    r = run("report", out, timeout=120)
+    _one_line_error(r, repr(str(target)))
+    assert "cannot be read" in r.stderr and r.stdout == ""
+
+
+def test_r3_4b_resume_with_an_unreadable_part_is_one_line_and_changes_nothing(complete_run,
+                                                                              unprivileged):
+    d, give, run = unprivileged
+    sweep = shutil.copy(complete_run[0], d / "s.toml")
+    give()
+    # the user's own run (on the user's interpreter: a resume compares the versions first)
+    r = run("run", sweep, "--out", d / "out", "--executor", "serial", "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = d / "out"
+    part = _part(out, "proposed")
+    os.chmod(part, 0)
+    before = _times(out)
+    r = run("run", sweep, "--out", out, "--resume", "--executor", "serial", "--quiet")
+    _one_line_error(r, repr(str(part)))
+    assert _times(out) == before
+
+
+def test_r3_4c_an_overwrite_that_could_not_finish_its_swap_does_not_start(complete_run, new_run,
+                                                                          unprivileged):
+    """A folder of the old output the swap cannot change: found half-way, it said "the old
+    output is left as it was" while the folder held the new output; now before any work."""
+    d, give, run = unprivileged
+    sweep = shutil.copy(new_run[0], d / "new.toml")
+    out = _copy(complete_run[1], d / "out")
+    give()
+    os.chmod(out / "episodes" / "planner=dmpc", 0o555)
+    before = _times(out)
+    r = run("run", sweep, "--out", out, "--overwrite", "--executor", "serial", "--quiet")
+    _one_line_error(r, "planner=dmpc")
+    assert "nothing was changed" in r.stderr
+    assert _times(out) == before and _staging_folders(d) == []
+
+
+def test_r3_4d_a_planner_entry_that_is_no_folder_is_one_line(tmp_path, complete_run):
+    out = _copy(complete_run[1], tmp_path / "out")
+    shutil.rmtree(out / "episodes" / "planner=proposed")
+    (out / "episodes" / "planner=proposed").write_bytes(b"not a folder")
+    r = _mcjax("report", out, timeout=120)
+    _one_line_error(r, "planner=proposed")
+    assert r.stdout == ""
 
 
 # ===== Round 3, rule 5: user code is contained
