@@ -1,6 +1,7 @@
 """The known-answer ladder of splitting along time (mcjax.rare.splitting, docs/design.md §6.7).
 
-`python analysis/splitting_ladder.py [--repeats 200] [--scores committor level] [--out FILE]`
+`python analysis/splitting_ladder.py [--repeats 200] [--scores committor level] [--targets P ...]
+[--seed 1] [--out FILE]`
 
 The case: a Gaussian random walk driven by an episode's inputs z f[T, d],
 
@@ -96,21 +97,22 @@ def threshold_for(p: float, steps: int = STEPS) -> float:
 
 
 def ladder(repeats: int, score: str = "committor", targets=TARGETS, chunk: int = 100,
-           seed: int = 1, say=None) -> list[dict]:
+           seed: int = 1, say=None, base=None) -> list[dict]:
     """Each target p: `repeats` estimates by the shipped rule (SplittingOptions' defaults),
     each from its own replicates (the estimates run in lockstep, `chunk` at a time, each
     replicate with its own stream), and against the exact p: the mean's bias in standard
     errors, the 95 % intervals' coverage, the c.o.v. of one estimate, the episodes of one
     estimate and the gain over plain MC at equal variance, (1 - p) / (p cov^2 episodes)."""
-    from mcjax.rare.splitting import SplittingOptions, combine_replicates, splitting
+    from mcjax.rare.splitting import SplittingOptions, result_of, splitting
 
-    base = SplittingOptions()
+    base = base or SplittingOptions()
     make, thr = SCORES[score]
     rows = []
     for ti, p in enumerate(targets):
         b = threshold_for(p)
         t0 = time.monotonic()
-        est, cover, episodes, reached = [], 0, [], 0
+        est, cover, episodes, reached, prefix = [], 0, [], 0, []
+        valid, cover_valid = 0, 0
         for c0 in range(0, repeats, chunk):
             nc = min(chunk, repeats - c0)
             r = base.replicates
@@ -121,10 +123,15 @@ def ladder(repeats: int, score: str = "committor", targets=TARGETS, chunk: int =
             reps = res.replicates
             for j in range(nc):
                 group = reps[j * r:(j + 1) * r]
-                q, lo, hi, _ = combine_replicates([g.p for g in group])
+                one = result_of(list(group), b if thr is None else thr)  # the shipped rule
+                q, lo, hi = one.p, one.lo, one.hi
                 est.append(q)
                 cover += lo <= p <= hi
+                valid += one.validated
+                cover_valid += one.validated and lo <= p <= hi
                 episodes.append(sum(g.episodes for g in group))
+                for g in group:
+                    prefix.append(g.branch[g.iteration > 0] + 1)
                 reached += all(g.reached for g in group)
         est = np.asarray(est)
         se = est.std(ddof=1) / math.sqrt(len(est))
@@ -135,27 +142,45 @@ def ladder(repeats: int, score: str = "committor", targets=TARGETS, chunk: int =
                      "bias_se": float((est.mean() - p) / se), "coverage": cover / len(est),
                      "cov": cov, "episodes": n_ep,
                      "gain": (1 - p) / (p * cov ** 2 * n_ep) if cov > 0 else math.inf,
-                     "reached": reached / len(est), "seconds": time.monotonic() - t0})
+                     "reached": reached / len(est),
+                     "validated": valid / len(est),
+                     "coverage_validated": cover_valid / valid if valid else math.nan,
+                     "replayed": float(np.concatenate(prefix).mean() / STEPS),
+                     "seconds": time.monotonic() - t0})
         if say is not None:
             say(rows[-1])
     return rows
 
 
-def fragment(rows: list[dict]) -> str:
+def fragment(rows: list[dict], seed: int = 1) -> str:
     """The markdown table of ladder rows."""
     from mcjax.rare.splitting import SplittingOptions
 
     o = SplittingOptions()
     lines = [f"Gaussian random walk, T = {STEPS} steps, d = {DIM}, x_(T-1) ~ N(0, 1); "
-             f"N = {o.n}, k = {o.k}, {o.replicates} replicates an estimate (the defaults).",
+             f"N = {o.n}, k = {o.k}, {o.replicates} replicates an estimate (the defaults); seed "
+             f"{seed}; `python analysis/splitting_ladder.py --repeats {rows[0]['repeats']}`.",
              "", "| score | p | b | repeats | mean p_hat / p | bias (s.e.) | 95 % coverage | "
-             "c.o.v. of p_hat | episodes | gain vs plain MC | s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "marked validated | their coverage | c.o.v. of p_hat | episodes | "
+             "gain vs plain MC | prefix share | s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['score']} | {r['p']:.0e} | {r['b']:.4f} | {r['repeats']} | "
                      f"{r['mean_ratio']:.3f} | {r['bias_se']:+.2f} | "
-                     f"{100 * r['coverage']:.1f} % | {r['cov']:.3f} | "
-                     f"{r['episodes']:.0f} | {r['gain']:.0f} | {r['seconds']:.0f} |")
+                     f"{100 * r['coverage']:.1f} % | {100 * r['validated']:.0f} % | "
+                     + (f"{100 * r['coverage_validated']:.1f} %" if r['validated'] else "-")
+                     + f" | {r['cov']:.3f} | "
+                     f"{r['episodes']:.0f} | {r['gain']:.0f} | {r['replayed']:.2f} | "
+                     f"{r['seconds']:.0f} |")
+    lines += ["", "bias: (mean - p) / s.e. of the mean of the repeats; coverage: the share of "
+              "the repeats' 95 % intervals that hold p; marked validated: the share of estimates "
+              "the shipped rule does not mark 'not validated' (mcjax.rare.splitting.result_of: "
+              "at least 4 replicates, none extinct or ended by the budget, final populations "
+              "from at least MIN_ROOTS first draws on average), and the coverage among them; "
+              "gain: (1 - p) / (p c.o.v.^2 "
+              "episodes), plain MC's episodes for the same variance over the episodes used; "
+              "prefix share: a clone's steps up to its branch step, which a replay of the "
+              "prefix runs again, over T (mean over clones)."]
     return "\n".join(lines) + "\n"
 
 
@@ -164,21 +189,29 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=200)
     ap.add_argument("--scores", nargs="+", choices=sorted(SCORES),
                     default=["committor", "level"])
+    ap.add_argument("--targets", nargs="+", type=float, default=list(TARGETS))
+    ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", type=Path, default=None,
                     help="write the markdown fragment here (and a .csv beside it)")
     a = ap.parse_args(argv)
     if a.repeats < 2:
         print(f"--repeats must be at least 2, got {a.repeats}", file=sys.stderr)
         return 2
+    bad = [t for t in a.targets if not 1e-12 < t < 0.5]
+    if bad:
+        print(f"--targets must be probabilities in (1e-12, 0.5), got {bad[0]}", file=sys.stderr)
+        return 2
     rows = []
     for score in a.scores:
-        rows += ladder(a.repeats, score, say=lambda r: print(r, file=sys.stderr, flush=True))
-    text = fragment(rows)
+        rows += ladder(a.repeats, score, targets=a.targets, seed=a.seed,
+                       say=lambda r: print(r, file=sys.stderr, flush=True))
+    text = fragment(rows, a.seed)
     print(text, end="")
     if a.out is not None:
         a.out.write_text(text)
-        keys = [k for k in rows[0] if not k.startswith("_")]
-        csv = [",".join(keys)] + [",".join(f"{r[k]:.6g}" for k in keys) for r in rows]
+        keys = list(rows[0])
+        csv = [",".join(keys)] + [",".join(v if isinstance(v, str) else f"{v:.6g}"
+                                           for v in (r[k] for k in keys)) for r in rows]
         a.out.with_suffix(".csv").write_text("\n".join(csv) + "\n")
     return 0
 

@@ -400,12 +400,23 @@ def run_cmd(sweep_path, out_dir, episodes, executor, workers, scheduler, dask_lo
 @click.option("--block-steps", type=int, default=None,
               help="Steps per time block of the proposal's shifts [10].")
 @click.option("--method",
-              type=click.Choice(["design", "ice", "ce", "axes", "subset-is", "subset"]),
+              type=click.Choice(["auto", "splitting", "design", "ice", "ce", "axes",
+                                 "subset-is", "subset"]),
               default=None,
-              help="Importance sampling adapted by design points of a local linear fit, "
-                   "improved or plain cross-entropy, cross-entropy of a mixture of "
-                   "one-column shifts (axes), or subset simulation's levels (subset-is); or "
-                   "subset simulation alone, no weights (subset) [design].")
+              help="auto: a plain pilot chooses plain MC (the event is not rare) or subset "
+                   "simulation, and says why; splitting: adaptive multilevel splitting along "
+                   "the episode's time (clones of the episodes closest to failure, branched "
+                   "off where they passed the level); importance sampling adapted by design "
+                   "points of a local linear fit, improved or plain cross-entropy, "
+                   "cross-entropy of a mixture of one-column shifts (axes), or subset "
+                   "simulation's levels (subset-is); or subset simulation alone, no weights "
+                   "(subset) [auto].")
+@click.option("--population", type=int, default=None,
+              help="splitting: the episodes of each replicate's population [100].")
+@click.option("--kill", type=float, default=None,
+              help="splitting: the least share of the population killed an iteration [0.1].")
+@click.option("--replicates", type=int, default=None,
+              help="splitting: independent replicates, which give the interval [8].")
 @click.option("--executor", type=click.Choice(["serial", "process", "dask"]), default="process",
               show_default=True)
 @click.option("--workers", type=click.IntRange(min=1), default=None)
@@ -422,11 +433,12 @@ def run_cmd(sweep_path, out_dir, episodes, executor, workers, scheduler, dask_lo
                    "stderr is no terminal (it is shown on a terminal anyway; --quiet: none).")
 @set_option
 def estimate_cmd(sweep_path, out_dir, event, score, threshold, direction, rel_error, budget,
-                 per_level, batch, alpha, block_steps, method, executor, workers, scheduler,
-                 dask_local, dask_batch, resume, overwrite, as_json, quiet, progress, sets):
-    """Estimate a rare failure event's probability (importance sampling adapted by
-    cross-entropy or design points, or subset simulation) for every point and planner of
-    SWEEP_PATH, into --out."""
+                 per_level, batch, alpha, block_steps, method, population, kill, replicates,
+                 executor, workers, scheduler, dask_local, dask_batch, resume, overwrite,
+                 as_json, quiet, progress, sets):
+    """Estimate a rare failure event's probability (splitting along the episode's time,
+    importance sampling adapted by cross-entropy or design points, or subset simulation)
+    for every point and planner of SWEEP_PATH, into --out."""
     import math
 
     from mcjax.estimation import options_from, run_estimate, summaries
@@ -438,7 +450,8 @@ def estimate_cmd(sweep_path, out_dir, event, score, threshold, direction, rel_er
     opts = options_from(sw.estimate, {
         "event": event, "score": score, "threshold": threshold, "direction": direction,
         "rel_error": rel_error, "budget": budget, "per_level": per_level, "batch": batch,
-        "alpha": alpha, "block_steps": block_steps, "method": method})
+        "alpha": alpha, "block_steps": block_steps, "method": method,
+        "population": population, "kill": kill, "replicates": replicates})
     results = run_estimate(sw, out_dir, opts, executor=executor, workers=workers,
                            scheduler=scheduler, dask_local=dask_local, dask_batch=dask_batch,
                            resume=resume, overwrite=overwrite, quiet=quiet,

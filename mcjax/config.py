@@ -531,9 +531,14 @@ class MetricsConfig:
     # min_d_sv{s}: the bumper gap over the steps where EV and SV overlap laterally
     # (|dy| < w_veh, docs/design.md §3.5) or only once the EV is in lane 2 (the first reading)
     gap: Literal["overlap", "lane2"] = "overlap"
+    # min_dpred_sv{s}: the bumper gap less what this many seconds at the current closing
+    # speed would take off it (an anticipating score for splitting, docs/design.md §6.7)
+    anticipation_s: float = 1.0
 
     def __post_init__(self) -> None:
         _positive("metrics.lane2_tol_m", self.lane2_tol_m)
+        _check(self.anticipation_s >= 0.0, "metrics.anticipation_s", self.anticipation_s,
+               "must be >= 0")
 
 
 @dataclass(frozen=True)

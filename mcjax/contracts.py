@@ -57,6 +57,9 @@ class Task:
     user_metrics: tuple[str, ...] = ()  # module:function specs to import in the worker
     modules: tuple[str, ...] = ()  # the sweep's modules, imported in the worker
     import_paths: tuple[str, ...] = ()  # folders appended to sys.path in the worker
+    # also the metrics on every prefix of the episode (steps 0..k+1 for k = 0..K-1): the
+    # running score of splitting along time (docs/design.md §6.7)
+    running: bool = False
     # fault injection for the tests: the worker dies / a solver call never returns
     die: bool = False
     hang_s: float = 0.0
@@ -78,6 +81,7 @@ class TaskResult:
     episode: int
     row: dict[str, Any] | None = None
     trace: Any = None  # pandas.DataFrame of the per-step trace, with --traces
+    running: Any = None  # with Task.running: K dicts, the metrics of each prefix
     worker: str = ""  # the fingerprint of the code and versions that computed it
     infra: str | None = None
     fatal: str | None = None

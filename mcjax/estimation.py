@@ -68,7 +68,8 @@ ESTIMATE_BASE = 1_000_000_000
 # (mcjax.rare.design), improved and plain cross-entropy (mcjax.rare.ce), cross-entropy of the
 # axis mixture (mcjax.rare.axes), subset simulation's levels (subset-is); and subset
 # simulation (mcjax.rare.subset), which needs no proposal and no weights
-METHODS = ("design", "ice", "ce", "axes", "subset-is", "subset")
+# and adaptive multilevel splitting along the episode's time (mcjax.rare.splitting)
+METHODS = ("design", "ice", "ce", "axes", "subset-is", "subset", "splitting", "auto")
 # subset simulation's level probability: per_level / 10 chains of 10 states per level
 SUBSET_P0 = 0.1
 # subset simulation's diagnostics: below this MCMC acceptance the chains barely move and the
@@ -106,17 +107,24 @@ class EstimateOptions:
     budget: closed-loop episodes per (point, planner), adaptation included;
     per_level: episodes per adaptation level; batch: episodes per estimation batch;
     alpha: defensive weight of the nominal law (every weight <= 1/alpha);
-    block_steps: steps per time block of the shift basis; method: "design" (design points of
-        a local linear fit, the default: it needs few levels where a closed-loop score
-        depends weakly on many inputs), "ice" (improved CE), "ce" (plain CE), "axes" (CE of
-        a mixture with one component per basis column and sign: failures where any one of
-        several inputs is extreme), "subset-is" (subset simulation's levels, then a mean
+    block_steps: steps per time block of the shift basis; method: "auto" (the default: a
+        plain pilot of ``batch`` episodes decides between plain MC and splitting,
+        :func:`auto_choice`; the choice and its reason are in the result), "splitting"
+        (adaptive multilevel splitting along the episode's time), "design" (design points
+        of a local linear fit: few levels where a closed-loop score depends weakly on many
+        inputs), "ice" (improved CE), "ce" (plain CE), "axes" (CE of a mixture with one
+        component per basis column and sign: failures where any one of several inputs is
+        extreme), "subset-is" (subset simulation's levels, then a mean
         shift to their failures), or "subset"
         (subset simulation: no proposal and no weights, levels of ``per_level`` episodes by
         MCMC in the inputs, independent replicates until ``rel_error`` or the budget; robust
         where the failure domain is no shifted half-space, docs/design.md §6.6);
     max_levels: adaptation levels at most (and at most half the budget's episodes); with
-        "subset", its levels at most (each a factor 10 in probability).
+        "subset", its levels at most (each a factor 10 in probability);
+    population, kill, replicates: with "splitting" (adaptive multilevel splitting along the
+        episode's time, docs/design.md §6.7): its population N, the least share of it each
+        iteration kills, and the independent replicates that share the budget and give the
+        interval.
     """
 
     event: str
@@ -129,8 +137,11 @@ class EstimateOptions:
     batch: int = 500
     alpha: float = 0.1
     block_steps: int = 10
-    method: str = "design"
+    method: str = "auto"
     max_levels: int = 10
+    population: int = 100
+    kill: float = 0.1
+    replicates: int = 8
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -138,7 +149,8 @@ class EstimateOptions:
 
 _TYPES = {"event": str, "score": str, "threshold": float, "direction": str, "rel_error": float,
           "budget": int, "per_level": int, "batch": int, "alpha": float, "block_steps": int,
-          "method": str, "max_levels": int}
+          "method": str, "max_levels": int, "population": int, "kill": float,
+          "replicates": int}
 
 
 def _bad(key: str, value: Any, why: str) -> EstimateError:
@@ -179,18 +191,32 @@ def options_from(table: dict[str, Any], given: dict[str, Any]) -> EstimateOption
                    f"{o.method} (per_level / 10 chains of 10 states)")
     if o.batch < 50:
         raise _bad("batch", o.batch, "must be >= 50")
-    if o.budget < o.per_level + o.batch:
+    if o.method == "auto" and o.budget < o.batch:
+        raise _bad("budget", o.budget, f"must be >= batch = {o.batch} with method auto (its "
+                   "plain pilot)")
+    if o.method not in ("auto", "splitting") and o.budget < o.per_level + o.batch:
         raise _bad("budget", o.budget, f"must be >= per_level + batch = {o.per_level + o.batch}")
     least = 2 * o.per_level - round(o.per_level * SUBSET_P0) + o.batch
     if o.method == "subset-is" and o.budget < least:
-        raise _bad("budget", o.budget, f"must be >= {least} with method subset-is (its first "
-                   "level and one MCMC level, then one batch)")
+        raise _bad("budget", o.budget, f"must be >= {least} with method {o.method} (one "
+                   "batch, and subset simulation's first level and one MCMC level)")
     if o.block_steps < 1:
         raise _bad("block_steps", o.block_steps, "must be >= 1")
     if o.method not in METHODS:
         raise _bad("method", o.method, f"must be one of {', '.join(METHODS)}")
     if o.max_levels < 1:
         raise _bad("max_levels", o.max_levels, "must be >= 1")
+    if o.population < 2:
+        raise _bad("population", o.population, "must be >= 2")
+    if not 0.0 < o.kill < 1.0 or not 1 <= round(o.kill * o.population) <= o.population - 1:
+        raise _bad("kill", o.kill, f"must be in (0, 1) and kill between 1 and population - 1 "
+                   f"of population = {o.population}")
+    if o.replicates < 1:
+        raise _bad("replicates", o.replicates, "must be >= 1")
+    if o.method == "splitting" and o.budget < o.population * o.replicates:
+        raise _bad("budget", o.budget, f"must be >= population * replicates = "
+                   f"{o.population * o.replicates} with method splitting (every replicate's "
+                   "first draws)")
     return o
 
 
@@ -371,6 +397,12 @@ class _ClosedLoop:
         self.policy = get_spec(planner).occupancy
         self.level: int | None = None  # the row's level, if not the call's number
         self.defined = 0  # episodes whose score was defined (not NaN)
+        # splitting along time: the tasks also return the metrics of every prefix, and the
+        # call returns each episode's running margin f[n, K] (:func:`running_margin`);
+        # ``extra``: per episode of the next call, the columns its row gets (genealogy)
+        self.running = stage == "splitting"
+        self.steps = point.config.scenario.steps
+        self.extra: list[dict] | None = None
 
     def __call__(self, z: np.ndarray, log_w: np.ndarray | None) -> np.ndarray:
         from mcjax.stop import check_stop
@@ -378,6 +410,8 @@ class _ClosedLoop:
 
         run, n = self.run, len(z)
         level = self.calls if self.level is None else self.level
+        extra = self.extra if self.extra is not None else [{}] * n
+        self.extra = None
         self.calls += 1
         eps = range(self.next_episode, self.next_episode + n)
         self.next_episode += n
@@ -393,7 +427,8 @@ class _ClosedLoop:
             old = run.existing.get(key)
             if old is None:
                 todo.append(i)
-            elif old.get("z_sha") != shas[i] or old.get("stage") != self.stage:
+            elif old.get("z_sha") != shas[i] or old.get("stage") != self.stage or any(
+                    old.get(k) != v for k, v in extra[i].items()):
                 raise OutputError(
                     f"--resume {run.out.label}: {self.planner} episode {e} (point "
                     f"{self.pt.index}) was computed from other inputs than this run draws "
@@ -422,7 +457,7 @@ class _ClosedLoop:
                                    cfg_key=self.cfg_key, cfg=self.cfg_data,
                                    traffic=task_traffic(batch, j, self.policy),
                                    metrics=metrics, user_metrics=sv.metrics, modules=sv.modules,
-                                   import_paths=sv.import_paths)
+                                   import_paths=sv.import_paths, running=self.running)
 
             index = {eps[i]: i for i in todo}
             fresh: list[dict] = []
@@ -441,6 +476,10 @@ class _ClosedLoop:
                 i = index[res.episode]
                 row = {**params, **res.row, **meta, "log_weight": float(lw[i]),
                        "z_sha": shas[i]}
+                if self.running:
+                    row.update(extra[i])
+                    row["split_score"] = running_margin(self.score, self.event, row,
+                                                        res.running, self.steps).tolist()
                 rows[i] = row
                 fresh.append(row)
                 run.progress.update(1)
@@ -462,6 +501,10 @@ class _ClosedLoop:
                 f"episodes ({len(todo)} run, {n - len(todo)} from the rows)", detail=True)
         if self.stage == "estimate":
             return self.event.evaluate(df).astype(np.float64)
+        if self.running:
+            s = np.stack([np.asarray(v, np.float64) for v in df["split_score"]])
+            self.defined += int(np.isfinite(s[:, -1]).sum())
+            return s
         self.defined += int(np.isfinite(self.score.values(df)).sum())
         if self.stage == "subset":
             return subset_margin(self.score, self.event, df)
@@ -731,6 +774,318 @@ def _subset_one(run: _Run, pt, planner: str, score, event, dist, d: int,
             **_vs_plain_mc(e["p"], e["rel_half_width"], ev.evaluated)}
 
 
+def running_margin(score, event, row: dict, prefixes: list[dict] | None, steps: int
+                   ) -> np.ndarray:
+    """An episode's running margin f[K] for splitting along time (docs/design.md §6.7):
+    entry k the oriented score of the episode up to state k + 1 (the metrics of that prefix,
+    :func:`mcjax.metrics.prefix_metrics`, in the row's other columns), kept below the
+    threshold; the last entry the whole row's, at or above the threshold exactly when the
+    row is in the event (as :func:`subset_margin`). So max_k margin >= threshold is the
+    event, and entry k depends on the inputs of steps 0..k only. A failed episode (no
+    prefixes) has NaN before its last entry (never past any level)."""
+    thr = score.oriented_threshold
+    out = np.full(steps, np.nan)
+    if prefixes:
+        df = pd.DataFrame([{**row, **m} for m in prefixes[:steps - 1]])
+        if len(df):
+            out[:len(df)] = below_threshold(score.values(df), thr)
+    whole = pd.DataFrame([row])
+    s = float(score.values(whole)[0])
+    ev = bool(event.evaluate(whole)[0])
+    out[-1] = (thr if math.isnan(s) else max(s, thr)) if ev else below_threshold(s, thr)
+    return out
+
+
+def below_threshold(x, thr: float):
+    """x kept below thr, order kept: x itself up to thr - delta, then thr - delta / (1 +
+    (x - thr + delta) / delta), strictly increasing and below thr for every finite x
+    (delta = 1e-3 max(1, |thr|)). A score past its threshold before the event is decided
+    (e.g. an anticipated gap below the margin) still ranks the episodes among themselves,
+    and only the event reaches the threshold."""
+    delta = 1e-3 * max(1.0, abs(thr))
+    x = np.asarray(x, np.float64)
+    x0 = thr - delta
+    over = np.maximum(x - x0, 0.0)
+    return np.where(x > x0, thr - delta / (1.0 + over / delta), x)
+
+
+def split_to_flat(z3: np.ndarray, sv_inputs: int) -> np.ndarray:
+    """An episode's inputs as splitting sees them, z3 f[n, K, d_k] (row k: the SVs' inputs
+    of step k, then, in row 0 only, the initial-state inputs; the rest of the later rows is
+    unused), as the traffic phase reads them, z f[n, d] (:func:`flat_to_split`)."""
+    n, k, _ = z3.shape
+    return np.concatenate([z3[:, :, :sv_inputs].reshape(n, k * sv_inputs),
+                           z3[:, 0, sv_inputs:]], axis=1)
+
+
+def split_shape(lay) -> tuple[int, int, int]:
+    """(K, d_k, SV inputs a step) of an input layout: d_k = SVs + the initial inputs."""
+    sv = lay.n_svs
+    return lay.steps, sv + (lay.d - lay.steps * sv), sv
+
+
+def splitting_options(opts: EstimateOptions, seed: int, point: int):
+    """The AMS options of an estimate: N = population, k = kill, R = replicates, the budget,
+    and a stream of its own per (seed, point): every planner gets the same first draws."""
+    from mcjax.rare.splitting import SplittingOptions
+
+    s = int(np.random.SeedSequence([seed, point, 7_919]).generate_state(1)[0])
+    return SplittingOptions(n=opts.population, k=opts.kill, replicates=opts.replicates,
+                            budget=opts.budget, seed=s)
+
+
+def _splitting_one(run: _Run, pt, planner: str, score, event, dist, lay,
+                   opts: EstimateOptions, seed: int) -> dict:
+    """Adaptive multilevel splitting along the episode's time for one (point, planner)
+    (mcjax.rare.splitting): closed-loop episodes in batches (the first draws of every
+    replicate, then every clone of one iteration), each clone's prefix replayed from its
+    recorded inputs. A clone's running margin must equal its parent's up to its branch
+    step (the planner and the score do not look ahead and are deterministic); a mismatch is
+    counted and marks the interval not validated."""
+    from mcjax.rare.splitting import splitting
+
+    steps, dk, sv = split_shape(lay)
+    ev = _ClosedLoop(run, pt, planner, "splitting", score, event, dist, 0)
+    margins: dict[tuple[int, int], np.ndarray] = {}
+    pending: list[dict] = []
+    checked = [0, 0]  # clones checked, clones whose prefix differs from the parent's
+
+    def on_batch(info: dict) -> None:
+        pending.clear()
+        ev.level = int(info["iteration"][0])
+        ev.extra = [{"split_replicate": int(r), "split_episode": int(e),
+                     "split_parent": int(p), "split_branch_step": int(b), "split_root": int(o)}
+                    for r, e, p, b, o in zip(info["replicate"], info["episode"],
+                                             info["parent"], info["branch"], info["root"],
+                                             strict=True)]
+        pending.extend(ev.extra)
+
+    def scores(z3: np.ndarray) -> np.ndarray:
+        info = list(pending)
+        m = ev(split_to_flat(z3, sv), None)
+        for x, mi in zip(info, m, strict=True):
+            r, p, b = x["split_replicate"], x["split_parent"], x["split_branch_step"]
+            if p >= 0:
+                par = margins[(r, p)][:b + 1]
+                checked[0] += 1
+                checked[1] += not np.array_equal(par, mi[:b + 1], equal_nan=True)
+            margins[(r, x["split_episode"])] = mi
+        return m
+
+    res = splitting(scores, (steps, dk), score.oriented_threshold,
+                    splitting_options(opts, seed, pt.index), on_batch=on_batch)
+    run.progress.shrink(opts.budget - ev.evaluated)
+    return splitting_record(res, pt, planner, opts, score, checked,
+                            ev.undefined_warning(), (steps, dk, sv))
+
+
+def replay_splitting(manifest: dict, df: pd.DataFrame, r: dict):
+    """The splitting estimate ``r`` of the manifest recomputed from the stored rows: the
+    same replicates run again with each episode's recorded running margin in place of the
+    episode (found by the digest of its inputs; its last entry recomputed from the row and
+    the event), so a row that is missing, foreign or changed cannot hide. Returns the
+    SplittingResult."""
+    from mcjax.rare.event import parse_event, parse_score
+    from mcjax.rare.splitting import splitting
+
+    est = manifest.get("estimate") or {}
+    sc = est.get("score") or {}
+    opts = options_from({k: v for k, v in (est.get("options") or {}).items()
+                         if v is not None}, {})
+    g = df[(df["point"] == r["point"]) & (df["planner"] == r["planner"])]
+    g = g[g["stage"] == "splitting"] if "stage" in g else g.iloc[0:0]
+    event = parse_event(opts.event, g.columns)
+    score = parse_score(sc["score"], g.columns, float(sc["threshold"]), sc["direction"])
+    steps, dk, sv = (r.get("splitting") or {}).get("shape", (0, 0, 0))
+    where = {sha: i for i, sha in enumerate(g["z_sha"])} if len(g) else {}
+    marg = np.stack([np.asarray(v, np.float64) for v in g["split_score"]]) if len(g) \
+        else np.zeros((0, steps))
+    if len(g):  # the last entry from the row itself
+        thr = score.oriented_threshold
+        s_row, ev = score.values(g), np.asarray(event.evaluate(g), bool)
+        marg[:, :-1] = np.minimum(marg[:, :-1], np.nextafter(thr, -np.inf))
+        marg[:, -1] = np.where(ev, np.where(np.isnan(s_row), thr, np.maximum(s_row, thr)),
+                               below_threshold(s_row, thr))
+
+    def scores(z3: np.ndarray) -> np.ndarray:
+        idx = [where.get(h) for h in _digest(split_to_flat(z3, sv))]
+        if any(i is None for i in idx):
+            raise OutputError(f"{r['planner']} (point {r['point']}): an episode of the "
+                              "recorded splitting run has no row (the rows were changed "
+                              "after the run)")
+        return marg[np.asarray(idx, int)]
+
+    return splitting(scores, (int(steps), int(dk)), score.oriented_threshold,
+                     splitting_options(opts, int(manifest["master_seed"]), int(r["point"])))
+
+
+def prefix_check(df: pd.DataFrame, r: dict) -> tuple[int, int]:
+    """(clones, clones whose stored running margin differs from their parent's up to their
+    branch step) among the splitting rows of ``r``'s (point, planner)."""
+    g = df[(df["point"] == r["point"]) & (df["planner"] == r["planner"])]
+    g = g[g["stage"] == "splitting"] if "stage" in g else g.iloc[0:0]
+    if not len(g):
+        return 0, 0
+    at = {(int(a), int(b)): np.asarray(v, np.float64) for a, b, v in
+          zip(g["split_replicate"], g["split_episode"], g["split_score"], strict=True)}
+    n = bad = 0
+    for a, p, b, v in zip(g["split_replicate"], g["split_parent"], g["split_branch_step"],
+                          g["split_score"], strict=True):
+        if int(p) < 0:
+            continue
+        n += 1
+        par = at.get((int(a), int(p)))
+        bad += par is None or not np.array_equal(par[:int(b) + 1],
+                                                 np.asarray(v, np.float64)[:int(b) + 1],
+                                                 equal_nan=True)
+    return n, bad
+
+
+class _Pt:
+    """The point of a manifest's result (index and parameters), as a record needs it."""
+
+    def __init__(self, r: dict):
+        self.index, self.params = r["point"], r.get("params", {})
+
+
+def opts_of(manifest: dict) -> EstimateOptions:
+    """The options an estimate output was run with."""
+    o = (manifest.get("estimate") or {}).get("options") or {}
+    return options_from({k: v for k, v in o.items() if v is not None}, {})
+
+
+def splitting_record(res, pt, planner: str, opts: EstimateOptions, score, checked,
+                     undefined: list[str], shape=(0, 0, 0)) -> dict:
+    """The manifest's result of one splitting estimate (``res``: a SplittingResult)."""
+    warns = list(res.warnings)
+    validated = res.validated
+    if checked[1]:
+        validated = False
+        warns.insert(0, f"the running score of {checked[1]} of {checked[0]} clones differs "
+                     "from its parent's before the branch step: the planner or the score "
+                     "depends on later inputs or is not deterministic, so the clones are not "
+                     "draws given their past; use a score of the episode so far and a "
+                     "deterministic planner")
+    if not validated and not any(w.startswith(NOT_VALIDATED) for w in warns):
+        warns.append(f"{NOT_VALIDATED}the interval is not the rule the known-answer ladder "
+                     "validates (docs/design.md §6.7)")
+    reps = res.replicates
+    e = {"p": res.p, "lo": res.lo, "hi": res.hi, "rel_half_width": res.rel_half_width,
+         "n": res.episodes, "n_spent": res.episodes, "failures": res.events,
+         "ess": None, "max_share": None, "k_hat": None,
+         "gain": None, "validated": validated, "warnings": warns,
+         "budget_ended": list(res.diagnostics["budget_ended"])}
+    out = {"point": pt.index, "params": pt.params, "planner": planner, "method": "splitting",
+           "reached": bool(res.reached and res.rel_half_width <= opts.rel_error),
+           "event": opts.event, "score": score.to_dict() if score is not None else None,
+           "estimate": e,
+           "splitting": {"replicates": [x.to_dict() for x in reps],
+                         "diagnostics": res.diagnostics, "clones_checked": checked[0],
+                         "clones_prefix_differs": checked[1], "shape": list(shape),
+                         "options": {"n": opts.population, "k": opts.kill,
+                                     "replicates": opts.replicates}},
+           "proposal": None, "episodes": res.episodes, "adaptation_episodes": 0,
+           "adaptation_levels": max((x.iterations for x in reps), default=0),
+           "ce_warnings": undefined,
+           **_vs_plain_mc(res.p, res.rel_half_width, res.episodes)}
+    if res.p > 0 and _finite(res.rel_half_width) and res.rel_half_width > 0:
+        e["gain"] = plain_mc_episodes(res.p, res.rel_half_width) / max(res.episodes, 1)
+    return out
+
+
+# --method auto picks splitting only where even a score as poor as the ladder's worst (the
+# level itself, which ignores the time left: 7x less gain than the ideal score at 1e-5)
+# would still beat plain MC: its ideal variance must be this many times below plain MC's
+AUTO_MARGIN = 10.0
+
+
+def auto_choice(events: int, n: int, opts: EstimateOptions) -> tuple[str, str]:
+    """``--method auto``'s choice after a plain pilot of n episodes with ``events`` events.
+
+    At the pilot's p, plain MC's relative variance over the budget B is (1 - p) / (p B);
+    splitting's, with the ideal score, about L (1 + k L / kappa) / B, L = ln(1 / p), k =
+    kill, kappa = -ln(1 - k) (relative variance L / N a replicate of L / kappa iterations
+    of k N clones each after its N first draws, docs/design.md §6.7). Splitting when the
+    pilot saw no event (the event is rare), or when plain MC's variance is at least
+    AUTO_MARGIN times splitting's ideal one and the rest of the budget holds every
+    replicate's first draws; plain MC otherwise, so that an estimate is never less precise
+    than plain MC from the same episodes. Returns (method, the reason in one line)."""
+    room = opts.budget - n >= opts.population * opts.replicates
+    if not events:
+        if room:
+            return "splitting", (f"auto: splitting, the pilot saw no event in {n} episodes "
+                                 "(the event is rare)")
+        return "plain", (f"auto: plain MC, the pilot saw no event in {n} episodes, but the "
+                         f"rest of the budget ({opts.budget - n}) cannot hold splitting's "
+                         f"{opts.replicates} x {opts.population} first draws")
+    p = events / n
+    big = math.log(1 / p) if p < 1 else 0.0
+    kappa = -math.log1p(-opts.kill)
+    ratio = ((1 - p) / p) / (big * (1 + opts.kill * big / kappa)) if big > 0 else 0.0
+    if ratio >= AUTO_MARGIN and room:
+        return "splitting", (f"auto: splitting, the pilot saw {events} events in {n} episodes "
+                             f"(p about {p:.3g}): plain MC's variance would be {ratio:.0f}x "
+                             "splitting's at its best")
+    return "plain", (f"auto: plain MC, the pilot saw {events} events in {n} episodes (p about "
+                     f"{p:.3g}): splitting could at best be {ratio:.1f}x more precise, less "
+                     f"than the {AUTO_MARGIN:g}x it needs" if room or ratio < AUTO_MARGIN else
+                     f"auto: plain MC, the rest of the budget ({opts.budget - n}) cannot hold "
+                     f"splitting's {opts.replicates} x {opts.population} first draws")
+
+
+def _auto_one(run: _Run, pt, planner: str, score, event, dist, lay,
+              opts: EstimateOptions, seed: int) -> dict:
+    """``--method auto`` for one (point, planner): a plain pilot of ``batch`` episodes (the
+    first estimation draws, the same for every planner) decides (:func:`auto_choice`).
+    Plain MC continues with fresh batches up to the size the pilot projects for
+    ``rel_error`` (at most the budget) and estimates from every one of them, the pilot's
+    included, so it is exactly plain MC from the episodes it used; splitting gets the rest
+    of the budget (the pilot's episodes counted in the episodes used)."""
+    from mcjax.rare import MixtureProposal, summarise
+
+    nominal = MixtureProposal.nominal(lay.d)
+    key = _key(seed, pt.index, 1_000_003)
+    ev = _ClosedLoop(run, pt, planner, "estimate", score, event, dist, ESTIMATE_BASE)
+    b = opts.batch
+    lws, fails = [], []
+
+    def draw() -> None:
+        z, lw = nominal.sample(_jax_fold(key, len(lws)), b)
+        lws.append(np.asarray(lw))
+        fails.append(ev(np.asarray(z), np.asarray(lw)))
+
+    draw()
+    method, reason = auto_choice(int(np.sum(fails[0])), b, opts)
+    if method == "splitting":
+        rest = replace(opts, budget=opts.budget - b)
+        r = _splitting_one(run, pt, planner, score, event, dist, lay, rest, seed)
+        return {**r, "auto_reason": reason, "episodes": r["episodes"] + b,
+                **_vs_plain_mc(r["estimate"]["p"], r["estimate"]["rel_half_width"],
+                               r["episodes"] + b)}
+    # the size is fixed by the pilot (1.2 times what its p projects, at most the budget),
+    # never by the running estimate, whose stopping would bias the interval
+    p = float(np.mean(fails[0]))
+    want = math.ceil(1.2 * plain_mc_episodes(p, opts.rel_error) / b) * b
+    while len(lws) * b < min(opts.budget // b * b, max(b, want)):
+        draw()
+    est = summarise(np.concatenate(lws), np.concatenate(fails), 0.5, max_weight=1.0)
+    e = est.to_dict()
+    run.progress.shrink(opts.budget - est.n)
+    return {"point": pt.index, "params": pt.params, "planner": planner, "method": "plain",
+            "auto_reason": reason,
+            "reached": bool(est.rel_half_width <= opts.rel_error),
+            "event": opts.event, "score": score.to_dict(), "estimate": e,
+            "proposal": nominal.to_dict(), "episodes": est.n, "adaptation_episodes": 0,
+            "adaptation_levels": 0, "ce_warnings": [],
+            **_vs_plain_mc(est.p, est.rel_half_width, est.n)}
+
+
+def _jax_fold(key, i: int):
+    import jax
+
+    return jax.random.fold_in(key, i)
+
+
 def subset_from_rows(manifest: dict, df: pd.DataFrame, r: dict) -> dict[str, Any]:
     """Recompute a subset-simulation result ``r`` (of the manifest) from the stored rows:
     every replicate is replayed with the rows' margins in place of the episodes (the draws
@@ -827,6 +1182,7 @@ def summaries(results: list[dict]) -> list[dict[str, Any]]:
             "plain_mc_episodes": r["plain_mc_episodes"],
             "episode_ratio_vs_mc": r["episode_ratio_vs_mc"],
             "method": r.get("method", "design"),
+            "method_reason": r.get("auto_reason"),
             "rel_error": e["rel_half_width"] if e["p"] and _finite(e["rel_half_width"])
             else None,
             "reached": bool(r.get("reached", False)),
@@ -841,6 +1197,167 @@ def estimate_rows(df: pd.DataFrame) -> pd.DataFrame:
     return df[df["stage"] == "estimate"] if "stage" in df else df.iloc[0:0]
 
 
+# ------------------------------------------------------------------ the methods
+
+
+@dataclass
+class PointRun:
+    """What a method gets for one sweep point: the episodes' store (``evaluator``: the
+    closed loop of a planner and stage, which numbers, digests, writes and resumes the rows;
+    a method calls it and never sees them), the event and its score, the point's input
+    layout, and ``record`` for each (point, planner) result it finishes."""
+
+    run: _Run
+    pt: Any
+    score: Any
+    event: Any
+    dist: Any
+    lay: Any
+    planners: tuple[str, ...]
+    seed: int
+    manifest: dict
+    results: list
+
+    def evaluator(self, planner: str, stage: str, first_episode: int) -> _ClosedLoop:
+        return _ClosedLoop(self.run, self.pt, planner, stage, self.score, self.event,
+                           self.dist, first_episode)
+
+    def record(self, result: dict) -> None:
+        """One finished result: into the manifest (written at once) and one line."""
+        self.results.append(result)
+        self.run.out.write_manifest(self.manifest)
+        self.run.say(_line(result))
+
+
+@dataclass(frozen=True)
+class Method:
+    """An estimation method: frozen options and ``run(point)``, which records one result
+    per planner of the point, every result of the same shape (the manifest's
+    ``estimate.results``: p, its interval and relative half-width, the episodes used, the
+    events seen, the method, its diagnostics and warnings, and whether it reached its
+    target or the budget ended it). A new method is a subclass and a line of
+    :data:`METHOD_TYPES`."""
+
+    options: EstimateOptions
+
+    def run(self, point: PointRun) -> None:  # pragma: no cover - the interface
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class Auto(Method):
+    """A plain pilot decides between plain MC and splitting (:func:`auto_choice`)."""
+
+    def run(self, point: PointRun) -> None:
+        for planner in point.planners:
+            point.record(_auto_one(point.run, point.pt, planner, point.score, point.event,
+                                   point.dist, point.lay, self.options, point.seed))
+
+
+@dataclass(frozen=True)
+class Splitting(Method):
+    """Adaptive multilevel splitting along the episode's time (docs/design.md §6.7)."""
+
+    def run(self, point: PointRun) -> None:
+        for planner in point.planners:
+            point.record(_splitting_one(point.run, point.pt, planner, point.score,
+                                        point.event, point.dist, point.lay, self.options,
+                                        point.seed))
+
+
+@dataclass(frozen=True)
+class Subset(Method):
+    """Subset simulation, no weights, independent replicates (docs/design.md §6.6)."""
+
+    def run(self, point: PointRun) -> None:
+        for planner in point.planners:
+            point.record(_subset_one(point.run, point.pt, planner, point.score, point.event,
+                                     point.dist, point.lay.d, self.options, point.seed))
+
+
+@dataclass(frozen=True)
+class ImportanceSampling(Method):
+    """A proposal adapted per planner (design points, improved or plain CE, the axis
+    mixture, or subset simulation's levels), the planners' proposals mixed into one (common
+    random numbers), then fresh weighted batches per planner until ``rel_error`` or the
+    budget (docs/design.md §6.3-6.4)."""
+
+    def run(self, point: PointRun) -> None:
+        from mcjax.rare import (
+            CEConfig,
+            Limits,
+            MixtureProposal,
+            cross_entropy,
+            run_until,
+            time_block_basis,
+        )
+        from mcjax.rare.axes import axis_mixture
+        from mcjax.rare.design import design_point
+        from mcjax.rare.proposal import combine
+        from mcjax.rare.subset import subset_proposal
+
+        opts, pt, score, run = self.options, point.pt, point.score, point.run
+        ce_cfg = CEConfig(n_per_level=opts.per_level, alpha=opts.alpha,
+                          method=opts.method if opts.method in ("ce", "ice") else "ce",
+                          max_levels=adaptation_levels(opts))
+        basis = time_block_basis(point.lay.sv_index(), opts.block_steps, point.lay.d)
+        adapted = {}
+        for j, planner in enumerate(point.planners):
+            ev = point.evaluator(planner, "adapt", 0)
+            adapt = {"design": design_point, "subset-is": subset_proposal,
+                     "axes": axis_mixture}.get(opts.method, cross_entropy)
+            # subset simulation's levels: rows at their level, not at their call
+            guide = _SubsetLevels(ev, score.oriented_threshold) \
+                if opts.method == "subset-is" else ev
+            ce = adapt(_key(point.seed, pt.index, j), guide, basis,
+                       score.oriented_threshold, ce_cfg)
+            if ev.undefined_warning():
+                ce = replace(ce, warnings=(*ev.undefined_warning(), *ce.warnings),
+                             reached=tuple(False for _ in ce.reached))
+            adapted[planner] = (ce, ev.evaluated)
+            point.manifest["estimate"]["adaptation"].append(
+                {"point": pt.index, "planner": planner, **ce.to_dict()})
+            run.out.write_manifest(point.manifest)
+            run.say(f"point {pt.index} {planner}: adapted in {len(ce.history)} levels, "
+                    f"{ev.evaluated} episodes" + "".join(f"; {w}" for w in ce.warnings))
+        props = [adapted[p][0].proposal for p in point.planners]
+        final = props[0] if len(props) == 1 else combine(
+            props, [1.0 / len(props)] * len(props), opts.alpha)
+        if not final.thetas:
+            final = MixtureProposal.nominal(basis)
+        for planner in point.planners:
+            ce, used = adapted[planner]
+            ev = point.evaluator(planner, "estimate", ESTIMATE_BASE)
+            left = estimation_budget(opts, used)
+            est = run_until(_key(point.seed, pt.index, 1_000_003), final, ev, 0.5,
+                            rel_error=opts.rel_error, budget=left, batch=opts.batch)
+            total = used + ev.evaluated
+            run.progress.shrink(opts.budget - total)
+            point.record({
+                "point": pt.index, "params": pt.params, "planner": planner,
+                "method": opts.method,
+                # run_until's target: the relative half-width with enough events seen
+                "reached": bool(est.rel_half_width <= opts.rel_error
+                                and est.failures >= Limits().min_failures),
+                "event": opts.event, "score": score.to_dict(), "estimate": est.to_dict(),
+                "proposal": final.to_dict(), "episodes": total,
+                "adaptation_episodes": used, "adaptation_levels": len(ce.history),
+                "ce_warnings": list(ce.warnings),
+                **_vs_plain_mc(est.p, est.rel_half_width, total)})
+
+
+# --method -> its type; the importance-sampling adaptations share one
+METHOD_TYPES: dict[str, type[Method]] = {
+    "auto": Auto, "splitting": Splitting, "subset": Subset,
+    **dict.fromkeys(("design", "ice", "ce", "axes", "subset-is"), ImportanceSampling)}
+assert set(METHOD_TYPES) == set(METHODS)
+
+
+def method_of(opts: EstimateOptions) -> Method:
+    """The method object of an estimate's options."""
+    return METHOD_TYPES[opts.method](opts)
+
+
 def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
                  executor: str = "process", workers: int | None = None,
                  scheduler: str | None = None, dask_local: int | None = None,
@@ -851,19 +1368,7 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
     on stderr (episodes against the budgets, an ETA; none with ``quiet``)."""
     from mcjax.distribution import load_distribution
     from mcjax.executors import make_executor
-    from mcjax.rare import (
-        CEConfig,
-        Limits,
-        MixtureProposal,
-        cross_entropy,
-        run_until,
-        time_block_basis,
-    )
-    from mcjax.rare.axes import axis_mixture
-    from mcjax.rare.design import design_point
     from mcjax.rare.event import parse_event
-    from mcjax.rare.proposal import combine
-    from mcjax.rare.subset import subset_proposal
     from mcjax.traffic.phase import TrafficSpec, input_layout
 
     # step 1: check everything, touch nothing
@@ -890,12 +1395,6 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
         planners=tuple((config_hash(first.config), to_dict(first.config), p,
                         first.config.scenario.n_svs) for p in sweep.planners),
         modules=sweep.modules, import_paths=sweep.import_paths, user_metrics=sweep.metrics)
-    alpha = opts.alpha
-    levels = adaptation_levels(opts)
-    ce_cfg = CEConfig(n_per_level=opts.per_level, alpha=alpha,
-                      method=opts.method if opts.method in ("ce", "ice") else "ce",
-                      max_levels=levels)
-
     out.open()
     ex = None
     manifest: dict = {}
@@ -916,64 +1415,12 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
         bar = _Progress(opts.budget * len(points) * len(sweep.planners), progress and not quiet)
         run = _Run(sweep, out, ex, existing, meta, quiet, bar)
         t0 = time.perf_counter()
+        method = method_of(opts)
         for pt in points:
             cfg = pt.config
-            dist = load_distribution(cfg.distribution)
             lay = input_layout(TrafficSpec.from_config(cfg, policies_of(sweep.planners)))
-            if opts.method == "subset":
-                for planner in sweep.planners:
-                    results.append(_subset_one(run, pt, planner, score, event, dist, lay.d,
-                                               opts, sweep.seed))
-                    out.write_manifest(manifest)
-                    run.say(_line(results[-1]))
-                continue
-            basis = time_block_basis(lay.sv_index(), opts.block_steps, lay.d)
-            adapted = {}
-            for j, planner in enumerate(sweep.planners):
-                ev = _ClosedLoop(run, pt, planner, "adapt", score, event, dist, 0)
-                adapt = {"design": design_point, "subset-is": subset_proposal,
-                         "axes": axis_mixture}.get(opts.method, cross_entropy)
-                # subset simulation's levels: rows at their level, not at their call
-                guide = _SubsetLevels(ev, score.oriented_threshold) \
-                    if opts.method == "subset-is" else ev
-                ce = adapt(_key(sweep.seed, pt.index, j), guide, basis,
-                           score.oriented_threshold, ce_cfg)
-                if ev.undefined_warning():
-                    ce = replace(ce, warnings=(*ev.undefined_warning(), *ce.warnings),
-                                 reached=tuple(False for _ in ce.reached))
-                adapted[planner] = (ce, ev.evaluated)
-                manifest["estimate"]["adaptation"].append(
-                    {"point": pt.index, "planner": planner, **ce.to_dict()})
-                out.write_manifest(manifest)
-                run.say(f"point {pt.index} {planner}: adapted in {len(ce.history)} levels, "
-                        f"{ev.evaluated} episodes" + "".join(f"; {w}" for w in ce.warnings))
-            props = [adapted[p][0].proposal for p in sweep.planners]
-            final = props[0] if len(props) == 1 else combine(
-                props, [1.0 / len(props)] * len(props), alpha)
-            if not final.thetas:
-                final = MixtureProposal.nominal(basis)
-            for planner in sweep.planners:
-                ce, used = adapted[planner]
-                ev = _ClosedLoop(run, pt, planner, "estimate", score, event, dist, ESTIMATE_BASE)
-                left = estimation_budget(opts, used)
-                est = run_until(_key(sweep.seed, pt.index, 1_000_003), final, ev, 0.5,
-                                rel_error=opts.rel_error, budget=left, batch=opts.batch)
-                e = est.to_dict()
-                total = used + ev.evaluated
-                run.progress.shrink(opts.budget - total)
-                results.append({
-                    "point": pt.index, "params": pt.params, "planner": planner,
-                    "method": opts.method,
-                    # run_until's target: the relative half-width with enough events seen
-                    "reached": bool(est.rel_half_width <= opts.rel_error
-                                    and est.failures >= Limits().min_failures),
-                    "event": opts.event, "score": score.to_dict(), "estimate": e,
-                    "proposal": final.to_dict(), "episodes": total,
-                    "adaptation_episodes": used, "adaptation_levels": len(ce.history),
-                    "ce_warnings": list(ce.warnings),
-                    **_vs_plain_mc(est.p, est.rel_half_width, total)})
-                out.write_manifest(manifest)
-                run.say(_line(results[-1]))
+            method.run(PointRun(run, pt, score, event, load_distribution(cfg.distribution),
+                                lay, sweep.planners, sweep.seed, manifest, results))
         wall = time.perf_counter() - t0
         df = out.compact(meta, run.requested)
         missing = run.requested - set(zip(df["point"].astype(int), df["planner"].astype(str),
@@ -1050,6 +1497,14 @@ def report_lines(manifest: dict, df: pd.DataFrame) -> list[str]:
     if not rows.empty:
         event = parse_event(opts.get("event", ""), rows.columns)
     for r in est.get("results", []):
+        if r.get("method") == "splitting":
+            x = replay_splitting(manifest, df, r)
+            rec = splitting_record(x, _Pt(r), r["planner"], opts_of(manifest), None,
+                                   prefix_check(df, r), r.get("ce_warnings", []))
+            lines.append(_report_row(r, x.p, x.lo, x.hi, x.rel_half_width, x.events,
+                                     x.episodes, math.nan, "– (no weights) | –",
+                                     warnings_of(rec, rec["estimate"]["warnings"])))
+            continue
         if r.get("method") == "subset":
             s = subset_from_rows(manifest, df, r)
             lines.append(_report_row(r, s["p"], s["lo"], s["hi"], s["rel_half_width"],
@@ -1077,5 +1532,6 @@ def _report_row(r: dict, p: float, lo: float, hi: float, rel: float, failures: i
     """One row of :func:`report_lines`; ``weights``: its max-share and k-hat cells."""
     mc = plain_mc_episodes(p, rel)
     return (f"| {r['point']} | {r['planner']} | {p:.3g} [{lo:.3g}, {hi:.3g}] | "
-            f"{100 * rel:.0f} % | {failures} | {episodes} | {ess:.0f} | {weights} | {mc:.3g} | "
+            f"{100 * rel:.0f} % | {failures} | {episodes} | "
+            f"{f'{ess:.0f}' if math.isfinite(ess) else '–'} | {weights} | {mc:.3g} | "
             f"{'yes' if not warn else 'no: ' + warn[0]} |")

@@ -191,7 +191,7 @@ def _run_task(task: Task) -> TaskResult:
     timer = None
     try:
         from mcjax.episode import EpisodeTimeout, run_episode
-        from mcjax.metrics import MetricError
+        from mcjax.metrics import MetricError, prefix_metrics
 
         cfg = _config(task.cfg_key, task.cfg)
         try:
@@ -214,7 +214,8 @@ def _run_task(task: Task) -> TaskResult:
         row = {"point": task.point, "planner": task.planner, "episode": task.episode,
                "failed": False, "error": "", "init_draws": int(tr.init_draws)}
         row.update(res.metrics)
-        return TaskResult.of(task, row=row, trace=res.trace)
+        running = prefix_metrics(res.log, cfg, task.metrics) if task.running else None
+        return TaskResult.of(task, row=row, trace=res.trace, running=running)
     except EpisodeTimeout as e:
         return TaskResult.of(task, row=failure_row(task, f"episode_timeout: {e}"))
     except MetricError as e:  # a broken row contract: the run stops, nothing is mixed

@@ -92,7 +92,11 @@ BOOKKEEPING_COLUMNS = ("failed", "error", "init_draws")
 # the columns an estimate adds to each row (mcjax.estimation: its stage and level, the
 # importance weight and the digest of the episode's inputs); reserved in a plain run too,
 # where a column of that name would make the rows look weighted
-WEIGHT_COLUMNS = ("log_weight", "stage", "level", "z_sha")
+# and splitting's genealogy: an episode's replicate, its number there, its parent's, the
+# step it branched off after, the first draw it descends from, its running score f[K]
+WEIGHT_COLUMNS = ("log_weight", "stage", "level", "z_sha", "split_replicate",
+                  "split_episode", "split_parent", "split_branch_step", "split_root",
+                  "split_score")
 
 MetricFn = Callable[["EpisodeLog", Config], Any]
 _REGISTRY: dict[str, MetricFn] = {}
@@ -356,6 +360,24 @@ def min_d_lane2(log: EpisodeLog, cfg: Config) -> np.ndarray:
     return _masked_min(g["gap"], np.broadcast_to(g["in_lane2"][:, None], g["gap"].shape))
 
 
+@register_metric("min_dpred")
+def min_dpred(log: EpisodeLog, cfg: Config) -> np.ndarray:
+    """The anticipated bumper gap per SV, f[S]: over the steps ``min_d`` counts, the minimum
+    of gap - tau max(0, closing speed), tau = ``metrics.anticipation_s`` and the closing
+    speed -d|dx|/dt = -sign(dx) (v_EV cos(phi) - v_SV); never above ``min_d``. A gap that is
+    about to shrink counts before it has: the running score that lets splitting branch off
+    before the closest approach (docs/design.md §6.7)."""
+    g = log.geometry(cfg)
+    dx = log.ev[:, 0][:, None] - log.sv_x
+    closing = -np.sign(dx) * ((log.ev[:, 3] * np.cos(log.ev[:, 2]))[:, None] - log.sv_v)
+    pred = g["gap"] - cfg.metrics.anticipation_s * np.maximum(closing, 0.0)
+    if cfg.metrics.gap == "lane2":
+        mask = np.broadcast_to(g["in_lane2"][:, None], g["gap"].shape)
+    else:
+        mask = g["lat_overlap"]
+    return _masked_min(pred, mask)
+
+
 @register_metric("min_box")
 def min_box(log: EpisodeLog, cfg: Config) -> np.ndarray:
     return log.geometry(cfg)["box"].min(axis=0)
@@ -607,3 +629,18 @@ def compute_metrics(log: EpisodeLog, cfg: Config, names: tuple[str, ...] | None 
             owner[col] = name
         out.update(cols if name in BUILTIN else _checked(name, cols))
     return out
+
+
+def prefix_log(log: EpisodeLog, j: int) -> EpisodeLog:
+    """The log of the episode's first j steps: states 0..j, planner calls 0..j-1."""
+    return EpisodeLog(log.dt, log.ev[:j + 1], log.sv_x[:j + 1], log.sv_v[:j + 1],
+                      log.sv_y[:j + 1], {c: v[:j] for c, v in log.step.items()})
+
+
+def prefix_metrics(log: EpisodeLog, cfg: Config, names: tuple[str, ...] | None = None
+                   ) -> list[dict[str, Any]]:
+    """:func:`compute_metrics` of every prefix of the episode, k = 0..K-1 the log up to state
+    k + 1 (the state the inputs of steps 0..k have reached): the running score of splitting
+    along time (docs/design.md §6.7); the last is the whole episode's."""
+    k_steps = len(log.ev) - 1
+    return [compute_metrics(prefix_log(log, k + 1), cfg, names) for k in range(k_steps)]

@@ -363,6 +363,46 @@ def _subset_figure(manifest: dict, df: pd.DataFrame, path: str | Path) -> None:
     save_figure(fig, path)
 
 
+def _splitting_figure(manifest: dict, df: pd.DataFrame, path: str | Path) -> None:
+    """A splitting estimate's picture: every replicate's levels by iteration against the
+    threshold (the score's units), where the clones branched off their parents (the
+    critical moments), and the running score of the episodes that ended in the event."""
+    est = manifest.get("estimate") or {}
+    score = est.get("score") or {}
+    sign = 1.0 if score.get("direction") == "above" else -1.0
+    thr = float(score.get("threshold", 0.0))
+    fig = new_figure(figsize=(15, 4.2))
+    ax1, ax2, ax3 = fig.subplots(1, 3)
+    for r in est.get("results", []):
+        for i, x in enumerate((r.get("splitting") or {}).get("replicates", [])):
+            lv = [sign * v for v in x["levels"] if v is not None and np.isfinite(v)]
+            ax1.plot(np.arange(1, len(lv) + 1), lv, lw=1, color=f"C{i % 10}",
+                     label=f"point {r['point']} {r['planner']}" if i == 0 else None)
+    ax1.axhline(thr, color="k", lw=1, ls="--", label="threshold")
+    ax1.set(xlabel="iteration", ylabel=f"{score.get('score', 'score')}: level",
+            title="splitting: each replicate's levels")
+    ax1.legend(fontsize=7)
+    rows = df[df["stage"] == "splitting"] if "stage" in df else df.iloc[0:0]
+    if len(rows) and "split_branch_step" in rows:
+        b = rows["split_branch_step"].to_numpy(int)
+        b = b[b >= 0]
+        if len(b):
+            ax2.hist(b, bins=np.arange(b.max() + 2) - 0.5, color="C0")
+    ax2.set(xlabel="branch step k (a clone keeps the inputs of steps 0..k)",
+            ylabel="clones", title="where the clones branched off")
+    if len(rows) and "split_score" in rows:
+        s = np.stack([np.asarray(v, float) for v in rows["split_score"]])
+        hit = s[:, -1] >= sign * thr  # the oriented threshold
+        for j in np.flatnonzero(hit)[:200]:
+            ax3.plot(np.arange(s.shape[1] - 1), sign * s[j, :-1], lw=0.6, color="C3",
+                     alpha=0.3)
+        ax3.axhline(thr, color="k", lw=1, ls="--")
+        ax3.set_title(f"running score of the event's episodes ({int(hit.sum())})")
+    ax3.set(xlabel="step k", ylabel=f"{score.get('score', 'score')} up to step k")
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
 def estimate_figure(manifest: dict, df: pd.DataFrame, path: str | Path) -> None:
     """An estimate's picture: the adaptation levels (the score's quantiles per level against
     its threshold), the final proposal's mean shift of each SV's inputs over time, and the
@@ -374,6 +414,9 @@ def estimate_figure(manifest: dict, df: pd.DataFrame, path: str | Path) -> None:
     est = manifest.get("estimate") or {}
     if any(r.get("method") == "subset" for r in est.get("results", [])):
         _subset_figure(manifest, df, path)
+        return
+    if any(r.get("method") == "splitting" for r in est.get("results", [])):
+        _splitting_figure(manifest, df, path)
         return
     score = est.get("score") or {}
     sign = -1.0 if score.get("direction") == "below" else 1.0

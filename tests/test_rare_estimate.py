@@ -151,7 +151,9 @@ def test_a_score_expression_skips_undefined_values():
     ({}, {}, "--event: required"),
     ({"event": "x", "rel_error": 1.5}, {}, "estimate.rel_error = 1.5: must be in (0, 1)"),
     ({"event": "x", "bugdet": 10}, {}, "estimate.bugdet: unknown option"),
-    ({"event": "x"}, {"budget": 10}, "estimate.budget = 10: must be >= per_level + batch"),
+    ({"event": "x", "method": "ice"}, {"budget": 10},
+     "estimate.budget = 10: must be >= per_level + batch"),
+    ({"event": "x"}, {"budget": 10}, "estimate.budget = 10: must be >= batch = 500"),
     ({"event": "x", "alpha": "0.1"}, {}, "estimate.alpha = '0.1': must be a number"),
     ({"event": "x", "method": "mc"}, {}, "estimate.method = 'mc'"),
 ])
@@ -177,6 +179,7 @@ seed = 3
 "scenario.steps" = 12
 [estimate]
 event = "min_d_sv0 < 4.37"
+method = "design"
 per_level = 50
 batch = 50
 budget = 250

@@ -89,6 +89,7 @@ seed = 3
 "scenario.steps" = 5
 [estimate]
 event = "min_d_sv0 < 1.0"
+method = "design"
 per_level = 50
 batch = 200
 budget = 300
@@ -168,7 +169,8 @@ def test_the_adaptation_leaves_a_batch_and_half_the_budget(method, budget, per_l
 def test_subset_is_refuses_a_budget_that_cannot_hold_a_level_and_a_batch():
     from mcjax.estimation import EstimateError, options_from
 
-    with pytest.raises(EstimateError, match="estimate.budget = 240: must be >= 245"):
+    with pytest.raises(EstimateError, match="estimate.budget = 240: must be >= 245 with "
+                       "method subset-is"):
         options_from({"event": "a < 1", "method": "subset-is", "budget": 240,
                       "per_level": 50, "batch": 150}, {})
 
@@ -397,7 +399,7 @@ def test_the_python_api_checks_like_the_command_line_and_writes_nothing(tmp_path
 
     data = {"planners": ["dmpc"], "episodes": 1, "base": {"scenario.steps": 5}}
     for kw, needle in [({"bugdet": 10}, "estimate.bugdet: unknown option"),
-                       ({"budget": 10}, "estimate.budget = 10: must be >= per_level + batch"),
+                       ({"budget": 10}, "estimate.budget = 10: must be >= batch = 500"),
                        ({"rel_error": 2.0}, "estimate.rel_error = 2.0: must be in (0, 1)")]:
         with pytest.raises(ConfigError, match=re.escape(needle)):
             mcjax.estimate(data, tmp_path / "o", event="min_d_sv0 < 1", **kw)
@@ -424,3 +426,54 @@ def test_the_python_api_returns_the_command_lines_result_and_rows(undefined_run,
     assert rows.equals(load(tmp_path / "o")) and len(rows) == got["episodes"]
     err = capfd.readouterr().err
     assert "300/300" in err and "episode" in err
+
+
+# ------------------------------------------------------------------ --method auto
+
+
+def test_auto_chooses_splitting_only_where_it_beats_plain_mc_by_the_margin():
+    """By hand: plain MC's relative variance (1 - p) / (p B) against splitting's ideal
+    L (1 + 0.1 L / kappa) / B, L = ln(1 / p), kappa = -ln(0.9) (the default kill 0.1)."""
+    from mcjax.estimation import AUTO_MARGIN, auto_choice, options_from
+
+    o = options_from({"event": "a < 1"}, {})            # budget 20,000, 8 x 100 first draws
+
+    def ratio(p):
+        big = math.log(1 / p)
+        return ((1 - p) / p) / (big * (1 + 0.1 * big / -math.log(0.9)))
+
+    assert AUTO_MARGIN == 10.0
+    # p = 0.015 (DMPC's collisions): ratio 3.1, plain MC; 3e-3: 8.8, plain; 1e-3: 19
+    for events, n, want in ((15, 1000, "plain"), (3, 1000, "plain"), (1, 1000, "splitting"),
+                            (0, 500, "splitting")):
+        method, why = auto_choice(events, n, o)
+        assert method == want, (events, n, why)
+        if events:
+            assert (ratio(events / n) >= AUTO_MARGIN) == (want == "splitting")
+    assert ratio(3e-3) < AUTO_MARGIN < ratio(1e-3)
+    # no room for splitting's first draws: plain MC, and the reason says why
+    small = options_from({"event": "a < 1", "budget": 1000, "batch": 500}, {})
+    method, why = auto_choice(0, 500, small)
+    assert method == "plain" and "cannot hold" in why
+
+
+def test_auto_stays_plain_mc_when_the_event_is_not_rare(tmp_path):
+    """12 steps, min_d_sv0 < 4.37 (about one plain episode in five): a pilot of 50 chooses
+    plain MC, and the estimate is plain MC from every episode it ran: p = events / episodes
+    counted from the rows, with the pilot's reason in --json."""
+    from mcjax.io import load
+
+    sw = tmp_path / "auto.toml"
+    sw.write_text(UNDEFINED.replace('"scenario.steps" = 5', '"scenario.steps" = 12')
+                  .replace('method = "design"\n', "")
+                  .replace("min_d_sv0 < 1.0", "min_d_sv0 < 4.37")
+                  .replace("batch = 200", "batch = 50"))
+    r = _cli("estimate", sw, "--out", tmp_path / "o", "--executor", "serial", "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    obj = json.loads(next(x for x in r.stdout.splitlines() if x.startswith("{")))
+    assert obj["method"] == "plain" and obj["method_reason"].startswith("auto: plain MC")
+    df = load(tmp_path / "o")
+    k = int((df.min_d_sv0 < 4.37).sum())
+    assert (np.exp(df.log_weight) == 1.0).all() and len(df) == obj["episodes"] <= 300
+    assert obj["p_hat"] == pytest.approx(k / len(df), rel=1e-12) and obj["failures"] == k
+    assert 0 <= obj["ci_low"] < obj["p_hat"] < obj["ci_high"] <= 1

@@ -301,3 +301,14 @@ def test_scores_of_the_wrong_shape_are_refused():
     with pytest.raises(ValueError, match=r"shape \(n, T\)"):
         splitting(lambda z: np.zeros(len(z)), (5, 1), 1.0,
                   SplittingOptions(n=10, replicates=1, budget=100))
+
+
+@pytest.mark.slow
+def test_shipped_rule_covers_on_the_ladder(lad):
+    # 300 estimates by the defaults at p = 1e-3: the coverage's binomial s.e. is 1.26 %, so
+    # the tolerance is 3 s.e. around 95 %; the bias within 3 s.e. of the mean
+    (row,) = lad.ladder(300, "committor", targets=(1e-3,), seed=9)
+    se = math.sqrt(0.95 * 0.05 / row["repeats"])
+    assert abs(row["coverage"] - 0.95) < 3 * se
+    assert abs(row["bias_se"]) < 3
+    assert row["reached"] == 1.0

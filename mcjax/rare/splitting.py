@@ -43,10 +43,15 @@ from typing import Any
 import numpy as np
 
 __all__ = ["SplittingOptions", "Replicate", "SplittingResult", "splitting",
-           "combine_replicates", "MIN_REPLICATES"]
+           "combine_replicates", "result_of", "MIN_REPLICATES", "MIN_ROOTS"]
 
 # the fewest replicates whose Student-t interval the ladder validates
 MIN_REPLICATES = 4
+# the fewest distinct first draws, on average over the replicates, that their final
+# populations descend from for the interval to be the validated rule: on the ladder the
+# score that knows the time left gives 5-7 of 100 and covers; the one that ignores it
+# gives about 2 (fewer than 3 in 98 % of its estimates) and covers 83-90 % at 1e-5
+MIN_ROOTS = 3.0
 
 Scores = Callable[[np.ndarray], np.ndarray]
 
@@ -320,10 +325,12 @@ def splitting(scores: Scores, shape: tuple[int, int], threshold: float,
                              branch=np.concatenate(ln.branch),
                              iteration=np.concatenate(ln.iteration),
                              root=np.concatenate(ln.root), final=ln.slot.copy()))
-    return _result(out, thr)
+    return result_of(out, thr)
 
 
-def _result(reps: list[Replicate], thr: float) -> SplittingResult:
+def result_of(reps: list[Replicate], thr: float) -> SplittingResult:
+    """The result of independent replicates (their p, interval, validity, warnings and
+    diagnostics): what :func:`splitting` returns, for any group of its replicates."""
     p, lo, hi, validated = combine_replicates([x.p for x in reps])
     warns: list[str] = []
     if len(reps) < MIN_REPLICATES:
@@ -346,6 +353,17 @@ def _result(reps: list[Replicate], thr: float) -> SplittingResult:
         warns.append(f"the budget ended replicate{'s' if len(ended) > 1 else ''} "
                      f"{', '.join(map(str, ended))} below the threshold: the interval is not "
                      "validated; raise the budget")
+    if ext and validated:
+        validated = False
+        warns.append(f"{len(ext)} of {len(reps)} replicates went extinct: the interval is not "
+                     "validated; use a finer score or a larger population")
+    roots = float(np.mean([x.roots for x in reps]))
+    if roots < MIN_ROOTS and p > 0:
+        validated = False
+        warns.append(f"the final populations descend from {roots:.1f} first draws on average "
+                     f"(< {MIN_ROOTS:g}): the score passes its levels too late for the clones to "
+                     "vary, and the interval is not validated; use a score that anticipates "
+                     "the event (e.g. min_dpred_sv0 for a gap), or a larger population")
     if p == 0.0:
         validated, hi = False, 1.0
         warns.append("no replicate has an event: p = 0 and the interval's upper end is 1; "
