@@ -69,7 +69,7 @@ ESTIMATE_BASE = 1_000_000_000
 # axis mixture (mcjax.rare.axes), subset simulation's levels (subset-is); and subset
 # simulation (mcjax.rare.subset), which needs no proposal and no weights
 # and adaptive multilevel splitting along the episode's time (mcjax.rare.splitting)
-METHODS = ("design", "ice", "ce", "axes", "subset-is", "subset", "splitting", "auto")
+METHODS = ("auto", "splitting", "design", "ice", "ce", "axes", "subset-is", "subset")
 # subset simulation's level probability: per_level / 10 chains of 10 states per level
 SUBSET_P0 = 0.1
 # subset simulation's diagnostics: below this MCMC acceptance the chains barely move and the

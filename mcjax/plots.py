@@ -456,7 +456,8 @@ def estimate_figure(manifest: dict, df: pd.DataFrame, path: str | Path) -> None:
                 ax2.plot(np.arange(k), shift[:, sv], label=f"point {key} {labels[j]} SV{sv}")
     ax2.axhline(0.0, color="k", lw=0.8)
     ax2.set(xlabel="step k", ylabel="mean of z (nominal 0)", title="proposal: input shifts")
-    ax2.legend(fontsize=7)
+    if ax2.get_legend_handles_labels()[0]:  # plain MC (--method auto) has no shift
+        ax2.legend(fontsize=7)
     rows = estimate_rows(df)
     if len(rows) and est.get("options", {}).get("event") and score:
         from mcjax.rare.event import parse_score
