@@ -75,7 +75,7 @@ rare-estimates: $(STAMP)
 
 # docs/splitting_ladder.md (the known-answer ladder of splitting along time) and
 # docs/splitting_runs.md (DMPC in the loop: its collisions by --method auto, its near misses
-# by splitting with the running gap and with the anticipated gap as the score)
+# by splitting with the running gap, time-scaled, and with the anticipated gap as the score)
 SPLIT := results/splitting
 splitting: $(STAMP)
 	$(BIN)/python analysis/splitting_ladder.py --repeats 200 --out docs/splitting_ladder.md \
@@ -86,8 +86,8 @@ splitting-runs: $(STAMP)
 	$(BIN)/mcjax estimate sweeps/dmpc_collisions.toml --out $(SPLIT)/collisions_auto \
 	  --method auto --overwrite --quiet > /dev/null
 	$(BIN)/mcjax estimate sweeps/rare_near_miss.toml --out $(SPLIT)/near_miss_gap \
-	  --method splitting --population 100 --replicates 4 --budget 8000 --overwrite --quiet \
-	  > /dev/null
+	  --method splitting --population 100 --replicates 4 --budget 8000 --time-scaled \
+	  --overwrite --quiet > /dev/null
 	$(BIN)/mcjax estimate sweeps/rare_near_miss.toml --out $(SPLIT)/near_miss_dpred \
 	  --method splitting --population 100 --replicates 4 --budget 8000 \
 	  --score min_dpred_sv0 --threshold 0.3 --direction below --overwrite --quiet > /dev/null

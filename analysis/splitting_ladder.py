@@ -59,7 +59,10 @@ def committor_score(b: float):
     return scores
 
 
-SCORES = {"committor": (committor_score, 0.0), "level": (lambda b: level_score, None)}
+SCORES = {"committor": (committor_score, 0.0), "level": (lambda b: level_score, None),
+          "level-scaled": (lambda b: level_score, None)}
+# the scores run with the time scaling of mcjax.rare.splitting (mcjax estimate's default)
+SCALED = {"level-scaled"}
 
 
 def exact_p(b: float, a: float = 1.0, c: float = STEP_SD, c0: float | None = None,
@@ -113,23 +116,29 @@ def ladder(repeats: int, score: str = "committor", targets=TARGETS, chunk: int =
         t0 = time.monotonic()
         est, cover, episodes, reached, prefix = [], 0, [], 0, []
         valid, cover_valid = 0, 0
-        for c0 in range(0, repeats, chunk):
-            nc = min(chunk, repeats - c0)
+        step = 1 if score in SCALED else chunk  # a scaled estimate has its own pilot
+        for c0 in range(0, repeats, step):
+            nc = min(step, repeats - c0)
             r = base.replicates
             opts = SplittingOptions(n=base.n, k=base.k, replicates=r * nc,
-                                    budget=base.budget // r * r * nc,
-                                    seed=seed * 1_000_003 + ti * 10_007 + c0)
+                                    budget=base.budget // r * r * nc + base.n,
+                                    seed=seed * 1_000_003 + ti * 10_007 + c0,
+                                    time_scaled=score in SCALED)
             res = splitting(make(b), (STEPS, DIM), b if thr is None else thr, opts)
             reps = res.replicates
             for j in range(nc):
                 group = reps[j * r:(j + 1) * r]
-                one = result_of(list(group), b if thr is None else thr)  # the shipped rule
+                # the shipped rule: splitting's own result for a scaled estimate (its
+                # pilot's), the replicates' combined otherwise
+                one = res if nc == 1 and score in SCALED else result_of(
+                    list(group), b if thr is None else thr)
                 q, lo, hi = one.p, one.lo, one.hi
                 est.append(q)
                 cover += lo <= p <= hi
                 valid += one.validated
                 cover_valid += one.validated and lo <= p <= hi
-                episodes.append(sum(g.episodes for g in group))
+                episodes.append(sum(g.episodes for g in group)
+                                + (res.diagnostics.get("pilot", 0) if nc == 1 else 0))
                 for g in group:
                     prefix.append(g.branch[g.iteration > 0] + 1)
                 reached += all(g.reached for g in group)
@@ -188,7 +197,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=200)
     ap.add_argument("--scores", nargs="+", choices=sorted(SCORES),
-                    default=["committor", "level"])
+                    default=["committor", "level", "level-scaled"])
     ap.add_argument("--targets", nargs="+", type=float, default=list(TARGETS))
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", type=Path, default=None,

@@ -417,6 +417,10 @@ def run_cmd(sweep_path, out_dir, episodes, executor, workers, scheduler, dask_lo
               help="splitting: the least share of the population killed an iteration [0.1].")
 @click.option("--replicates", type=int, default=None,
               help="splitting: independent replicates, which give the interval [8].")
+@click.option("--time-scaled/--no-time-scaled", "time_scaled", default=None,
+              help="splitting: scale the score by how much it still rises from each step on, "
+                   "as a pilot of --population episodes shows; its intervals are marked not "
+                   "validated [off].")
 @click.option("--executor", type=click.Choice(["serial", "process", "dask"]), default="process",
               show_default=True)
 @click.option("--workers", type=click.IntRange(min=1), default=None)
@@ -434,8 +438,8 @@ def run_cmd(sweep_path, out_dir, episodes, executor, workers, scheduler, dask_lo
 @set_option
 def estimate_cmd(sweep_path, out_dir, event, score, threshold, direction, rel_error, budget,
                  per_level, batch, alpha, block_steps, method, population, kill, replicates,
-                 executor, workers, scheduler, dask_local, dask_batch, resume, overwrite,
-                 as_json, quiet, progress, sets):
+                 time_scaled, executor, workers, scheduler, dask_local, dask_batch, resume,
+                 overwrite, as_json, quiet, progress, sets):
     """Estimate a rare failure event's probability (splitting along the episode's time,
     importance sampling adapted by cross-entropy or design points, or subset simulation)
     for every point and planner of SWEEP_PATH, into --out."""
@@ -451,7 +455,8 @@ def estimate_cmd(sweep_path, out_dir, event, score, threshold, direction, rel_er
         "event": event, "score": score, "threshold": threshold, "direction": direction,
         "rel_error": rel_error, "budget": budget, "per_level": per_level, "batch": batch,
         "alpha": alpha, "block_steps": block_steps, "method": method,
-        "population": population, "kill": kill, "replicates": replicates})
+        "population": population, "kill": kill, "replicates": replicates,
+        "time_scaled": time_scaled})
     results = run_estimate(sw, out_dir, opts, executor=executor, workers=workers,
                            scheduler=scheduler, dask_local=dask_local, dask_batch=dask_batch,
                            resume=resume, overwrite=overwrite, quiet=quiet,

@@ -121,10 +121,11 @@ class EstimateOptions:
         where the failure domain is no shifted half-space, docs/design.md §6.6);
     max_levels: adaptation levels at most (and at most half the budget's episodes); with
         "subset", its levels at most (each a factor 10 in probability);
-    population, kill, replicates: with "splitting" (adaptive multilevel splitting along the
-        episode's time, docs/design.md §6.7): its population N, the least share of it each
-        iteration kills, and the independent replicates that share the budget and give the
-        interval.
+    population, kill, replicates, time_scaled: with "splitting" (adaptive multilevel
+        splitting along the episode's time, docs/design.md §6.7): its population N, the
+        least share of it each iteration kills, the independent replicates that share the
+        budget and give the interval, and whether the score is first scaled by how much it
+        still rises from each step on (a pilot of N episodes shows it).
     """
 
     event: str
@@ -142,6 +143,7 @@ class EstimateOptions:
     population: int = 100
     kill: float = 0.1
     replicates: int = 8
+    time_scaled: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -150,7 +152,7 @@ class EstimateOptions:
 _TYPES = {"event": str, "score": str, "threshold": float, "direction": str, "rel_error": float,
           "budget": int, "per_level": int, "batch": int, "alpha": float, "block_steps": int,
           "method": str, "max_levels": int, "population": int, "kill": float,
-          "replicates": int}
+          "replicates": int, "time_scaled": bool}
 
 
 def _bad(key: str, value: Any, why: str) -> EstimateError:
@@ -172,6 +174,10 @@ def options_from(table: dict[str, Any], given: dict[str, Any]) -> EstimateOption
         t = _TYPES[k]
         if t is float and isinstance(v, int) and not isinstance(v, bool):
             vals[k] = v = float(v)
+        if t is bool:
+            if not isinstance(v, bool):
+                raise _bad(k, v, "must be true or false")
+            continue
         if not isinstance(v, t) or isinstance(v, bool):
             kind = {float: "a number", int: "an integer"}.get(t, "a string")
             raise _bad(k, v, f"must be {kind}")
@@ -213,10 +219,11 @@ def options_from(table: dict[str, Any], given: dict[str, Any]) -> EstimateOption
                    f"of population = {o.population}")
     if o.replicates < 1:
         raise _bad("replicates", o.replicates, "must be >= 1")
-    if o.method == "splitting" and o.budget < o.population * o.replicates:
-        raise _bad("budget", o.budget, f"must be >= population * replicates = "
-                   f"{o.population * o.replicates} with method splitting (every replicate's "
-                   "first draws)")
+    first = o.population * (o.replicates + o.time_scaled)
+    if o.method == "splitting" and o.budget < first:
+        raise _bad("budget", o.budget, f"must be >= {first} with method splitting (every "
+                   "replicate's first draws" + (", and the pilot's" if o.time_scaled else "")
+                   + ")")
     return o
 
 
@@ -831,7 +838,7 @@ def splitting_options(opts: EstimateOptions, seed: int, point: int):
 
     s = int(np.random.SeedSequence([seed, point, 7_919]).generate_state(1)[0])
     return SplittingOptions(n=opts.population, k=opts.kill, replicates=opts.replicates,
-                            budget=opts.budget, seed=s)
+                            budget=opts.budget, seed=s, time_scaled=opts.time_scaled)
 
 
 def _splitting_one(run: _Run, pt, planner: str, score, event, dist, lay,
@@ -966,6 +973,11 @@ def splitting_record(res, pt, planner: str, opts: EstimateOptions, score, checke
                      "depends on later inputs or is not deterministic, so the clones are not "
                      "draws given their past; use a score of the episode so far and a "
                      "deterministic planner")
+    if opts.time_scaled and validated:  # a result replayed by an older rule
+        from mcjax.rare.splitting import TIME_SCALED_WARNING
+
+        validated = False
+        warns.append(TIME_SCALED_WARNING)
     if not validated and not any(w.startswith(NOT_VALIDATED) for w in warns):
         warns.append(f"{NOT_VALIDATED}the interval is not the rule the known-answer ladder "
                      "validates (docs/design.md §6.7)")
@@ -1010,7 +1022,7 @@ def auto_choice(events: int, n: int, opts: EstimateOptions) -> tuple[str, str]:
     AUTO_MARGIN times splitting's ideal one and the rest of the budget holds every
     replicate's first draws; plain MC otherwise, so that an estimate is never less precise
     than plain MC from the same episodes. Returns (method, the reason in one line)."""
-    room = opts.budget - n >= opts.population * opts.replicates
+    room = opts.budget - n >= opts.population * (opts.replicates + opts.time_scaled)
     if not events:
         if room:
             return "splitting", (f"auto: splitting, the pilot saw no event in {n} episodes "

@@ -20,6 +20,7 @@ import pandas as pd
 import pytest
 
 MCJAX = [sys.executable, "-m", "mcjax.cli"]
+_THR = -5.529  # the oriented threshold of the fixture's event
 
 SWEEP = """name = "split"
 planners = ["dmpc"]
@@ -33,6 +34,7 @@ method = "splitting"
 population = 50
 kill = 0.1
 replicates = 4
+time_scaled = true
 budget = 2000
 rel_error = 0.5
 """
@@ -164,7 +166,8 @@ def test_bad_splitting_options_are_one_line():
                           ({"population": 1}, "estimate.population = 1"),
                           ({"replicates": 0}, "estimate.replicates = 0"),
                           ({"method": "splitting", "budget": 1000, "population": 500,
-                            "replicates": 4}, "estimate.budget = 1000")):
+                            "replicates": 4}, "estimate.budget = 1000: must be >= 2000"),
+                          ({"time_scaled": "yes"}, "estimate.time_scaled = 'yes'")):
         with pytest.raises(EstimateError, match=needle.replace(".", r"\.")):
             options_from({"event": "a < 1", **table}, {})
 
@@ -172,12 +175,30 @@ def test_bad_splitting_options_are_one_line():
 # ------------------------------------------------------------------ end to end
 
 
-def _by_definition(df: pd.DataFrame, n: int, thr: float, levels_of) -> list[float]:
+def _scale_by_hand(s: np.ndarray) -> np.ndarray:
+    """The pilot's time scale, one step at a time: the sample standard deviation of what
+    the running margin still rises from step t on, plus 1e-9 of the largest."""
+    q = []
+    for t in range(s.shape[1]):
+        rise = [np.nanmax(np.where(np.isnan(row[t:]), -np.inf, row[t:])) - row[t]
+                for row in s if np.isfinite(row[t])]
+        q.append(np.std(rise, ddof=1) if len(rise) > 1 else 0.0)
+    q = np.asarray(q)
+    return q + 1e-9 * q.max()
+
+
+def _by_definition(df: pd.DataFrame, n: int, thr: float, levels_of, scale=None
+                   ) -> list[float]:
     """Each replicate's p from its rows: K_i = its clones of iteration i, the final
-    population = its episodes whose max running margin exceeds the last level."""
+    population = its episodes whose max running margin (scaled: (m - thr) / scale, against
+    0) exceeds the last level."""
     out = []
-    for r, g in df.groupby("split_replicate"):
+    if scale is not None:
+        thr = 0.0
+    for r, g in df[df["split_replicate"] >= 0].groupby("split_replicate"):
         s = np.stack([np.asarray(v, float) for v in g["split_score"]])
+        if scale is not None:
+            s = (s - _THR) / scale
         mx = np.where(np.isnan(s), -np.inf, s).max(axis=1)
         kills = g["level"].value_counts().sort_index()
         kills = kills[kills.index > 0].to_numpy()
@@ -215,13 +236,25 @@ def test_a_splitting_estimate_is_its_definition_computed_from_its_rows(split_run
     reps = res["splitting"]["replicates"]
     assert obj["method"] == "splitting" and len(reps) == 4
     assert set(df["stage"]) == {"splitting"} and len(df) == obj["episodes"] <= 2000
-    ps = _by_definition(df, 50, -5.529, lambda i: (reps[i]["levels"], reps[i]["extinct"]))
+    pilot = df[df["split_replicate"] == -1]
+    assert len(pilot) == 50 and (pilot["split_parent"] == -1).all()
+    scale = np.asarray(res["splitting"]["diagnostics"]["time_scale"])
+    hand = _scale_by_hand(np.stack([np.asarray(v, float) for v in pilot["split_score"]]))
+    assert scale == pytest.approx(hand, rel=1e-9, abs=1e-15)
+    ps = _by_definition(df, 50, _THR, lambda i: (reps[i]["levels"], reps[i]["extinct"]),
+                        scale)
     assert obj["p_hat"] == pytest.approx(np.mean(ps), rel=1e-12)
-    half = stats.t.ppf(0.975, 3) * np.std(ps, ddof=1) / 2
-    assert obj["ci_low"] == pytest.approx(max(0.0, np.mean(ps) - half), rel=1e-9, abs=1e-15)
-    assert obj["ci_high"] == pytest.approx(min(1.0, np.mean(ps) + half), rel=1e-9)
+    # Cox's interval for a log-normal mean over the 4 replicates, by hand
+    assert min(ps) > 0
+    lg = np.log(ps)
+    m, s2 = lg.mean(), lg.var(ddof=1)
+    half = stats.t.ppf(0.975, 3) * math.sqrt(s2 / 4 + s2 ** 2 / 6)
+    lo, hi = math.exp(m + s2 / 2 - half), math.exp(m + s2 / 2 + half)
+    assert obj["ci_low"] == pytest.approx(min(lo, np.mean(ps)), rel=1e-9)
+    assert obj["ci_high"] == pytest.approx(min(1.0, max(hi, np.mean(ps))), rel=1e-9)
     # the events counted are the rows in the event
-    assert obj["failures"] == int((df["min_box_sv0"] < 5.529).sum())
+    rep_rows = df[df["split_replicate"] >= 0]
+    assert obj["failures"] == int((rep_rows["min_box_sv0"] < 5.529).sum())
     # each clone kept its parent's past: the same margins up to its branch step
     assert res["splitting"]["clones_prefix_differs"] == 0
     assert res["splitting"]["clones_checked"] == int((df["split_parent"] >= 0).sum()) > 0

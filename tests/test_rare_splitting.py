@@ -119,6 +119,42 @@ def test_level_score_is_unbiased_too(lad):
     assert abs(ps.mean() - p) < 3.5 * ps.std(ddof=1) / math.sqrt(len(ps))
 
 
+def test_the_time_scale_by_hand():
+    """q_t = sd (ddof 1) over the episodes of max_{u >= t} s_u - s_t where s_t is finite,
+    plus 1e-9 of the largest; NaN never counts."""
+    from mcjax.rare.splitting import time_scale
+
+    s = np.array([[0.0, 1.0, 0.5], [2.0, 2.0, 3.0], [np.nan, 0.0, 1.0]])
+    rise = [[1.0, 1.0],            # t = 0: episodes 0 and 1 (episode 2 undefined there)
+            [0.0, 1.0, 1.0],       # t = 1
+            [0.0, 0.0, 0.0]]       # t = 2: nothing more can happen
+    want = np.array([np.std(r, ddof=1) for r in rise])
+    assert time_scale(s) == pytest.approx(want + 1e-9 * want.max(), rel=1e-12)
+    assert (time_scale(np.zeros((4, 3))) > 0).all()
+
+
+def test_time_scaled_levels_are_unbiased_and_the_scale_is_the_walks_spread(lad):
+    """The level x_t scaled by a pilot: on the walk, what x still rises from step t on has
+    a spread proportional to sqrt(T - t) for t well before the end (checked against 20,000
+    walks); the scaled estimate's replicates average to the exact p."""
+    from mcjax.rare.splitting import time_scale
+
+    rng = np.random.default_rng(8)
+    q = time_scale(lad.walk(rng.standard_normal((20_000, lad.STEPS, 1))))
+    t = np.arange(lad.STEPS - 4)
+    ratio = q[t] / np.sqrt(lad.STEPS - t)
+    assert ratio.std() / ratio.mean() < 0.06
+    b = lad.threshold_for(1e-3)
+    p = lad.exact_p(b)
+    res = splitting(lad.level_score, (lad.STEPS, 1), b,
+                    SplittingOptions(n=40, k=0.1, replicates=150, budget=10 ** 7, seed=4,
+                                     time_scaled=True))
+    ps = np.array([r.p for r in res.replicates])
+    assert abs(ps.mean() - p) < 3.5 * ps.std(ddof=1) / math.sqrt(len(ps))
+    assert res.diagnostics["pilot"] == 40 and len(res.diagnostics["time_scale"]) == lad.STEPS
+    assert res.episodes == sum(r.episodes for r in res.replicates) + 40
+
+
 def test_tied_scores_killed_together_stay_unbiased(lad):
     # integer scores floor(4 x_t): the event max >= 12 is max x_t >= 3 exactly; levels tie
     # many episodes, and killing exactly k of them (not all) is biased
@@ -243,18 +279,33 @@ def test_replicate_does_not_depend_on_how_many_run(lad):
 
 # ---- the interval and the corners --------------------------------------------------------
 
-def test_interval_is_student_t_on_the_replicates():
+def test_interval_is_coxs_on_the_logs_of_positive_replicates():
+    """Cox's interval for a log-normal mean, by hand: exp(m + s^2/2 -+ t sqrt(s^2/R +
+    s^4/(2(R-1)))), m and s^2 of log p_r; the point estimate stays the plain mean."""
     ps = np.array([1.2e-5, 0.7e-5, 2.1e-5, 1.0e-5, 1.5e-5])
     p, lo, hi, ok = combine_replicates(ps)
+    lg = np.log(ps)
+    m, s2, r = lg.mean(), lg.var(ddof=1), len(ps)
+    half = stats.t.ppf(0.975, r - 1) * math.sqrt(s2 / r + s2 ** 2 / (2 * (r - 1)))
+    assert (p, lo, hi) == pytest.approx((ps.mean(), math.exp(m + s2 / 2 - half),
+                                         math.exp(m + s2 / 2 + half)), rel=1e-12)
+    assert ok
+
+
+def test_interval_is_student_t_when_a_replicate_is_zero():
+    ps = np.array([1.2e-5, 0.0, 2.1e-5, 1.0e-5, 1.5e-5])
+    p, lo, hi, ok = combine_replicates(ps)
     want = stats.t.interval(0.95, len(ps) - 1, loc=ps.mean(), scale=stats.sem(ps))
-    assert (p, lo, hi) == pytest.approx((ps.mean(), *want), rel=1e-12)
+    assert (p, lo, hi) == pytest.approx((ps.mean(), max(0.0, want[0]), want[1]), rel=1e-12)
     assert ok
     assert not combine_replicates(ps[:MIN_REPLICATES - 1])[3]
     assert combine_replicates(ps[:MIN_REPLICATES])[3]
     # clipped to [0, 1]
-    lo, hi = combine_replicates([1.0, 1.0, 1.0, 0.2])[1:3]
-    assert hi == 1.0 and lo == pytest.approx(0.8 - stats.t.ppf(0.975, 3) * 0.2)
+    lo, hi = combine_replicates([1.0, 1.0, 1.0, 0.0])[1:3]
+    assert 0.75 + stats.t.ppf(0.975, 3) * 0.25 > 1.0 and hi == 1.0
+    assert 0.75 - stats.t.ppf(0.975, 3) * 0.25 < 0.0 and lo == 0.0
     assert combine_replicates([0.0, 0.0, 0.0, 0.04])[1] == 0.0
+    assert combine_replicates([0.9, 0.95, 0.99, 0.2])[2] == 1.0
 
 
 def test_fewer_replicates_than_validated_are_marked(lad):

@@ -24,8 +24,19 @@ Thm. 4.1); killing exactly k among ties is biased. t* is a stopping time of the 
 filtration, so keeping z[0..t*] and redrawing the rest samples the law given the episode up
 to t*, and every clone's max score exceeds L_i (its s_{t*} is its parent's).
 
+Time scaling (``time_scaled``; ``mcjax estimate``'s default): before the replicates, a
+pilot of N episodes of a stream of its own gives, for each step t, q_t = the standard
+deviation of max_{u >= t} s_u - s_t over its episodes, how much the score still rises from
+t on (P1);
+the replicates then run on the scaled score (s_t - threshold) / q_t with threshold 0 (P2),
+the same event (q_t > 0), and a level passed late, when little can still happen, counts
+less. q is fixed before any replicate, so it is a score like any other for them: (A4)
+stays unbiased. On a random walk it turns the level itself into the distance to b in
+units of the rest of the walk's spread, the score that knows the time left.
+
 Interval: R independent replicates (each its own random stream, seeded by (seed, r), so a
 replicate's outcome does not depend on how many run), p = their mean and the 95 % interval
+Cox's for a log-normal mean when every p_r > 0 (:func:`combine_replicates`), else
 mean +- t_{R-1, 0.975} sd(p_r) / sqrt(R) (ddof 1), clipped to [0, 1]. Only R >= 4 is the
 rule the known-answer ladder validates (``analysis/splitting_ladder.py``); with fewer the
 result says ``validated = False`` and a warning says why. The budget is split evenly
@@ -60,7 +71,9 @@ Scores = Callable[[np.ndarray], np.ndarray]
 class SplittingOptions:
     """n: population N of a replicate; k: kill at least k a iteration, an int count or a
     fraction of n in (0, 1) (rounded, at least 1); replicates: independent replicates R;
-    budget: episodes in all, split evenly between the replicates; seed: the random streams.
+    budget: episodes in all, split evenly between the replicates; seed: the random streams;
+    time_scaled: the score is first scaled by how much it still rises from each step on, as
+    a pilot of n episodes of its own stream shows (:func:`time_scale`).
     """
 
     n: int = 100
@@ -68,6 +81,7 @@ class SplittingOptions:
     replicates: int = 8
     budget: int = 1_000_000
     seed: int = 0
+    time_scaled: bool = False
 
     def __post_init__(self):
         if not isinstance(self.n, int) or isinstance(self.n, bool) or self.n < 2:
@@ -165,9 +179,14 @@ class SplittingResult:
 
 
 def combine_replicates(ps) -> tuple[float, float, float, bool]:
-    """(p, lo, hi, validated) of independent replicates' estimates ps f[R]: their mean and
-    mean +- t_{R-1, 0.975} sd / sqrt(R) (ddof 1), clipped to [0, 1]; validated iff R >=
-    MIN_REPLICATES. R = 1 has no spread: (p, 0, 1, False)."""
+    """(p, lo, hi, validated) of independent replicates' estimates ps f[R]: p their mean
+    (unbiased); the interval Cox's for the mean of a log-normal sample when every p_r > 0,
+    exp(m + s^2 / 2 -+ t_{R-1, 0.975} sqrt(s^2 / R + s^4 / (2 (R - 1)))) with m, s^2 the mean
+    and variance (ddof 1) of log p_r (a replicate's p is a product of many factors, skewed
+    to the right: the plain Student-t interval covers too rarely there, e.g. 87.5 % at 1e-5
+    on the ladder's time-scaled level), widened to hold p; otherwise mean +- t_{R-1, 0.975}
+    sd / sqrt(R) (ddof 1); clipped to [0, 1]. validated iff R >= MIN_REPLICATES. R = 1 has
+    no spread: (p, 0, 1, False)."""
     from scipy.stats import t as student
 
     ps = np.asarray(ps, np.float64)
@@ -177,7 +196,14 @@ def combine_replicates(ps) -> tuple[float, float, float, bool]:
     p = float(ps.mean())
     if r == 1:
         return p, 0.0, 1.0, False
-    half = float(student.ppf(0.975, r - 1)) * float(ps.std(ddof=1)) / math.sqrt(r)
+    tq = float(student.ppf(0.975, r - 1))
+    if (ps > 0).all():
+        lg = np.log(ps)
+        m, s2 = float(lg.mean()), float(lg.var(ddof=1))
+        se = math.sqrt(s2 / r + s2 * s2 / (2 * (r - 1)))
+        lo, hi = math.exp(m + s2 / 2 - tq * se), math.exp(m + s2 / 2 + tq * se)
+        return p, max(0.0, min(lo, p)), min(1.0, max(hi, p)), r >= MIN_REPLICATES
+    half = tq * float(ps.std(ddof=1)) / math.sqrt(r)
     return p, max(0.0, p - half), min(1.0, p + half), r >= MIN_REPLICATES
 
 
@@ -230,7 +256,27 @@ def splitting(scores: Scores, shape: tuple[int, int], threshold: float,
     if math.isnan(thr):
         raise ValueError("splitting: threshold must be a number, got nan")
     n, k, reps = opts.n, opts.kill, opts.replicates
-    share = opts.budget // reps
+    pilot = 0
+    scale = None
+    if opts.time_scaled:
+        # a pilot of its own stream, drawn before any replicate: the scale is fixed before
+        # the replicates run, so it is a score like any other for them (P1-P2)
+        zp = np.random.default_rng(np.random.SeedSequence([opts.seed, 2**31])).standard_normal(
+            (n, t_steps, d))
+        if on_batch is not None:
+            on_batch({"replicate": np.full(n, -1), "episode": np.arange(n),
+                      "parent": np.full(n, -1), "branch": np.full(n, -1),
+                      "iteration": np.zeros(n, np.int64), "root": np.arange(n)})
+        sp = _call(scores, zp)
+        scale = time_scale(sp)
+        pilot = n
+        raw, thr0 = scores, thr
+
+        def scores(z, raw=raw, thr0=thr0, scale=scale):  # noqa: F811
+            return (np.asarray(raw(z), np.float64) - thr0) / scale
+
+        thr = 0.0
+    share = (opts.budget - pilot) // reps
     lanes = [_Lane(opts.seed, r, n, share) for r in range(reps)]
     z = np.stack([ln.rng.standard_normal((n, t_steps, d)) for ln in lanes])  # f[R, N, T, d]
     if on_batch is not None:
@@ -315,7 +361,7 @@ def splitting(scores: Scores, shape: tuple[int, int], threshold: float,
             at += kk
     out = []
     for r, ln in enumerate(lanes):
-        share_ev = float(np.mean(m[r] >= thr))
+        share_ev = float(np.mean(m[r] >= thr))  # thr: 0 on the scaled score
         p = math.exp(ln.log_c) * share_ev if ln.end != "extinct" else 0.0
         out.append(Replicate(p=p, reached=ln.end == "reached", extinct=ln.end == "extinct",
                              budget_ended=ln.end == "budget", levels=tuple(ln.levels),
@@ -325,7 +371,40 @@ def splitting(scores: Scores, shape: tuple[int, int], threshold: float,
                              branch=np.concatenate(ln.branch),
                              iteration=np.concatenate(ln.iteration),
                              root=np.concatenate(ln.root), final=ln.slot.copy()))
-    return result_of(out, thr)
+    res = result_of(out, float(threshold))
+    if scale is None:
+        return res
+    # the ladder's time-scaled intervals cover too rarely at small p: never validated
+    return SplittingResult(**{**{f: getattr(res, f) for f in res.__dataclass_fields__},
+                              "episodes": res.episodes + pilot, "validated": False,
+                              "warnings": (*res.warnings, TIME_SCALED_WARNING),
+                              "diagnostics": {**res.diagnostics, "pilot": pilot,
+                                              "time_scale": [float(x) for x in scale]}})
+
+
+TIME_SCALED_WARNING = ("coverage not validated: the score was time-scaled, and on the "
+                       "known-answer ladder such intervals cover too rarely at small p "
+                       "(docs/splitting_ladder.md); run without time scaling for a validated "
+                       "interval, or compare with another method")
+
+
+def time_scale(s: np.ndarray) -> np.ndarray:
+    """f[T]: how much a running score s f[n, T] still rises from each step on, the standard
+    deviation over the episodes of max_{u >= t} s_u - s_t (where s_t is finite), plus 1e-9 of
+    the largest (so that no step divides by 0). Dividing (s_t - threshold) by it scores a
+    step by the distance to the threshold in units of what is still to come: a level
+    passed late, when little can still happen, counts less (P1)."""
+    s = np.where(np.isnan(s), -np.inf, np.asarray(s, np.float64))
+    fut = np.maximum.accumulate(s[:, ::-1], axis=1)[:, ::-1]
+    with np.errstate(invalid="ignore"):
+        rise = fut - s
+    ok = np.isfinite(s) & np.isfinite(rise)
+    cnt = ok.sum(axis=0)
+    mean = np.where(ok, rise, 0.0).sum(axis=0) / np.maximum(cnt, 1)
+    var = np.where(ok, (rise - mean) ** 2, 0.0).sum(axis=0) / np.maximum(cnt - 1, 1)
+    q = np.sqrt(var)
+    top = float(q.max()) if q.size and np.isfinite(q).all() else 0.0
+    return q + (1e-9 * top if top > 0 else 1e-12)
 
 
 def result_of(reps: list[Replicate], thr: float) -> SplittingResult:
