@@ -1077,7 +1077,8 @@ def _auto_one(run: _Run, pt, planner: str, score, event, dist, lay,
     # the size is fixed by the pilot (1.2 times what its p projects, at most the budget),
     # never by the running estimate, whose stopping would bias the interval
     p = float(np.mean(fails[0]))
-    want = math.ceil(1.2 * plain_mc_episodes(p, opts.rel_error) / b) * b
+    need = plain_mc_episodes(p, opts.rel_error)  # inf without a pilot event: the budget
+    want = math.ceil(1.2 * need / b) * b if math.isfinite(need) else opts.budget
     while len(lws) * b < min(opts.budget // b * b, max(b, want)):
         draw()
     est = summarise(np.concatenate(lws), np.concatenate(fails), 0.5, max_weight=1.0)

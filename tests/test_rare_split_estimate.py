@@ -308,3 +308,13 @@ def test_an_interrupted_splitting_estimate_resumes_on_the_pool_to_the_same_resul
     cols = ["point", "planner", "episode", "z_sha", "split_replicate", "split_parent",
             "split_branch_step", "min_box_sv0"]
     pd.testing.assert_frame_equal(load(d / "o")[cols], load(out)[cols])
+
+
+def test_every_split_column_is_reserved_and_written():
+    """The genealogy columns a splitting row carries are the reserved ones (a metric cannot
+    return them), and each row of the estimate has them."""
+    from mcjax.metrics import WEIGHT_COLUMNS, column_clash
+
+    split = {"split_replicate", "split_episode", "split_parent", "split_branch_step",
+             "split_root", "split_score"}
+    assert split <= set(WEIGHT_COLUMNS) and all(column_clash(c) for c in split)

@@ -2547,8 +2547,11 @@ def test_a_reserved_column_returned_by_a_metric_is_refused_when_the_sweep_loads(
     from mcjax.metrics import WEIGHT_COLUMNS, column_clash
 
     # every column an estimate adds to its rows is reserved (checked on a real estimate's
-    # rows in tests/test_rare_estimate.py: stage, level, log_weight, z_sha)
-    assert set(WEIGHT_COLUMNS) == {"stage", "level", "log_weight", "z_sha"}
+    # rows in tests/test_rare_estimate.py: stage, level, log_weight, z_sha; and splitting's
+    # genealogy in tests/test_rare_split_estimate.py)
+    assert set(WEIGHT_COLUMNS) == {"stage", "level", "log_weight", "z_sha", "split_replicate",
+                                   "split_episode", "split_parent", "split_branch_step",
+                                   "split_root", "split_score"}
     assert all(column_clash(c) for c in WEIGHT_COLUMNS)
 
 
