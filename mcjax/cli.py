@@ -575,5 +575,43 @@ def bench_sweep_cmd(episodes, steps, no_dask, as_json):
         click.echo(json.dumps(r))
 
 
+
+@main.command("export")
+@click.argument("run_dir", type=click.Path(file_okay=False))
+@click.option("--format", "fmt", type=click.Choice(["commonroad"]), required=True,
+              help="CommonRoad scenarios and solutions (needs the extra mcjax[commonroad]).")
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="A new folder (or an empty one) for the files.")
+@click.option("--point", "points", multiple=True, metavar="P[,P...]",
+              help="Sweep points (repeatable or a list; default: all).")
+@click.option("--planner", "planners", multiple=True, metavar="NAME[,NAME...]",
+              help="Planners (repeatable or a list; default: all).")
+@click.option("--episode", "episodes", multiple=True, metavar="E[,E...]",
+              help="Episode numbers (repeatable or a list; default: every episode).")
+@click.option("--quiet", is_flag=True)
+def export_cmd(run_dir, fmt, out_dir, points, planners, episodes, quiet):
+    """Export episodes of the finished run RUN_DIR (mcjax run's --out): one CommonRoad
+    scenario (road, SVs, the EV's planning problem) and one solution (the EV's driven
+    trajectory) per episode, from the run's traces or replayed from its recorded inputs."""
+    from mcjax.commonroad import require
+    from mcjax.commonroad.export import export_run, parse_selector
+
+    pts = parse_selector("--point", points)
+    pls = parse_selector("--planner", planners, kind=str)
+    eps = parse_selector("--episode", episodes)
+    require(f"--format {fmt}")
+
+    def progress(i, n):
+        if not quiet:
+            click.echo(f"  episode {i}/{n}", err=True)
+
+    done, skipped = export_run(run_dir, out_dir, points=pts, planners=pls, episodes=eps,
+                               progress=progress)
+    for s in skipped:
+        click.echo(f"skipped {s}")
+    src = sorted({d.source for d in done})
+    click.echo(f"wrote {out_dir}/: {len(done)} scenarios and solutions (states from "
+               f"{' and '.join(src)}), export.json")
+
 if __name__ == "__main__":  # pragma: no cover
     main()
