@@ -593,13 +593,11 @@ def export_cmd(run_dir, fmt, out_dir, points, planners, episodes, quiet):
     """Export episodes of the finished run RUN_DIR (mcjax run's --out): one CommonRoad
     scenario (road, SVs, the EV's planning problem) and one solution (the EV's driven
     trajectory) per episode, from the run's traces or replayed from its recorded inputs."""
-    from mcjax.commonroad import require
     from mcjax.commonroad.export import export_run, parse_selector
 
     pts = parse_selector("--point", points)
     pls = parse_selector("--planner", planners, kind=str)
     eps = parse_selector("--episode", episodes)
-    require(f"--format {fmt}")
 
     def progress(i, n):
         if not quiet:

@@ -30,6 +30,7 @@ lane end).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 
@@ -43,10 +44,25 @@ __all__ = ["criticality", "crime_measures", "collision_verdict"]
 MEASURES = ("hw", "ttc", "thw")
 
 
+@contextlib.contextmanager
 def _quiet():
-    # CriMe logs each evaluation at INFO and each unassessable pair at WARNING
-    for name in ("commonroad_crime", "commonroad_crime.utility.logger"):
-        logging.getLogger(name).setLevel(logging.ERROR)
+    """CriMe logs each evaluation at INFO and each pair it cannot assess at WARNING, some on
+    the root logger: those records are dropped while the measures run, nothing else."""
+
+    def drop(record):
+        return record.levelno >= logging.ERROR or not (
+            record.name == "root" or record.name.startswith("commonroad"))
+
+    root = logging.getLogger()
+    crime = logging.getLogger("commonroad_crime")
+    level = crime.level
+    root.addFilter(drop)
+    crime.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        root.removeFilter(drop)
+        crime.setLevel(level)
 
 
 def _reference_clcs(states, cfg: Config):
@@ -65,12 +81,16 @@ def _reference_clcs(states, cfg: Config):
 def crime_measures(states, cfg: Config, every: int = 1) -> dict[str, float]:
     """The CriMe columns of the module docstring, for one episode's
     :class:`mcjax.commonroad.scenario.EpisodeStates`."""
+    with _quiet():
+        return _measures(states, cfg, every)
+
+
+def _measures(states, cfg: Config, every: int) -> dict[str, float]:
     from commonroad_crime.data_structure.configuration import CriMeConfiguration
     from commonroad_crime.measure import HW, THW, TTB, TTC
 
     from mcjax.commonroad.scenario import EV_ID, SV_ID0, Provenance, episode_scenario
 
-    _quiet()
     prov = Provenance("", "", int(cfg.run.seed), 0, "", 0)
     scn, _ = episode_scenario(states, cfg, prov, with_ev=True)
     scn.assign_obstacles_to_lanelets()

@@ -193,7 +193,6 @@ def export_run(root: str | Path, out: str | Path, *, points: Sequence[int] | Non
     )
     from mcjax.io import OutputError, file_sha256, load, read_manifest
 
-    require()
     root, out = Path(root), Path(out)
     label = str(root)
     if not root.is_dir():
@@ -207,6 +206,7 @@ def export_run(root: str | Path, out: str | Path, *, points: Sequence[int] | Non
     _check_out(out)
     rows = load(root)
     keys, skipped = _select(manifest, rows, label, points, planners, episodes)
+    require()  # after the selectors' checks: those need no extra
     from mcjax.plugins import import_modules
 
     import_modules(tuple(manifest["sweep"].get("modules") or ()))
