@@ -84,6 +84,23 @@ animation: $(STAMP)
 	$(BIN)/mcjax episode --from $(ANIM) --planner ia-bmpc --episode 0 --dpi 80 \
 	  --animate docs/figures/episode.gif > /dev/null
 
+# the extra mcjax[commonroad] in an environment of its own: commonroad-clcs (pulled in by
+# commonroad-crime) pins osqp ~= 0.6.5, where qpsolvers no longer offers OSQP, so mcjax's
+# decision.qp_solver = "osqp" would be refused in mcjax's own environment (README)
+CR_VENV := .venv-cr
+CR_STAMP := $(CR_VENV)/.installed
+.PHONY: venv-commonroad test-commonroad
+venv-commonroad: $(CR_STAMP)
+
+$(CR_STAMP): pyproject.toml
+	test -x $(CR_VENV)/bin/python || $(PY) -m venv $(CR_VENV)
+	$(CR_VENV)/bin/python -m pip install -q --upgrade pip
+	$(CR_VENV)/bin/python -m pip install -q -e '.[test,commonroad]'
+	touch $(CR_STAMP)
+
+test-commonroad: $(CR_STAMP)
+	$(CR_VENV)/bin/python -m pytest -q tests/test_commonroad.py -W ignore::DeprecationWarning
+
 bench: $(STAMP)
 	$(BIN)/mcjax bench traffic
 	$(BIN)/mcjax bench step
