@@ -39,7 +39,7 @@ import numpy as np
 from mcjax.config import Config
 from mcjax.plugins import Param
 
-__all__ = ["criticality", "crime_measures", "collision_verdict"]
+__all__ = ["criticality", "crime_measures", "crime_series", "collision_verdict"]
 
 MEASURES = ("hw", "ttc", "thw")
 
@@ -78,14 +78,34 @@ def _reference_clcs(states, cfg: Config):
     return CurvilinearCoordinateSystem([np.array([x, y2]) for x in xs])
 
 
-def crime_measures(states, cfg: Config, every: int = 1) -> dict[str, float]:
-    """The CriMe columns of the module docstring, for one episode's
-    :class:`mcjax.commonroad.scenario.EpisodeStates`."""
+def crime_series(states, cfg: Config, every: int = 1) -> dict[str, np.ndarray]:
+    """CriMe's measures at the steps 0, every, 2 every, ... <= K of one episode's
+    :class:`mcjax.commonroad.scenario.EpisodeStates`: name -> f[steps] (``hw_ev_sv{s}``,
+    ``ttc_sv{s}_ev``, ..., ``ttb``; NaN where CriMe cannot make the evaluation), and
+    ``k`` i[steps], the steps."""
     with _quiet():
-        return _measures(states, cfg, every)
+        return _series(states, cfg, every)
 
 
-def _measures(states, cfg: Config, every: int) -> dict[str, float]:
+def crime_measures(states, cfg: Config, every: int = 1) -> dict[str, float]:
+    """The CriMe columns of the module docstring: the minima of :func:`crime_series` over
+    the steps (NaN where no step could be assessed), and ``cr_unassessed``."""
+    series = crime_series(states, cfg, every)
+    out: dict[str, float] = {}
+    unassessed = 0
+    for name, v in series.items():
+        if name == "k":
+            continue
+        unassessed += int(np.isnan(v).sum())
+        kind, _, pair = name.partition("_")
+        col = f"cr_{kind}_min" + (f"_{pair}" if pair else "")
+        vals = v[~np.isnan(v)]
+        out[col] = float(vals.min()) if vals.size else math.nan
+    out["cr_unassessed"] = unassessed
+    return out
+
+
+def _series(states, cfg: Config, every: int) -> dict[str, np.ndarray]:
     from commonroad_crime.data_structure.configuration import CriMeConfiguration
     from commonroad_crime.measure import HW, THW, TTB, TTC
 
@@ -95,17 +115,14 @@ def _measures(states, cfg: Config, every: int) -> dict[str, float]:
     scn, _ = episode_scenario(states, cfg, prov, with_ev=True)
     scn.assign_obstacles_to_lanelets()
     clcs = _reference_clcs(states, cfg)
-    steps = range(0, states.steps + 1, max(1, int(every)))
-    out: dict[str, float] = {}
+    steps = np.arange(0, states.steps + 1, max(1, int(every)))
 
-    unassessed = 0
-
-    def minimum(measure, other, ks):
-        """The measure's minimum over the steps; an evaluation CriMe cannot make (it raises,
-        or returns None or NaN) is left out and counted."""
-        nonlocal unassessed
+    def series(measure, other):
+        """The measure at each step; an evaluation CriMe cannot make (it raises, or returns
+        None) is NaN."""
         vals = []
-        for k in ks:
+        for k in steps:
+            k = int(k)
             try:
                 v = measure.compute(k, verbose=False) if other is None else measure.compute(
                     other, k, verbose=False)
@@ -113,11 +130,8 @@ def _measures(states, cfg: Config, every: int) -> dict[str, float]:
                 # e.g. TTC with the other's centre outside the ego's lanelet (CriMe finds no
                 # lane orientation there) while their boxes share a lanelet
                 v = None
-            if v is None or math.isnan(float(v)):
-                unassessed += 1
-            else:
-                vals.append(float(v))
-        return min(vals) if vals else math.nan
+            vals.append(math.nan if v is None else float(v))
+        return np.array(vals, float)
 
     def measures_for(ego_id):
         conf = CriMeConfiguration()
@@ -128,16 +142,16 @@ def _measures(states, cfg: Config, every: int) -> dict[str, float]:
         conf.update(CLCS=clcs)  # after the measures were built: each sets CriMe's default
         return objs
 
+    out: dict[str, np.ndarray] = {"k": steps}
     ev = measures_for(EV_ID)
     for s in range(states.n_svs):
         sid = SV_ID0 + s
         for m in MEASURES:
-            out[f"cr_{m}_min_ev_sv{s}"] = minimum(ev[m], sid, steps)
+            out[f"{m}_ev_sv{s}"] = series(ev[m], sid)
         sv = measures_for(sid)
         for m in MEASURES:
-            out[f"cr_{m}_min_sv{s}_ev"] = minimum(sv[m], EV_ID, steps)
-    out["cr_ttb_min"] = minimum(ev["ttb"], None, steps)
-    out["cr_unassessed"] = unassessed
+            out[f"{m}_sv{s}_ev"] = series(sv[m], EV_ID)
+    out["ttb"] = series(ev["ttb"], None)
     return out
 
 
