@@ -350,21 +350,55 @@ def test_collision_verdict_of_a_yawed_ev_agrees_with_mcjax_rotated_box():
     assert collision_verdict(EpisodeStates.from_log(log), cfg) == (True, 0)
 
 
-@needs_extra
-def test_collision_verdict_agrees_with_mcjax_on_dmpc_recorded_collision():
-    """DMPC's episode 113 of sweeps/dmpc_collisions.toml (seed 0) collides with SV 0 in mcjax
-    (found in a 300-episode run of the sweep, 3 collisions); the drivability checker finds
-    the same collision at the same first step."""
-    from mcjax.commonroad.crime import collision_verdict
-    from mcjax.commonroad.scenario import EpisodeStates
+@pytest.fixture(scope="module")
+def dmpc113():
+    """DMPC's episode 113 of sweeps/dmpc_collisions.toml (seed 0, default scenario): it
+    collides with SV 0 in mcjax (one of 3 collisions in a 300-episode run of the sweep)."""
     from mcjax.episode import run_episode
     from mcjax.sweep import load_sweep
     from mcjax.traffic.phase import episode_slice, traffic_batch
 
     root = Path(__file__).resolve().parents[1]
-    sw = load_sweep(root / "sweeps" / "dmpc_collisions.toml")
-    cfg = sw.points()[0].config
+    cfg = load_sweep(root / "sweeps" / "dmpc_collisions.toml").points()[0].config
     res = run_episode(cfg, "dmpc", episode_slice(traffic_batch(cfg, [113]), 0), trace=True)
+    return cfg, res
+
+
+@needs_extra
+def test_collision_verdict_agrees_with_mcjax_on_dmpc_recorded_collision(dmpc113):
+    """The drivability checker finds DMPC's collision at the same first step as mcjax."""
+    from mcjax.commonroad.crime import collision_verdict
+    from mcjax.commonroad.scenario import EpisodeStates
+
+    cfg, res = dmpc113
     assert res.metrics["failure_cause"] == "collision_sv"
     first = int(np.flatnonzero(res.log.geometry(cfg)["overlap"].any(axis=1))[0])
     assert collision_verdict(EpisodeStates.from_log(res.log), cfg) == (True, first)
+
+
+@needs_extra
+def test_headway_and_thw_agree_with_mcjax_bumper_gap_step_by_step(dmpc113):
+    """SV 0 following DMPC's EV after its cut-in: at every step where CriMe's headway is
+    finite it is mcjax's bumper gap (trace column gap_sv0) to CriMe's 0.01 m rounding, and
+    THW is the whole number of steps after which SV 0's recorded position has covered the
+    gap (the step before, it has not): THW x speed is the gap to within one step."""
+    from mcjax.commonroad.crime import crime_series
+    from mcjax.commonroad.scenario import EpisodeStates
+
+    cfg, res = dmpc113
+    tr, dt = res.trace, cfg.scenario.dt_s
+    se = crime_series(EpisodeStates.from_trace(tr, cfg), cfg)
+    hw, thw = se["hw_sv0_ev"], se["thw_sv0_ev"]
+    gap, x = tr["gap_sv0"].to_numpy(), tr["sv0_x"].to_numpy()
+    fin = np.isfinite(hw)
+    assert fin.sum() >= 20  # the EV is ahead of SV 0 in lane 2 for most of the episode
+    assert np.abs(hw[fin] - gap[fin]).max() <= 0.005 + 1e-9
+    # where mcjax sees SV 0 behind the EV in its lane with a gap, CriMe has a headway
+    behind = (tr["ev_x"].to_numpy() > x) & tr["lat_overlap_sv0"].to_numpy().astype(bool)
+    assert fin[behind & (gap >= 0)].all()
+    ks = np.flatnonzero(np.isfinite(thw))
+    assert ks.size >= 10
+    for k in ks:
+        n = int(round(thw[k] / dt))
+        assert x[k + n] - x[k] > gap[k] >= x[k + n - 1] - x[k] - 1e-9
+        assert abs(thw[k] * tr["sv0_v"][k] - gap[k]) < 1.1 * tr["sv0_v"][k] * dt
