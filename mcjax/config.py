@@ -494,6 +494,14 @@ class BranchConfig:
     # predict speed targets, not the SV's own acceleration (a highD driver's 99th
     # percentile is 0.97 m/s^2); 0 = the spec's boxes
     accel_margin_mps2: float = 1.5
+    # ... for at most this long, then at the speed offset reached (a_m t_cap): an SV that
+    # out-accelerates its mode by a_m for the whole horizon would need the EV ahead of it to
+    # out-accelerate it for ever (0: no cap, the margins grow as a_m t^2 / 2 over the horizon)
+    accel_margin_cap_s: float = 1.5
+    # the terminal speed order against the box front's speed at the horizon's end (the mode
+    # speed plus the margin's rate), not the mode speed alone: an EV that ends as fast as
+    # the front stays ahead of the next step's box too (false: the mode speed)
+    order_margin: bool = True
     # the terminal speed order only in the branches whose mode box the EV can stay ahead of
     # at its largest acceleration (false: in every branch of an SV the EV is ahead of)
     order_reachable: bool = True
@@ -518,6 +526,7 @@ class BranchConfig:
         _positive("branch.lane_end_scale_m", self.lane_end_scale_m)
         _positive("branch.fallback_brake_mps2", self.fallback_brake_mps2)
         _nonneg("branch.accel_margin_mps2", self.accel_margin_mps2)
+        _nonneg("branch.accel_margin_cap_s", self.accel_margin_cap_s)
         _check(self.shared_steps >= 1, "branch.shared_steps", self.shared_steps, "must be >= 1")
         _check(self.max_iter >= 1, "branch.max_iter", self.max_iter, "must be >= 1")
 

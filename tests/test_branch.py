@@ -14,9 +14,11 @@ from mcjax.planners.branch import (
     MODES,
     BranchNMPC,
     BranchPlanner,
+    accel_margin,
     ev_constant_velocity,
     front_max_accel,
     mode_probabilities,
+    order_speed,
     predict_modes,
     safety_speed,
     sv_tracking_affine,
@@ -68,6 +70,27 @@ def _sv_rollout(p, v, v_r, k_sv, dt, n):
         p, v = p + dt * v + 0.5 * dt * dt * a, v + dt * a
         out.append(p)
     return np.array(out)
+
+
+def _sv_speed_rollout(v, v_r, k_sv, dt, n):
+    """The same loop's speed after n steps."""
+    for _ in range(n):
+        v = v + dt * (-k_sv * (v - v_r))
+    return v
+
+
+def _margin_rollout(a_m, cap_s, dt, n):
+    """The box margin as the double integrator of Eq. 3 (p+ = p + T v + T^2/2 a,
+    v+ = v + T a) driven by a_m for the first cap_s / T steps (every step: cap_s = 0), 0
+    after: (offset positions f[n], offset speeds f[n]) at steps 1..n."""
+    steps = n if cap_s == 0 else round(cap_s / dt)
+    p, v, ps, vs = 0.0, 0.0, [], []
+    for k in range(n):
+        a = a_m if k < steps else 0.0
+        p, v = p + dt * v + 0.5 * dt * dt * a, v + dt * a
+        ps.append(p)
+        vs.append(v)
+    return np.array(ps), np.array(vs)
 
 
 def _brute_v_opt(p, v, p_e, length, k_sv, dt, v_max, step=1e-3):
@@ -201,16 +224,23 @@ def _check_branch_constraints(cfg, x0, sv_x, sv_v, sol, info):
         hard[np.arange(len(sv_x)), np.argmax(md.prob, axis=1)] = True
     np.testing.assert_array_equal(sol.hard, hard.reshape(-1))
     assert info["relax_level"] == sol.level
-    t = dt * np.arange(1, n + 1)
-    worst_pen, worst_acc = 0.0, 0.0
+    worst_pen, worst_acc, orders = 0.0, 0.0, 0
     for b in range(nb):
         s, m = divmod(b, 3)
         centre = _sv_rollout(sv_x[s], sv_v[s], md.v_modes[s, m], br.k_sv, dt, n)
-        grow = length + 0.5 * br.accel_margin_mps2 * t * t
+        grow = length + _margin_rollout(br.accel_margin_mps2, br.accel_margin_cap_s, dt, n)[0]
         np.testing.assert_allclose(sol.boxes[b, :, 0], centre - grow, atol=1e-9)
         np.testing.assert_allclose(sol.boxes[b, :, 1], centre + grow, atol=1e-9)
         xs, us = sol.x[b], sol.u[b]
         np.testing.assert_allclose(xs[:, 0], x0)
+        # the terminal order: the SV's speed at step Np in its mode plus the margin's rate
+        v_ref = _sv_speed_rollout(sv_v[s], md.v_modes[s, m], br.k_sv, dt, n)
+        if br.order_margin:
+            v_ref += _margin_rollout(br.accel_margin_mps2, br.accel_margin_cap_s, dt, n)[1][-1]
+        assert sol.v_end[b] == pytest.approx(v_ref, abs=1e-9)
+        if sol.order[b] and (sol.level == 0 or (sol.level == 1 and sol.hard[b])):
+            assert xs[3, -1] >= v_ref - 1e-6, (b, xs[3, -1], v_ref)
+            orders += 1
         for k in range(n):
             np.testing.assert_allclose(xs[:, k + 1], ev_step(xs[:, k], us[:, k], dt,
                                                              cfg.vehicle.lf_m,
@@ -248,6 +278,7 @@ def _check_branch_constraints(cfg, x0, sv_x, sv_v, sol, info):
         assert np.all(fx[1, 1:] <= y_lo - c.d_min_m + 1e-6)
         v_end, x_end = fx[3, -1], fx[0, -1]
         assert x_end + v_end ** 2 / (2 * br.fallback_brake_mps2) <= cfg.scenario.x_ter_m + 1e-4
+    return orders
 
 
 @pytest.mark.parametrize("scenario", ["V-B", "default"])
@@ -259,11 +290,12 @@ def test_every_step_satisfies_every_branch_constraints(scenario, vb_cfg):
     pl = build_planner(cfg, "ia-bmpc", 2)
     pl.reset()
     x = np.array(cfg.scenario.ev_init, float)
-    checked = 0
+    checked, orders = 0, 0
     for k in range(30):
         plan = pl.plan(_obs(x, tr.sv_x[k], tr.sv_v[k]))
         if plan.nmpc.success:
-            _check_branch_constraints(cfg, x, tr.sv_x[k], tr.sv_v[k], pl.last, plan.info)
+            orders += _check_branch_constraints(cfg, x, tr.sv_x[k], tr.sv_v[k], pl.last,
+                                                plan.info)
             r = pl.last.report
             assert plan.info["branch"] == pl.names[r]
             assert r == int(np.argmax(pl.last.cost_weight))
@@ -273,6 +305,8 @@ def test_every_step_satisfies_every_branch_constraints(scenario, vb_cfg):
             assert plan.nmpc.fallback in ("shift_previous", "emergency_brake")
         x = ev_step(x, plan.u0, cfg.scenario.dt_s, cfg.vehicle.lf_m, cfg.vehicle.lr_m)
     assert checked >= 20
+    if scenario == "default":  # ahead of SV 0 in lane 2: the terminal order was checked
+        assert orders > 0
 
 
 def test_relaxation_follows_its_order(vb_cfg):
@@ -325,6 +359,42 @@ def test_front_max_accel_is_the_plant_at_full_acceleration(a0):
         xs.append(x[0])
     np.testing.assert_allclose(front_max_accel(cfg, np.array([900.0, 3.0, 0.05, 28.0, a0]),
                                                10), xs, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("cap_s", [0.0, 1.5, 0.75])
+def test_accel_margin_is_the_double_integrator_out_accelerating_its_mode(cap_s):
+    """The margin and its rate against Eq. 3's double integrator driven by a_m for cap_s,
+    then coasting; cap 0: a_m t^2 / 2 and a_m t over the whole horizon."""
+    cfg = Config().replace(**{"branch.accel_margin_cap_s": cap_s,
+                              "branch.accel_margin_mps2": 1.2})
+    dt, n = cfg.scenario.dt_s, 12
+    m, r = accel_margin(cfg, dt * np.arange(1, n + 1))
+    pm, vm = _margin_rollout(1.2, cap_s, dt, n)
+    np.testing.assert_allclose(m, pm, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(r, vm, rtol=0, atol=1e-12)
+    if cap_s == 0:
+        t = dt * n
+        assert m[-1] == pytest.approx(0.6 * t * t) and r[-1] == pytest.approx(1.2 * t)
+
+
+@pytest.mark.parametrize("order_margin,cap_s", [(True, 0.0), (True, 1.0), (False, 0.0)])
+def test_order_speed_is_the_mode_speed_at_the_horizon_plus_the_margin_rate(order_margin,
+                                                                           cap_s):
+    """Against the SV tracking loop run for Np steps, plus (order_margin) the box front's
+    extra speed from the double integrator; false: the mode speed alone."""
+    cfg = Config().replace(**{"branch.order_margin": order_margin,
+                              "branch.accel_margin_cap_s": cap_s})
+    br, dt, n = cfg.branch, cfg.scenario.dt_s, 10
+    sv_v = np.array([31.0, 27.5])
+    v_modes = np.array([[29.0, 31.0, 14.5], [27.5, 27.5, 27.5]])
+    got = order_speed(cfg, sv_v, v_modes, n)
+    extra = _margin_rollout(br.accel_margin_mps2, cap_s, dt, n)[1][-1] if order_margin else 0.0
+    for s in range(2):
+        for j in range(3):
+            ref = _sv_speed_rollout(sv_v[s], v_modes[s, j], br.k_sv, dt, n) + extra
+            assert got[s, j] == pytest.approx(ref, abs=1e-12)
+    if order_margin:  # a_m t_c, or a_m N T without a cap
+        assert extra == pytest.approx(br.accel_margin_mps2 * (cap_s or n * dt))
 
 
 def test_terminal_order_only_where_the_ev_can_stay_ahead():

@@ -100,6 +100,8 @@ __all__ = [
     "predict_modes",
     "branch_names",
     "front_max_accel",
+    "accel_margin",
+    "order_speed",
     "terminal_order",
     "brake_plan",
     "signed_distance_dual",
@@ -232,6 +234,8 @@ class BranchSolution:
     accel_slack: np.ndarray  # f[B, Np] comfort relaxation of a >= a_min [m/s^2]
     fallback_x: np.ndarray | None = None  # f[5, Np+1] the lane-1 braking branch, if active
     level: int = 0  # the relaxation level solved (0 all hard, 1 less likely, 2 rescue)
+    order: np.ndarray | None = None  # f[B] 1 where the terminal speed order holds
+    v_end: np.ndarray | None = None  # f[B] the speed it holds the EV's last state above
 
 
 RELAX_TOL = 1e-6  # a slack above this is a relaxed constraint
@@ -530,7 +534,8 @@ class BranchNMPC(SolveCycle):
         res.finite = finite
         hard = np.asarray(hard, bool) if level < 2 else np.zeros(len(hard), bool)
         res.branches = BranchSolution(xb, ub, boxes, cw, report, hard, sig, sa,
-                                      fb if fb_on and level < 2 else None, level)
+                                      fb if fb_on and level < 2 else None, level,
+                                      np.asarray(order, float), np.asarray(v_end, float))
         if ok and (sig.max() > RELAX_TOL or sa.max() > RELAX_TOL):
             # the problem with every constraint had no solution; "rescued": not even with
             # the less likely modes relaxed
@@ -616,6 +621,37 @@ class BranchNMPC(SolveCycle):
 # ----------------------------------------------------------------------------- planner
 
 
+def accel_margin(cfg: Config, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """How far each mode's box grows beyond the mode's prediction at times t [s]
+    (docs/design.md §3.6): the SV out-accelerating its mode by a_m = ``accel_margin_mps2``
+    for at most t_c = ``accel_margin_cap_s`` (0: for ever), then holding the speed offset
+    a_m t_c:
+
+        m(t) = a_m t^2 / 2 for t <= t_c,   a_m t_c (t - t_c / 2) after,
+
+    and its rate dm/dt = a_m min(t, t_c), the front's speed beyond the mode's.
+    Returns (m f[...], dm/dt f[...])."""
+    a, tc = cfg.branch.accel_margin_mps2, cfg.branch.accel_margin_cap_s
+    t = np.asarray(t, float)
+    tt = np.minimum(t, tc) if tc > 0 else t
+    return a * tt * (t - 0.5 * tt), a * tt
+
+
+def order_speed(cfg: Config, sv_v: np.ndarray, v_modes: np.ndarray, n: int) -> np.ndarray:
+    """The terminal order's speed per SV and mode (docs/design.md §3.6): the mode SV's
+    speed at step n under the tracking model, v_m + (v - v_m)(1 - K_SV T)^n, plus, with
+    ``branch.order_margin``, the rate of its box's margin at t = n T (:func:`accel_margin`):
+    the speed of the box's front, so that an EV ending at least that fast ahead of it is
+    still ahead of the next step's box. sv_v: f[S], v_modes: f[S, M]. Returns f[S, M]."""
+    br, dt = cfg.branch, cfg.scenario.dt_s
+    v_modes = np.asarray(v_modes, float)
+    k_t = (1.0 - br.k_sv * dt) ** n
+    v_end = v_modes + (np.asarray(sv_v, float)[:, None] - v_modes) * k_t
+    if br.order_margin:
+        v_end = v_end + accel_margin(cfg, np.array([n * dt]))[1][0]
+    return v_end
+
+
 def front_max_accel(cfg: Config, x_ev: np.ndarray, n: int) -> np.ndarray:
     """The largest x the EV's centre can reach at steps 1..n of the branch NLP: its
     acceleration ramps from a_0 to a_max over the first step (the jerk is held within a
@@ -686,14 +722,14 @@ class BranchPlanner:
         n, half = self.nmpc.np_, self.cfg.vehicle.length_m
         centre = md.pos[:, :, :n].reshape(-1, n)  # f[B, Np]
         t = self.cfg.scenario.dt_s * np.arange(1, n + 1)
-        grow = half + 0.5 * self.cfg.branch.accel_margin_mps2 * t * t  # f[Np]
+        margin, _ = accel_margin(self.cfg, t)
+        grow = half + margin  # f[Np]
         boxes = np.stack([centre - grow, centre + grow], axis=-1)
         v_nom = float(sv_v[0])
         fb = self.fallback_available(x_ev)
-        # each mode SV's speed at step Np (the tracking model's response), and where the EV,
-        # past the lane line and ahead of an SV, must not end slower than it
-        k_t = (1.0 - self.cfg.branch.k_sv * self.cfg.scenario.dt_s) ** n
-        v_end = md.v_modes + (sv_v[:, None] - md.v_modes) * k_t  # f[S, M]
+        # the speed the EV must not end below where, past the lane line and ahead of an SV,
+        # the terminal order holds
+        v_end = order_speed(self.cfg, sv_v, md.v_modes, n)  # f[S, M]
         order = terminal_order(self.cfg, x_ev, sv_x, boxes)
         t_dec = time.perf_counter() - t0
         res, bsol = self.nmpc.solve(x_ev, v_nom, boxes, md.prob.reshape(-1), md.weight, fb,
