@@ -228,11 +228,12 @@ def bench_step(cfg: Config, planners=("proposed", "dmpc", "rmpc", "ia-bmpc"),
     for label, c, p in runs:
         dec, mpc, it = [], [], []
         try:
-            for i in range(episodes):
-                r = run_episode(c, p, episode_slice(batch, i), trace=True)
-                dec += list(r.trace["t_decision_ms"].dropna())
-                mpc += list(r.trace["t_nmpc_ms"].dropna())
-                it += list(r.trace["nmpc_iter"].dropna())
+            with _SolverCalls() as calls:
+                for i in range(episodes):
+                    r = run_episode(c, p, episode_slice(batch, i), trace=True)
+                    dec += list(r.trace["t_decision_ms"].dropna())
+                    mpc += list(r.trace["t_nmpc_ms"].dropna())
+                    it += list(r.trace["nmpc_iter"].dropna())
         except (ImportError, NotImplementedError) as e:
             out[label] = {"error": str(e)}
             continue
@@ -241,15 +242,68 @@ def bench_step(cfg: Config, planners=("proposed", "dmpc", "rmpc", "ia-bmpc"),
         out[label] = {
             "decision_ms": {"median": float(np.median(d)), "p95": float(np.percentile(d, 95))},
             "nmpc_ms": {"median": float(np.median(m)), "p95": float(np.percentile(m, 95))},
-            "total_ms": {"median": float(np.median(t)), "p95": float(np.percentile(t, 95))},
+            "total_ms": {"median": float(np.median(t)), "p95": float(np.percentile(t, 95)),
+                         "mean": float(np.mean(t)), "std": float(np.std(t))},
             "iterations": {"median": float(np.median(it)), "mean": float(np.mean(it))},
             "steps": int(len(t)),
+            "solver": calls.summary(len(t)),
         }
     for p in planners:  # compiled vs interpreted, median step
         a, b = out.get(p, {}), out.get(f"{p} (interpreted)", {})
         if "total_ms" in a and "total_ms" in b:
             out[p]["interpreted_vs_compiled"] = b["total_ms"]["median"] / a["total_ms"]["median"]
+    ref = out.get("proposed", {}).get("total_ms")
+    if ref:  # each planner's step against the proposed planner's, measured in this run
+        for label, v in out.items():
+            if "total_ms" in v and label != "proposed":
+                v["vs_proposed"] = {k: v["total_ms"][k] / ref[k] for k in ("mean", "p95")}
     return out
+
+
+_FUNCTION_STATS = ("t_wall_nlp_f", "t_wall_nlp_g", "t_wall_nlp_grad_f", "t_wall_nlp_jac_g",
+                   "t_wall_nlp_hess_l", "t_wall_nlp_grad", "t_wall_nlp_jac_f")
+
+
+class _SolverCalls:
+    """Every nlpsol call of the NMPC-based planners while in the ``with`` block
+    (:func:`mcjax.planners.nmpc.call_solver` wrapped, as ``analysis/ia_bmpc_trace.py``
+    does): where a step's time goes, i.e. the solver calls per step (relaxation levels and
+    retries), the time in the NLP's function evaluations, the rest of the call (IPOPT's or
+    fatrop's own work, its linear solver), the iterations per call and the share of time in
+    calls that failed."""
+
+    def __init__(self):
+        self.calls: list[tuple[float, float, int, bool]] = []  # wall s, functions s, it, ok
+
+    def __enter__(self):
+        import mcjax.planners.nmpc as nmpc_mod
+
+        self._mod, self._orig = nmpc_mod, nmpc_mod.call_solver
+
+        def call(solver, args):
+            sol, st, wall = self._orig(solver, args)
+            fn = sum(float(st.get(k, 0.0) or 0.0) for k in _FUNCTION_STATS)
+            self.calls.append((wall, fn, int(st.get("iter_count", 0) or 0),
+                               bool(st.get("success", False))))
+            return sol, st, wall
+
+        nmpc_mod.call_solver = call
+        return self
+
+    def __exit__(self, *exc):
+        self._mod.call_solver = self._orig
+
+    def summary(self, steps: int) -> dict:
+        if not self.calls or steps == 0:
+            return {}
+        wall, fn, it, ok = (np.array(x) for x in zip(*self.calls, strict=True))
+        return {"calls_per_step": len(wall) / steps,
+                "functions_ms_per_step": 1e3 * fn.sum() / steps,
+                "solver_ms_per_step": 1e3 * (wall - fn).sum() / steps,
+                "iterations_per_call": float(it.mean()),
+                "ms_per_iteration": 1e3 * wall.sum() / max(int(it.sum()), 1),
+                "failed_calls_time_share": float(wall[~ok].sum() / wall.sum())
+                if wall.sum() > 0 else 0.0}
 
 
 def _first_episode_s(steps: int | None) -> float:
