@@ -1,6 +1,6 @@
 """Why IA-BMPC's relaxation levels are infeasible, step by step (docs/design.md §2.7, §3.6):
 `python analysis/ia_bmpc_trace.py [--scenario vb|default] [--episode I] [--set KEY=VALUE ...]
-[--steps failed|all] [--csv FILE]`.
+[--steps failed|all] [--csv FILE] [--ahead]`.
 
 Runs one closed-loop episode of IA-BMPC and records every solver call of every step. At each
 step whose level 0 (every keep-out and terminal order hard) had no solution, it re-solves
@@ -19,6 +19,11 @@ A family whose removal gives a solution is one that made the level infeasible. I
 reads IPOPT's constraint violations at the point the failed level 0 returned, grouped by
 family, and prints one table row per step and level. A removal that fails from the cycle's
 start is tried once more from the braking plan's guess; "ok*" marks one that needed it.
+
+``--ahead`` asks instead, at every step before the merge while the EV is ahead of SV 0,
+whether that step's level 0 has a plan in which every SV-0 branch ends past its mode's box
+(:func:`trace_ahead`), what it costs next to the plan taken, and, where there is none,
+which single family's removal gives one: what forbids merging ahead.
 """
 
 from __future__ import annotations
@@ -222,6 +227,80 @@ def trace_episode(cfg: Config, episode: int, which: str = "failed") -> tuple[pd.
     return pd.DataFrame(out), trace
 
 
+def ahead_args(nm, args: dict, prob, sv: int = 0) -> dict:
+    """The solver arguments of a level with every branch of SV ``sv`` made to end ahead of
+    its mode's box: the last predicted x of branch (sv, m) at least d_min past the box's
+    front at step Np (a bound on that variable), the terminal speed order on in those
+    branches. Every other constraint as in ``args``: a plan that merges ahead of SV ``sv``
+    whichever mode it drives in."""
+    a = {k: (np.array(v, float).copy() if k in ("p", "lbx", "ubx", "lbg", "ubg") else v)
+         for k, v in args.items()}
+    n, nb = nm.np_, nm.n_branches
+    x0 = float(a["p"][0])
+    boxes = np.asarray(prob[1], float).reshape(nb, n, 2)
+    order_at = 6 + 2 * nb + 2 * nb * n  # p = [x0(5), v_nom, cw, pen, boxes, order, ...]
+    for m in range(3):
+        b = 3 * sv + m
+        a["lbx"][nm.layout[("x", b)][n - 1][0]] = boxes[b, -1, 1] + nm.cfg.nmpc.d_min_m - x0
+        a["p"][order_at + b] = 1.0
+    return a
+
+
+def solve_ahead(nm, args: dict, prob) -> tuple[str, float]:
+    """(status, cost) of :func:`ahead_args`, from the cycle's start and then the braking
+    guess ('ok' / 'ok*' as :func:`feasible`); cost NaN when it has no solution."""
+    for mark, a in (("ok", args), ("ok*", {**{k: v for k, v in args.items()
+                                             if k not in ("x0", "lam_x0", "lam_g0")},
+                                          "x0": nm._braking(args["p"][:5], prob)})):
+        sol, st, _ = nmpc_mod.call_solver(nm.solver, a)
+        if st.get("success", False):
+            return mark, float(np.asarray(sol["f"]).ravel()[0])
+    return short(str(st.get("return_status", "?"))), float("nan")
+
+
+def trace_ahead(cfg: Config, episode: int, removals: bool | str = True) -> pd.DataFrame:
+    """Per step of one IA-BMPC episode while the EV is ahead of SV 0 and before it merges
+    (y below the commit height + 1 m): the level solved, the cost of the plan taken (level
+    0 only), and whether the same step's level 0 has a plan that ends ahead of SV 0 in
+    every mode (:func:`ahead_args`) and at what cost. Where it has none, ``removals``
+    re-solves it with one constraint family removed at a time: a family whose removal
+    makes merging ahead feasible is one that forbids it (``"first"``: at the first such
+    step only)."""
+    tr = episode_slice(traffic_batch(cfg, [episode]), 0)
+    planner = BranchPlanner(cfg, cfg.scenario.n_svs)
+    with Recorder(planner) as rec:
+        res = run_episode(cfg, "ia-bmpc", tr, planner, trace=True)
+    nm, trace = planner.nmpc, res.trace
+    rows = families(nm)
+    fams = ["keepout", *[f"keepout:{n}" for n in branch_names(nm.n_svs)],
+            *FAMILY_ORDER[1:]]
+    out = []
+    for st in rec.steps:
+        if not st.calls or st.prob is None:
+            continue
+        t = trace.iloc[st.k]
+        gap = float(st.x0[0] - t["sv0_x"])
+        if gap <= 0 or st.x0[1] > cfg.branch.fallback_commit_y_m + 1.0:
+            continue
+        first = st.calls[0]
+        chosen = (float(np.asarray(first.sol["f"]).ravel()[0])
+                  if first.success and first.sol is not None else float("nan"))
+        a = ahead_args(nm, first.args, st.prob)
+        status, cost = solve_ahead(nm, a, st.prob)
+        row = {"k": st.k, "ev_x": st.x0[0], "ev_y": st.x0[1], "ev_v": st.x0[3],
+               "gap_sv0_m": gap, "sv0_v": float(t["sv0_v"]),
+               "level": t["relax_level"], "cost": chosen, "ahead": status,
+               "ahead_cost": cost, "forbidden_by": ""}
+        searched = any(r["forbidden_by"] for r in out)
+        if removals and np.isnan(cost) and not (removals == "first" and searched):
+            ok = [f for f in fams
+                  if solve_ahead(nm, without(nm, a, st.prob, f, rows), st.prob)[0]
+                  in ("ok", "ok*")]
+            row["forbidden_by"] = ",".join(ok) if ok else "(no single family)"
+        out.append(row)
+    return pd.DataFrame(out)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", choices=["vb", "default"], default="vb")
@@ -229,6 +308,9 @@ def main(argv=None) -> int:
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--steps", choices=["failed", "all"], default="failed")
     ap.add_argument("--csv", default=None, help="also write the table here")
+    ap.add_argument("--ahead", action="store_true",
+                    help="instead: per step before the merge, could the EV merge ahead of "
+                         "SV 0 in every mode, at what cost, and what forbids it")
     a = ap.parse_args(argv)
     try:
         over = dict(parse_override(s) for s in a.sets)
@@ -244,6 +326,15 @@ def main(argv=None) -> int:
     if a.episode < 0:
         print(f"error: --episode {a.episode}: must be >= 0", file=sys.stderr)
         return 2
+    if a.ahead:
+        table = trace_ahead(cfg, a.episode)
+        pd.set_option("display.width", 250)
+        print(f"episode {a.episode} ({a.scenario}): merging ahead of SV 0 in every mode")
+        print(table.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
+        if a.csv:
+            table.to_csv(a.csv, index=False)
+            print(f"wrote {a.csv}")
+        return 0
     table, trace = trace_episode(cfg, a.episode, a.steps)
     pd.set_option("display.width", 250)
     pd.set_option("display.max_columns", 60)

@@ -10,6 +10,7 @@ the figures are drawn from their traces into docs/figures/.
 import argparse
 import io
 import math
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -91,6 +92,57 @@ def _claims(df: pd.DataFrame) -> str:
             f"{both['min_d_sv0_p'].mean():.2f} m).")
 
 
+def _fewer(df: pd.DataFrame, m: dict) -> str:
+    """A note when a run has fewer episodes than its sweep file in sweeps/ asks for (a
+    shorter run than `make studies`'s), else ''."""
+    path = HERE.parent / "sweeps" / f"{m['sweep']['name']}.toml"
+    if not path.is_file():
+        return ""
+    want = int(tomllib.loads(path.read_text()).get("episodes", 0))
+    have = int(df["episode"].nunique())
+    return (f"**{have} episodes, fewer than the {want} of `sweeps/{path.name}`** (run with "
+            f"`--episodes {have}`).\n\n" if have < want else "")
+
+
+def _ahead(root: str, manifest: dict, episode: int) -> str:
+    """Why IA-BMPC does not merge ahead of SV 0: per step of one episode before the merge,
+    the cost of the plan taken and whether the same step's level 0 had a plan ending ahead
+    of SV 0 in every mode, its cost, and (at the first step without one) which single
+    constraint family's removal gives one (``ia_bmpc_trace.trace_ahead``)."""
+    from ia_bmpc_trace import trace_ahead
+
+    cfg = from_dict(manifest["points"][0]["config"])
+    t = trace_ahead(cfg, episode, removals="first")
+    if t.empty:
+        return f"Episode {episode} has no step with the EV ahead of SV0 before it merges.\n"
+    ok = t["ahead"].isin(["ok", "ok*"])
+    ratio = (t.loc[ok, "ahead_cost"] / t.loc[ok, "cost"]).replace([np.inf, -np.inf], np.nan)
+    lines = [f"Episode {episode}, every step before the merge with the EV ahead of SV0: "
+             f"a plan in which every SV0 branch ends past its mode's box (the EV ahead of SV0 "
+             f"whichever mode SV0 drives in, every other constraint of level 0 kept) existed "
+             f"in {int(ok.sum())} of {len(t)} steps"]
+    if ok.any() and ratio.notna().any():
+        lines.append(f", at {ratio.min():.0f} to {ratio.max():.0f} times the cost of the plan "
+                     f"taken")
+    bad = t[~ok]
+    if len(bad):
+        first = bad.iloc[0]
+        by = first["forbidden_by"] or "(not searched)"
+        lines.append(f"; from step {int(first['k'])} on (gap {first['gap_sv0_m']:.2f} m, "
+                     f"{first['ev_v']:.2f} m/s against SV0's {first['sv0_v']:.2f} m/s) it "
+                     f"had none, and the single constraint families whose removal gives one "
+                     f"there: {by}")
+    out = ["".join(lines) + ".\n",
+           "| k | EV x [m] | EV y [m] | EV v [m/s] | gap to SV0 [m] | SV0 v [m/s] | "
+           "cost taken | ahead in every mode | its cost | removal that allows it |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
+    for _, r in t.iterrows():
+        out.append(f"| {int(r['k'])} | {r['ev_x']:.1f} | {r['ev_y']:.2f} | {r['ev_v']:.2f} | "
+                   f"{r['gap_sv0_m']:.2f} | {r['sv0_v']:.2f} | {r['cost']:.3g} | "
+                   f"{r['ahead']} | {r['ahead_cost']:.3g} | {r['forbidden_by']} |")
+    return "\n".join(out) + "\n"
+
+
 def _figure(root: str, manifest: dict, planner: str, episode: int, out: Path) -> str:
     cfg = from_dict(manifest["points"][0]["config"])
     tr = mcjax.load_traces(root, planner=planner, episodes=[episode], points=[0])
@@ -137,9 +189,14 @@ def main() -> None:
                        ("default", "The default scenario (Section V-A initial states)")):
         df, m = runs[key]
         w(f"\n## {title}: `proposed` vs `ia-bmpc`, {df['episode'].nunique()} episodes\n\n")
+        w(_fewer(df, m))
         w(_comparison(df) + "\n\n")
         w(_claims(df) + "\n\n")
         ep = _median_episode(df, "ia-bmpc", "min_d_sv0")
+        ia = df[df["planner"] == "ia-bmpc"]
+        if key == "section5b" and not (ia["approach"] == "ahead").all():
+            w("### Why IA-BMPC does not merge ahead of SV0 here\n\n")
+            w(_ahead(getattr(a, key), m, ep) + "\n")
         names = [_figure(getattr(a, key), m, p, ep, figs / f"{key}_{p}_{ep}.png")
                  for p in ("ia-bmpc", "proposed")]
         w(f"Episode {ep} (IA-BMPC's median minimum distance to SV0):\n\n")
@@ -148,6 +205,7 @@ def main() -> None:
     df, m = runs["dense"]
     w(f"\n## Dense lane 2: 5 IDM SVs, randomised gaps and speeds, "
       f"{df['episode'].nunique()} episodes\n\n")
+    w(_fewer(df, m))
     w(m["sweep"].get("description", "") + "\n\n")
     w(render(table3(df), "markdown", "3") + "\n\n")
     ep = _median_episode(df, "proposed", "merge_time_s")
