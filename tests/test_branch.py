@@ -652,10 +652,12 @@ def test_ia_bmpc_never_collides_nor_crosses_the_lane_end(study100):
 
 
 # The paper (Section V-B) shows IA-BMPC merging ahead of SV0 with a smaller minimum
-# distance to SV0 than the proposed method. Measured (tests above, 100 episodes): a
-# collision-free IA-BMPC merges between SV0 and SV1 in the V-B scenario (SV0 accelerates and
-# never yields, and the acceleration margins that keep the EV safe close the gap ahead of
-# it), so the claim does not hold; the test asserts it and is expected to fail.
+# distance to SV0 than the proposed method. Measured (tests above, 100 episodes; 200 on
+# docs/studies.md): a collision-free IA-BMPC merges between SV0 and SV1 in the V-B scenario.
+# A plan ahead of SV0 in every mode exists in the first steps but costs many times the plan
+# taken (the cost tracks SV0's current speed while SV0 accelerates), and once SV0 has
+# passed none exists (analysis/ia_bmpc_trace.py --ahead), so the claim does not hold; the
+# test asserts it and is expected to fail.
 PAPER_VB = ("paper §V-B: IA-BMPC merges ahead of SV0 closer than the proposed planner; "
             "measured: it merges between SV0 and SV1 (see tests/test_branch.py)")
 

@@ -36,12 +36,14 @@ docs/studies.md, from sweeps/ia_bmpc.toml and sweeps/section5b.toml):
   stay in lane 1 and be able to stop before x_ter: the EV never commits to a lane change it
   could not abort until it does so on purpose;
 - **a terminal set invariant beyond the horizon**: past the lane line and ahead of an SV,
-  every branch ends at least as fast as that SV in its mode, so that constant speeds keep
-  the order (braking in front of a faster SV is what a 2.5 s horizon cannot see); with
-  ``branch.order_reachable``, only the branches whose mode box the EV can stay ahead of at
-  full acceleration (:func:`terminal_order`);
-- **acceleration margins**: every mode's box grows by ``accel_margin_mps2`` t^2/2 over the
-  prediction. The modes are speed targets; the SVs of this scenario accelerate (SV 0 within
+  every branch ends at least as fast as the front of that SV's mode box (the mode speed plus
+  the margin's rate, ``branch.order_margin``; :func:`order_speed`), so that it is still ahead
+  of the next step's box (braking in front of a faster SV is what a 2.5 s horizon cannot
+  see); with ``branch.order_reachable``, only the branches whose mode box the EV can stay
+  ahead of at full acceleration (:func:`terminal_order`);
+- **acceleration margins**: every mode's box grows by ``accel_margin_mps2`` t^2/2 for at
+  most ``accel_margin_cap_s``, then at the speed offset reached (:func:`accel_margin`). The
+  modes are speed targets; the SVs of this scenario accelerate (SV 0 within
   ``traffic.lead_acc_window_mps2``) and never yield;
 - **an explicit relaxation order**, one level per solve of the same NLP, taken only while
   the previous level is infeasible: (0) every keep-out and terminal order hard, the comfort
@@ -398,8 +400,9 @@ class BranchNMPC(SolveCycle):
             jb += q_v * (prev[3] - v_nom) ** 2 + q_y * (prev[1] - self.y_target) ** 2
             cost += cw[b] * jb
             # a terminal set invariant beyond the horizon: in lane 2 ahead of the mode's SV
-            # (``order[b]`` = 1), the EV ends at least as fast as it, so that constant speeds
-            # keep the order (braking in front of an SV is what the horizon cannot see)
+            # (``order[b]`` = 1), the EV ends at least as fast as its box's front
+            # (:func:`order_speed`), so that it stays ahead of the next step's box (braking
+            # in front of an SV is what the horizon cannot see)
             sig_t = w[lay[("sigT", b)][0][0]]
             row(("term", b), order[b] * (v_sv_end[b] - prev[3]) - sig_t, -ca.inf, 0.0,
                 "order")
