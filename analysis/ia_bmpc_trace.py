@@ -327,7 +327,7 @@ def main(argv=None) -> int:
         print(f"error: --episode {a.episode}: must be >= 0", file=sys.stderr)
         return 2
     if a.ahead:
-        table = trace_ahead(cfg, a.episode)
+        table = trace_ahead(cfg, a.episode, removals="first")
         pd.set_option("display.width", 250)
         print(f"episode {a.episode} ({a.scenario}): merging ahead of SV 0 in every mode")
         print(table.to_string(index=False, float_format=lambda v: f"{v:.2f}"))

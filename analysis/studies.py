@@ -1,10 +1,14 @@
 """docs/studies.md: the IA-BMPC study (Section V-B and the default scenario, `proposed` vs
 `ia-bmpc`) and the dense 5-SV study, from real runs.
 
-`python analysis/studies.py --section5b DIR --default DIR --dense DIR [--out FILE]`, where the
-DIRs are `mcjax run sweeps/{section5b,ia_bmpc,dense}.toml --traces` outputs; `make studies`
-runs the three studies and this script. Every number on the page is read from those outputs;
-the figures are drawn from their traces into docs/figures/.
+`python analysis/studies.py --section5b DIR --default DIR --dense DIR [--out FILE]
+[--ahead-csv FILE]`, where the DIRs are `mcjax run sweeps/{section5b,ia_bmpc,dense}.toml
+--traces` outputs; `make studies` runs the three studies and this script. Every number on the
+page is read from those outputs; the figures are drawn from their traces into docs/figures/.
+Where IA-BMPC does not always merge ahead in Section V-B, the page asks, step by step in its
+median episode, whether a plan ahead of SV0 existed and what forbade it (computed here by
+re-running that episode, or read from `--ahead-csv`, a table `analysis/ia_bmpc_trace.py
+--ahead` wrote for it, checked against the run's trace).
 """
 
 import argparse
@@ -104,15 +108,26 @@ def _fewer(df: pd.DataFrame, m: dict) -> str:
             f"`--episodes {have}`).\n\n" if have < want else "")
 
 
-def _ahead(root: str, manifest: dict, episode: int) -> str:
+def _ahead(root: str, manifest: dict, episode: int, csv: str | None = None) -> str:
     """Why IA-BMPC does not merge ahead of SV 0: per step of one episode before the merge,
     the cost of the plan taken and whether the same step's level 0 had a plan ending ahead
     of SV 0 in every mode, its cost, and (at the first step without one) which single
     constraint family's removal gives one (``ia_bmpc_trace.trace_ahead``)."""
     from ia_bmpc_trace import trace_ahead
 
-    cfg = from_dict(manifest["points"][0]["config"])
-    t = trace_ahead(cfg, episode, removals="first")
+    if csv is None:
+        cfg = from_dict(manifest["points"][0]["config"])
+        t = trace_ahead(cfg, episode, removals="first")
+    else:  # written by `ia_bmpc_trace.py --ahead --csv` for this episode: checked against it
+        t = pd.read_csv(csv, keep_default_na=False, na_values=[""])
+        t["forbidden_by"] = t["forbidden_by"].fillna("")
+        run = mcjax.load_traces(root, planner="ia-bmpc", episodes=[episode], points=[0])
+        run = run.set_index("k")
+        ks = t["k"].astype(int).to_numpy()
+        if t.empty or not set(ks) <= set(run.index) or not np.allclose(
+                t["ev_x"].to_numpy(float), run.loc[ks, "ev_x"].to_numpy(float), atol=1e-6):
+            raise SystemExit(f"--ahead-csv {csv}: not the trace of ia-bmpc episode {episode} "
+                             f"of {root} (its EV positions differ)")
     if t.empty:
         return f"Episode {episode} has no step with the EV ahead of SV0 before it merges.\n"
     ok = t["ahead"].isin(["ok", "ok*"])
@@ -169,6 +184,10 @@ def main() -> None:
     ap.add_argument("--default", required=True)
     ap.add_argument("--dense", required=True)
     ap.add_argument("--out", default=str(HERE.parent / "docs" / "studies.md"))
+    ap.add_argument("--ahead-csv", default=None,
+                    help="the V-B merge-ahead table already written by `ia_bmpc_trace.py "
+                         "--scenario vb --episode E --ahead --csv FILE` for the median "
+                         "episode E (checked against the run), instead of recomputing it")
     a = ap.parse_args()
     out = Path(a.out)
     figs = out.parent / "figures"
@@ -196,7 +215,7 @@ def main() -> None:
         ia = df[df["planner"] == "ia-bmpc"]
         if key == "section5b" and not (ia["approach"] == "ahead").all():
             w("### Why IA-BMPC does not merge ahead of SV0 here\n\n")
-            w(_ahead(getattr(a, key), m, ep) + "\n")
+            w(_ahead(getattr(a, key), m, ep, a.ahead_csv) + "\n")
         names = [_figure(getattr(a, key), m, p, ep, figs / f"{key}_{p}_{ep}.png")
                  for p in ("ia-bmpc", "proposed")]
         w(f"Episode {ep} (IA-BMPC's median minimum distance to SV0):\n\n")
