@@ -158,6 +158,17 @@ def _ahead(root: str, manifest: dict, episode: int, csv: str | None = None) -> s
     return "\n".join(out) + "\n"
 
 
+def _kept_dense(page: Path) -> tuple[str, str]:
+    """(the dense run's provenance line, its section to the page's end) of an existing page,
+    to carry over verbatim; exits naming the page when it has none."""
+    text = page.read_text() if page.is_file() else ""
+    line = next((ln for ln in text.splitlines() if ln.startswith("- `dense`:")), None)
+    at = text.find("## Dense lane 2")
+    if line is None or at < 0:
+        raise SystemExit(f"--dense not given and {page} has no dense section to carry over")
+    return line, text[at:].rstrip("\n") + "\n"
+
+
 def _figure(root: str, manifest: dict, planner: str, episode: int, out: Path) -> str:
     cfg = from_dict(manifest["points"][0]["config"])
     tr = mcjax.load_traces(root, planner=planner, episodes=[episode], points=[0])
@@ -182,7 +193,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--section5b", required=True)
     ap.add_argument("--default", required=True)
-    ap.add_argument("--dense", required=True)
+    ap.add_argument("--dense", default=None,
+                    help="the dense study's run; without it, the dense section and its "
+                         "provenance line are carried over unchanged from the page at --out "
+                         "(the dense study runs no IA-BMPC)")
     ap.add_argument("--out", default=str(HERE.parent / "docs" / "studies.md"))
     ap.add_argument("--ahead-csv", default=None,
                     help="the V-B merge-ahead table already written by `ia_bmpc_trace.py "
@@ -192,7 +206,9 @@ def main() -> None:
     out = Path(a.out)
     figs = out.parent / "figures"
     figs.mkdir(parents=True, exist_ok=True)
-    runs = {k: read_complete(getattr(a, k)) for k in ("section5b", "default", "dense")}
+    keys = ("section5b", "default") + (("dense",) if a.dense else ())
+    runs = {k: read_complete(getattr(a, k)) for k in keys}
+    kept = None if a.dense else _kept_dense(out)
     buf = io.StringIO()
     w = buf.write
     w("# Studies: IA-BMPC next to the proposed planner, and a dense 5-SV lane\n\n")
@@ -200,6 +216,8 @@ def main() -> None:
       "page is typed by hand.\n\n")
     for k, (_, m) in runs.items():
         w(f"- {_provenance(k, m)}\n")
+    if kept:
+        w(kept[0] + "\n")
     w("\nGaps are bumper-to-bumper distances along x while the boxes overlap laterally "
       "(`min_d_sv*`) and while both vehicles are in lane 2 (\"same lane\"), in metres, "
       "mean ± std over the episodes. Step time: the planner's wall time per closed-loop step "
@@ -221,6 +239,14 @@ def main() -> None:
         w(f"Episode {ep} (IA-BMPC's median minimum distance to SV0):\n\n")
         for p, nm in zip(("ia-bmpc", "proposed"), names, strict=True):
             w(f"![{p}, episode {ep}](figures/{nm})\n")
+    if kept:
+        w("\n" + kept[1].replace("\n\n", "\n\n(Carried over unchanged from this page's "
+                                  "previous generation, with its provenance line above: "
+                                  "the dense study runs no IA-BMPC; `make studies` reruns "
+                                  "it.)\n\n", 1))
+        atomic_write(out, lambda t: Path(t).write_text(buf.getvalue()))
+        print(f"wrote {out} (the dense section carried over)")
+        return
     df, m = runs["dense"]
     w(f"\n## Dense lane 2: 5 IDM SVs, randomised gaps and speeds, "
       f"{df['episode'].nunique()} episodes\n\n")
