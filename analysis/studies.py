@@ -1,15 +1,20 @@
 """docs/studies.md: the IA-BMPC study (Section V-B and the default scenario, `proposed` vs
 `ia-bmpc`) and the dense 5-SV study, from real runs.
 
-`python analysis/studies.py --section5b DIR --default DIR --dense DIR [--out FILE]`, where the
-DIRs are `mcjax run sweeps/{section5b,ia_bmpc,dense}.toml --traces` outputs; `make studies`
-runs the three studies and this script. Every number on the page is read from those outputs;
-the figures are drawn from their traces into docs/figures/.
+`python analysis/studies.py --section5b DIR --default DIR --dense DIR [--out FILE]
+[--ahead-csv FILE]`, where the DIRs are `mcjax run sweeps/{section5b,ia_bmpc,dense}.toml
+--traces` outputs; `make studies` runs the three studies and this script. Every number on the
+page is read from those outputs; the figures are drawn from their traces into docs/figures/.
+Where IA-BMPC does not always merge ahead in Section V-B, the page asks, step by step in its
+median episode, whether a plan ahead of SV0 existed and what forbade it (computed here by
+re-running that episode, or read from `--ahead-csv`, a table `analysis/ia_bmpc_trace.py
+--ahead` wrote for it, checked against the run's trace).
 """
 
 import argparse
 import io
 import math
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -91,6 +96,79 @@ def _claims(df: pd.DataFrame) -> str:
             f"{both['min_d_sv0_p'].mean():.2f} m).")
 
 
+def _fewer(df: pd.DataFrame, m: dict) -> str:
+    """A note when a run has fewer episodes than its sweep file in sweeps/ asks for (a
+    shorter run than `make studies`'s), else ''."""
+    path = HERE.parent / "sweeps" / f"{m['sweep']['name']}.toml"
+    if not path.is_file():
+        return ""
+    want = int(tomllib.loads(path.read_text()).get("episodes", 0))
+    have = int(df["episode"].nunique())
+    return (f"**{have} episodes, fewer than the {want} of `sweeps/{path.name}`** (run with "
+            f"`--episodes {have}`).\n\n" if have < want else "")
+
+
+def _ahead(root: str, manifest: dict, episode: int, csv: str | None = None) -> str:
+    """Why IA-BMPC does not merge ahead of SV 0: per step of one episode before the merge,
+    the cost of the plan taken and whether the same step's level 0 had a plan ending ahead
+    of SV 0 in every mode, its cost, and (at the first step without one) which single
+    constraint family's removal gives one (``ia_bmpc_trace.trace_ahead``)."""
+    from ia_bmpc_trace import trace_ahead
+
+    if csv is None:
+        cfg = from_dict(manifest["points"][0]["config"])
+        t = trace_ahead(cfg, episode, removals="first")
+    else:  # written by `ia_bmpc_trace.py --ahead --csv` for this episode: checked against it
+        t = pd.read_csv(csv, keep_default_na=False, na_values=[""])
+        t["forbidden_by"] = t["forbidden_by"].fillna("")
+        run = mcjax.load_traces(root, planner="ia-bmpc", episodes=[episode], points=[0])
+        run = run.set_index("k")
+        ks = t["k"].astype(int).to_numpy()
+        if t.empty or not set(ks) <= set(run.index) or not np.allclose(
+                t["ev_x"].to_numpy(float), run.loc[ks, "ev_x"].to_numpy(float), atol=1e-6):
+            raise SystemExit(f"--ahead-csv {csv}: not the trace of ia-bmpc episode {episode} "
+                             f"of {root} (its EV positions differ)")
+    if t.empty:
+        return f"Episode {episode} has no step with the EV ahead of SV0 before it merges.\n"
+    ok = t["ahead"].isin(["ok", "ok*"])
+    ratio = (t.loc[ok, "ahead_cost"] / t.loc[ok, "cost"]).replace([np.inf, -np.inf], np.nan)
+    lines = [f"Episode {episode}, every step before the merge with the EV ahead of SV0: "
+             f"a plan in which every SV0 branch ends past its mode's box (the EV ahead of SV0 "
+             f"whichever mode SV0 drives in, every other constraint of level 0 kept) existed "
+             f"in {int(ok.sum())} of {len(t)} steps"]
+    if ok.any() and ratio.notna().any():
+        lines.append(f", at {ratio.min():.0f} to {ratio.max():.0f} times the cost of the plan "
+                     f"taken")
+    bad = t[~ok]
+    if len(bad):
+        first = bad.iloc[0]
+        by = first["forbidden_by"] or "(not searched)"
+        lines.append(f"; from step {int(first['k'])} on (gap {first['gap_sv0_m']:.2f} m, "
+                     f"{first['ev_v']:.2f} m/s against SV0's {first['sv0_v']:.2f} m/s) it "
+                     f"had none, and the single constraint families whose removal gives one "
+                     f"there: {by}")
+    out = ["".join(lines) + ".\n",
+           "| k | EV x [m] | EV y [m] | EV v [m/s] | gap to SV0 [m] | SV0 v [m/s] | "
+           "cost taken | ahead in every mode | its cost | removal that allows it |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
+    for _, r in t.iterrows():
+        out.append(f"| {int(r['k'])} | {r['ev_x']:.1f} | {r['ev_y']:.2f} | {r['ev_v']:.2f} | "
+                   f"{r['gap_sv0_m']:.2f} | {r['sv0_v']:.2f} | {r['cost']:.3g} | "
+                   f"{r['ahead']} | {r['ahead_cost']:.3g} | {r['forbidden_by']} |")
+    return "\n".join(out) + "\n"
+
+
+def _kept_dense(page: Path) -> tuple[str, str]:
+    """(the dense run's provenance line, its section to the page's end) of an existing page,
+    to carry over verbatim; exits naming the page when it has none."""
+    text = page.read_text() if page.is_file() else ""
+    line = next((ln for ln in text.splitlines() if ln.startswith("- `dense`:")), None)
+    at = text.find("## Dense lane 2")
+    if line is None or at < 0:
+        raise SystemExit(f"--dense not given and {page} has no dense section to carry over")
+    return line, text[at:].rstrip("\n") + "\n"
+
+
 def _figure(root: str, manifest: dict, planner: str, episode: int, out: Path) -> str:
     cfg = from_dict(manifest["points"][0]["config"])
     tr = mcjax.load_traces(root, planner=planner, episodes=[episode], points=[0])
@@ -115,13 +193,22 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--section5b", required=True)
     ap.add_argument("--default", required=True)
-    ap.add_argument("--dense", required=True)
+    ap.add_argument("--dense", default=None,
+                    help="the dense study's run; without it, the dense section and its "
+                         "provenance line are carried over unchanged from the page at --out "
+                         "(the dense study runs no IA-BMPC)")
     ap.add_argument("--out", default=str(HERE.parent / "docs" / "studies.md"))
+    ap.add_argument("--ahead-csv", default=None,
+                    help="the V-B merge-ahead table already written by `ia_bmpc_trace.py "
+                         "--scenario vb --episode E --ahead --csv FILE` for the median "
+                         "episode E (checked against the run), instead of recomputing it")
     a = ap.parse_args()
     out = Path(a.out)
     figs = out.parent / "figures"
     figs.mkdir(parents=True, exist_ok=True)
-    runs = {k: read_complete(getattr(a, k)) for k in ("section5b", "default", "dense")}
+    keys = ("section5b", "default") + (("dense",) if a.dense else ())
+    runs = {k: read_complete(getattr(a, k)) for k in keys}
+    kept = None if a.dense else _kept_dense(out)
     buf = io.StringIO()
     w = buf.write
     w("# Studies: IA-BMPC next to the proposed planner, and a dense 5-SV lane\n\n")
@@ -129,6 +216,8 @@ def main() -> None:
       "page is typed by hand.\n\n")
     for k, (_, m) in runs.items():
         w(f"- {_provenance(k, m)}\n")
+    if kept:
+        w(kept[0] + "\n")
     w("\nGaps are bumper-to-bumper distances along x while the boxes overlap laterally "
       "(`min_d_sv*`) and while both vehicles are in lane 2 (\"same lane\"), in metres, "
       "mean ± std over the episodes. Step time: the planner's wall time per closed-loop step "
@@ -137,17 +226,31 @@ def main() -> None:
                        ("default", "The default scenario (Section V-A initial states)")):
         df, m = runs[key]
         w(f"\n## {title}: `proposed` vs `ia-bmpc`, {df['episode'].nunique()} episodes\n\n")
+        w(_fewer(df, m))
         w(_comparison(df) + "\n\n")
         w(_claims(df) + "\n\n")
         ep = _median_episode(df, "ia-bmpc", "min_d_sv0")
+        ia = df[df["planner"] == "ia-bmpc"]
+        if key == "section5b" and not (ia["approach"] == "ahead").all():
+            w("### Why IA-BMPC does not merge ahead of SV0 here\n\n")
+            w(_ahead(getattr(a, key), m, ep, a.ahead_csv) + "\n")
         names = [_figure(getattr(a, key), m, p, ep, figs / f"{key}_{p}_{ep}.png")
                  for p in ("ia-bmpc", "proposed")]
         w(f"Episode {ep} (IA-BMPC's median minimum distance to SV0):\n\n")
         for p, nm in zip(("ia-bmpc", "proposed"), names, strict=True):
             w(f"![{p}, episode {ep}](figures/{nm})\n")
+    if kept:
+        w("\n" + kept[1].replace("\n\n", "\n\n(Carried over unchanged from this page's "
+                                  "previous generation, with its provenance line above: "
+                                  "the dense study runs no IA-BMPC; `make studies` reruns "
+                                  "it.)\n\n", 1))
+        atomic_write(out, lambda t: Path(t).write_text(buf.getvalue()))
+        print(f"wrote {out} (the dense section carried over)")
+        return
     df, m = runs["dense"]
     w(f"\n## Dense lane 2: 5 IDM SVs, randomised gaps and speeds, "
       f"{df['episode'].nunique()} episodes\n\n")
+    w(_fewer(df, m))
     w(m["sweep"].get("description", "") + "\n\n")
     w(render(table3(df), "markdown", "3") + "\n\n")
     ep = _median_episode(df, "proposed", "merge_time_s")
