@@ -273,7 +273,7 @@ def test_rare_events_page_from_tiny_runs(tmp_path):
                   'per_level = 50\nbatch = 50\nbudget = 200\nrel_error = 0.5\n')
     plain, est, sus = tmp_path / "plain", tmp_path / "est", tmp_path / "sus"
     # the subset estimate's event is common enough in 12 steps to have failures to dissect
-    for cmd, d, more in (("run", plain, ()), ("estimate", est, ()),
+    for cmd, d, more in (("run", plain, ()), ("estimate", est, ("--method", "design")),
                          ("estimate", sus, ("--method", "subset", "--event",
                                             "min_d_sv0 < 4.345"))):
         r = _mcjax(cmd, sw, "--out", d, "--executor", "serial", "--quiet", *more)
