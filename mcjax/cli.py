@@ -8,7 +8,6 @@ once.
 
 from __future__ import annotations
 
-import errno
 import json
 import os
 import signal
@@ -55,20 +54,13 @@ def _fail(msg: str) -> None:
 # the commands that load JAX and the solvers (the others only read files)
 NEEDS_JAX = ("run", "estimate", "episode", "traffic", "bench")
 
-# errno -> the resource it names
-_RESOURCES = {errno.EFBIG: "the file-size limit (ulimit -f)",
-              errno.ENOSPC: "no space left on the device",
-              errno.EDQUOT: "the disk quota",
-              errno.ENOMEM: "out of memory (ulimit -v or the machine's memory)",
-              errno.EMFILE: "the open-files limit (ulimit -n)",
-              errno.EAGAIN: "the process or thread limit (ulimit -u) or memory"}
-
-
 def _os_error(e: OSError) -> str:
     """An OSError as one line: what failed, on which file, and the resource it names."""
+    from mcjax.io import resource_named
+
     what = e.strerror or " ".join(str(e).split())[:200] or type(e).__name__
     where = f" ({e.filename})" if getattr(e, "filename", None) else ""
-    res = _RESOURCES.get(e.errno)
+    res = resource_named(e)
     return f"{what}{where}" + (f": {res}" if res else "")
 
 

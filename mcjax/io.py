@@ -76,7 +76,7 @@ import pandas as pd
 
 __all__ = ["OutputDir", "OutputError", "CorruptFile", "load", "load_traces", "provenance",
            "atomic_write", "file_sha256", "code_fingerprint", "read_manifest", "leftovers",
-           "MANIFEST", "FORMAT", "DEPENDENCIES"]
+           "resource_named", "MANIFEST", "FORMAT", "DEPENDENCIES"]
 
 log = logging.getLogger("mcjax")
 
@@ -102,6 +102,21 @@ DATASETS = ("episodes", "steps")
 # the packages whose versions shape the results: a resume refuses to mix them
 DEPENDENCIES = ("mcjax", "python", "jax", "jaxlib", "casadi", "numpy", "scipy", "pandas",
                 "pyarrow", "osqp", "qpsolvers", "daqp")
+
+
+# errno -> the resource of the system an OSError names (docs/design.md §4.4: a limit ends in
+# one line that names it)
+RESOURCES = {errno.EFBIG: "the file-size limit (ulimit -f)",
+             errno.ENOSPC: "no space left on the device",
+             errno.EDQUOT: "the disk quota",
+             errno.ENOMEM: "out of memory (ulimit -v or the machine's memory)",
+             errno.EMFILE: "the open-files limit (ulimit -n)",
+             errno.EAGAIN: "the process or thread limit (ulimit -u) or memory"}
+
+
+def resource_named(e: BaseException) -> str | None:
+    """The resource of the system that the OSError ``e`` names (None: none of them)."""
+    return RESOURCES.get(getattr(e, "errno", None))
 
 
 class OutputError(RuntimeError):
@@ -437,7 +452,7 @@ def _read_table(path: Path, expect: Expect | bool, columns: list[str] | None = N
         _verify_bytes(path, data)
     try:
         table = pq.read_table(pa.BufferReader(data), columns=columns)
-    except MemoryError:
+    except MemoryError:  # pyarrow's ArrowMemoryError too: out of memory, the part intact
         raise
     except Exception as e:  # noqa: BLE001 - pyarrow raises several kinds
         raise CorruptFile(path, f"unreadable part file ({type(e).__name__})") from None
@@ -474,6 +489,8 @@ def expect_of(root: Path, manifest: dict | None) -> Expect:
             for p in [*part_files(root / "episodes"), *part_files(root / "steps")]:
                 try:
                     meta = pq.read_schema(p).metadata or {}
+                except MemoryError:
+                    raise
                 except Exception:  # noqa: BLE001, S112 - a bad part is named when read
                     continue
                 Expect(verify, None, root / MANIFEST).check(p, meta)
@@ -1212,6 +1229,8 @@ def _merge_trace_parts(d: Path, metadata: dict[str, str], expect: Expect | bool 
             verify_file(p)
         try:
             schema = pq.read_schema(p)
+        except MemoryError:  # pyarrow's ArrowMemoryError too: out of memory, the part intact
+            raise
         except Exception as e:  # noqa: BLE001 - pyarrow raises several kinds
             raise CorruptFile(p, f"unreadable part file ({type(e).__name__})") from None
         expect.check(p, schema.metadata)
@@ -1386,6 +1405,8 @@ def load_traces(root: str | Path, planner: str | list[str] | None = None,
             verify_file(f)
         try:
             schema = ds.dataset(str(f), format="parquet").schema
+        except MemoryError:
+            raise
         except Exception as e:  # noqa: BLE001 - pyarrow raises several kinds
             raise CorruptFile(f, f"unreadable part file ({type(e).__name__})") from None
         expect.check(f, schema.metadata)

@@ -45,6 +45,7 @@ from mcjax.io import (
     identity,
     output_entries,
     provenance,
+    resource_named,
     row_keys,
     versions,
     worker_fingerprint,
@@ -333,8 +334,10 @@ def failed_run(e: BaseException, out: OutputDir, wrote: bool, manifest: dict,
                 "the old output is left as it was" if out.work != out.root else
                 f"rows written so far are kept; fix it and `mcjax {command} ... --resume` "
                 "continues" if wrote else "nothing was kept")
+        res = resource_named(e)  # a limit of the system: named (docs/design.md §4.4, rule 6)
         err = OutputError(f"--out {out.label}: {e.strerror or e} while writing "
-                          f"({getattr(e, 'filename', None) or 'the output'}); {then}")
+                          f"({getattr(e, 'filename', None) or 'the output'})"
+                          f"{': ' + res if res else ''}; {then}")
     try:
         if out.work != out.root or not wrote:  # an overwrite, or nothing written yet
             out.abort(wrote)
@@ -450,7 +453,11 @@ def run_study(sweep: Sweep, out_dir: str | Path, *, executor: str = "process",
                                 f"no row ({why}{'; ...' if len(col.infra) > 1 else ''}); they "
                                 f"are not counted as planner failures; {then}")
         for name, draw in figures.items():
-            draw(df, out.work / name)
+            try:
+                draw(df, out.work / name)
+            except OSError as e:  # the plotting library's write names no file: this one
+                e.filename = e.filename or str(out.work / name)
+                raise
         manifest.update({"status": "complete", "finished": _now(), "wall_s": round(wall, 2),
                          "counts": counts})
         out.write_manifest(manifest)

@@ -1548,18 +1548,27 @@ def test_11_compare_with_an_unknown_planner_is_an_error(complete_run):
 # a killed Dask scheduler ------------------------------------------------------------------
 
 
-def _mcjax_with_file_size_limit(n: int, *args, env=None):
-    """The command line with RLIMIT_FSIZE = ``n`` and SIGXFSZ ignored (a write past the limit
-    fails with EFBIG, as on a full disk). Set by a small launcher that then execs the
+def _mcjax_with_limit(limit: str, n: int, *args, env=None, timeout=300):
+    """The command line with the resource limit ``limit`` (``RLIMIT_FSIZE``: ulimit -f,
+    ``RLIMIT_AS``: ulimit -v) at ``n`` bytes, and SIGXFSZ ignored (a write past the file-size
+    limit fails with EFBIG, as on a full disk). Set by a small launcher that then execs the
     command line, rather than by preexec_fn: this test process runs JAX's threads, and
     preexec_fn forks it (CPython warns of a likely deadlock); both settings survive exec."""
     launcher = ("import os, resource, signal, sys; "
                 "signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
-                f"resource.setrlimit(resource.RLIMIT_FSIZE, ({n}, {n})); "
+                f"resource.setrlimit(resource.{limit}, ({n}, {n})); "
                 "os.execv(sys.executable, [sys.executable, '-m', 'mcjax.cli', *sys.argv[1:]])")
     return subprocess.run([sys.executable, "-c", launcher, *map(str, args)],
-                          capture_output=True, text=True, timeout=300,
+                          capture_output=True, text=True, timeout=timeout,
                           env={**os.environ, **(env or {})})
+
+
+def _mcjax_with_file_size_limit(n: int, *args, env=None):
+    return _mcjax_with_limit("RLIMIT_FSIZE", n, *args, env=env)
+
+
+# no compiled-solver cache, no byte code: the run writes into --out only
+ONLY_OUT = {"MCJAX_CACHE_DIR": "off", "MCJAX_CODEGEN": "0", "PYTHONDONTWRITEBYTECODE": "1"}
 
 
 @pytest.mark.parametrize("what", ["manifest", "part"])
@@ -2469,7 +2478,7 @@ def _one_line(r, needle):
     (("--workers", "1"), "exits", "SystemExit"),
     pytest.param(("--dask-local", "1"), "exits", "SystemExit", marks=pytest.mark.slow),
 ])
-def test_a_metric_that_exits_or_interrupts_stops_the_overwrite_in_one_line_old_output_kept(
+def test_r3_5a_a_metric_that_exits_or_interrupts_stops_the_overwrite_in_one_line_old_output_kept(
         tmp_path, complete_run, executor, metric, raised):
     """Before: SystemExit(0) from a metric ended `mcjax run` with exit 0 and nothing
     written (on every executor), and the staging folder was left as the old output's
@@ -2486,7 +2495,7 @@ def test_a_metric_that_exits_or_interrupts_stops_the_overwrite_in_one_line_old_o
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
 
 
-def test_a_metric_that_exits_stops_an_estimate_in_one_line(tmp_path):
+def test_r3_5a_a_metric_that_exits_stops_an_estimate_in_one_line(tmp_path):
     """Before: `mcjax estimate` exited 0 with no output at all."""
     _module(tmp_path, "sl_user", USER_CODE)
     sweep = tmp_path / "e.toml"
@@ -2504,7 +2513,7 @@ def test_a_metric_that_exits_stops_an_estimate_in_one_line(tmp_path):
     ("sl_exits_in_plan", "planner 'sl_exits_in_plan': raised SystemExit"),
     ("sl_exits_when_built", "planner 'sl_exits_when_built': its constructor raised SystemExit"),
 ])
-def test_a_planner_that_exits_stops_the_run_naming_it(tmp_path, isolated, planner, needle):
+def test_r3_5a_a_planner_that_exits_stops_the_run_naming_it(tmp_path, isolated, planner, needle):
     """Before: SystemExit from a planner's constructor or step ended the run (and a script
     calling mcjax.run) as if it had finished."""
     from mcjax.study import UserCodeError
@@ -2516,7 +2525,7 @@ def test_a_planner_that_exits_stops_the_run_naming_it(tmp_path, isolated, planne
     assert not (tmp_path / "o").exists()
 
 
-def test_a_metric_failing_in_every_episode_stops_the_run_instead_of_failing_the_planner(
+def test_r3_5b_a_metric_failing_in_every_episode_stops_the_run_instead_of_failing_the_planner(
         tmp_path, isolated):
     """Before: the run was "complete", every row a planner failure without the built-in
     columns. A metric's failure is not the planner's: the run stops naming the metric."""
@@ -2532,7 +2541,7 @@ def test_a_metric_failing_in_every_episode_stops_the_run_instead_of_failing_the_
 
 @pytest.mark.parametrize("metric,column", [("weighted", "log_weight"), ("staged", "stage"),
                                            ("keyed", "point")])
-def test_a_reserved_column_returned_by_a_metric_is_refused_when_the_sweep_loads(
+def test_r3_5c_a_reserved_column_returned_by_a_metric_is_refused_when_the_sweep_loads(
         tmp_path, isolated, metric, column):
     """Before: a metric returning log_weight (or stage, level, z_sha) ran every episode;
     only `mcjax report` then refused the rows as weighted."""
@@ -2552,7 +2561,7 @@ def test_a_reserved_column_returned_by_a_metric_is_refused_when_the_sweep_loads(
     assert all(column_clash(c) for c in WEIGHT_COLUMNS)
 
 
-def test_a_reserved_column_is_refused_by_the_command_line_before_any_episode(tmp_path):
+def test_r3_5c_a_reserved_column_is_refused_by_the_command_line_before_any_episode(tmp_path):
     sweep = _user_sweep(tmp_path, '["sl_user:weighted"]')
     r = _mcjax("run", sweep, "--out", tmp_path / "o", "--executor", "serial", "--quiet",
                env={"PYTHONPATH": str(tmp_path)})
@@ -2563,7 +2572,7 @@ def test_a_reserved_column_is_refused_by_the_command_line_before_any_episode(tmp
 @pytest.mark.parametrize("metric,column", [("an_object", "sl_obj"), ("a_list", "sl_list"),
                                            ("str_or_number", "str_or_number"),
                                            ("dict_str_or_number", "sl_kind")])
-def test_a_metric_returning_values_a_column_cannot_hold_stops_naming_it(tmp_path, isolated,
+def test_r3_5d_a_metric_returning_values_a_column_cannot_hold_stops_naming_it(tmp_path, isolated,
                                                                         metric, column):
     """Before: pyarrow's traceback when the rows were written (an object, a list, or a
     column that is a string in one episode and a number in another)."""
@@ -2576,7 +2585,7 @@ def test_a_metric_returning_values_a_column_cannot_hold_stops_naming_it(tmp_path
     assert f"metric {metric!r}: column {column!r}" in msg and "\n" not in msg, msg
 
 
-def test_a_column_of_two_kinds_across_workers_is_refused_by_the_collector():
+def test_r3_5d_a_column_of_two_kinds_across_workers_is_refused_by_the_collector():
     """Each worker checks its own episodes; the main process checks across them."""
     from types import SimpleNamespace
 
@@ -2595,7 +2604,7 @@ def test_a_column_of_two_kinds_across_workers_is_refused_by_the_collector():
         col._check_kinds({**base, "free": True})
 
 
-def test_a_users_ctrl_c_is_told_from_a_keyboard_interrupt_raised_by_plugin_code():
+def test_r3_5a_a_users_ctrl_c_is_told_from_a_keyboard_interrupt_raised_by_plugin_code():
     import threading
 
     from mcjax import stop
@@ -2649,7 +2658,7 @@ print(json.dumps(out))
 """
 
 
-def test_two_threads_calling_mcjax_run_at_once_both_work(tmp_path):
+def test_r3_6d_two_threads_calling_mcjax_run_at_once_both_work(tmp_path):
     """Before: the process died of a segmentation fault in CasADi (or one run raised)."""
     r = subprocess.run([sys.executable, "-c", THREADS, str(tmp_path)], capture_output=True,
                        text=True, timeout=300)
@@ -2663,3 +2672,84 @@ def test_two_threads_calling_mcjax_run_at_once_both_work(tmp_path):
     for i in range(2):
         assert _manifest(tmp_path / f"o{i}")["status"] == "complete"
 
+
+# resource limits --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("command", ["run", "estimate"])
+def test_r3_6a_an_address_space_limit_too_small_for_jax_is_one_line(tmp_path, command):
+    """Before: under ulimit -v 1.5 GB a run spun, ignored SIGTERM and SIGINT and printed
+    nothing (a library call waiting for a thread it could not start), until the deadline
+    here. Now one line naming the limit, before JAX loads, and nothing written."""
+    sweep = _sweep(tmp_path, 2, extra=ESTIMATE_TABLE if command == "estimate" else "")
+    out = tmp_path / "out"
+    r = _mcjax_with_limit("RLIMIT_AS", int(1.5 * 2**30), command, sweep, "--out", out,
+                          "--executor", "serial", "--quiet", env=ONLY_OUT, timeout=120)
+    _one_line_error(r, "the address-space limit (ulimit -v) is 1.50 GiB")
+    assert f"mcjax {command} needs at least" in r.stderr
+    assert not out.exists()
+
+
+# what pyarrow's allocator raises when malloc fails (seen under ulimit -v: "malloc of size
+# 104857600 failed"), raised where a part's bytes are decoded; the launcher puts it in place
+# in the command line's own process
+NO_MEMORY = """
+import sys
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+
+def read_table(*args, **kwargs):
+    raise pa.ArrowMemoryError("malloc of size 104857600 failed")
+
+
+pq.read_table = read_table
+from mcjax.cli import main
+
+main(sys.argv[1:], prog_name="mcjax")
+"""
+
+
+@pytest.mark.parametrize("how", ["report", "resume"])
+def test_r3_6b_a_memory_failure_reading_an_intact_part_is_out_of_memory(tmp_path, complete_run,
+                                                                       how):
+    """Before: at ulimit -v 3 GB a memory failure while a part was decoded was "unreadable
+    part file" (the part intact), and a resume set the intact part aside. Now one line
+    saying out of memory, and nothing changed."""
+    sweep, src = complete_run
+    out = _copy(src, tmp_path / "out")
+    before = _tree(out)
+    args = ["report", out] if how == "report" else [
+        "run", sweep, "--out", out, "--resume", "--executor", "serial", "--quiet"]
+    r = subprocess.run([sys.executable, "-c", NO_MEMORY, *map(str, args)], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 3, (r.returncode, r.stderr[-2000:])
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mcjax: error: out of memory"), r.stderr
+    assert "ulimit -v" in lines[0] and "unreadable" not in lines[0] and r.stdout == ""
+    assert _tree(out) == before and not (out / "quarantine").exists()
+
+
+def test_r3_6c_a_file_size_limit_while_the_figure_is_written_is_one_line_naming_it(
+        tmp_path, complete_run):
+    """ulimit -f between the sizes of the largest data file and of the figure: the rows and
+    the manifest are written, the figure is not. Before: a traceback; then a line naming
+    neither the figure nor the limit. Now one line naming both; the output is not complete,
+    no partial figure is left, and a resume under no limit completes it."""
+    sweep, src = complete_run
+    figure = (src / "summary.png").stat().st_size
+    data = max(p.stat().st_size for p in src.rglob("*")
+               if p.is_file() and p.name != "summary.png")
+    assert data < figure
+    out = tmp_path / "out"
+    r = _mcjax_with_limit("RLIMIT_FSIZE", (data + figure) // 2, "run", sweep, "--out", out,
+                          "--executor", "serial", "--quiet", env=ONLY_OUT)
+    _one_line_error(r, "summary.png")
+    assert "the file-size limit (ulimit -f)" in r.stderr and "Traceback" not in r.stderr
+    assert _manifest(out)["status"] == "interrupted"
+    assert sorted(p.name for p in out.iterdir()) == [".mcjax.lock", "episodes",
+                                                     "manifest.json"]
+    r = _mcjax("run", sweep, "--out", out, "--resume", "--executor", "serial", "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (out / "summary.png").stat().st_size > 0 and _manifest(out)["status"] == "complete"
