@@ -55,13 +55,13 @@ from hypothesis.stateful import (
 
 import mcjax
 from mcjax import cli
-from mcjax.io import OutputError
+from mcjax.io import _PART, OutputError
 
 # the fast profile: make test (about a minute of one core, the outputs it starts from
 # included); the long one for make test-all. No shrinking in the fast one: a failure's steps
 # are printed as found, and shrinking would rerun real commands for minutes.
 settings.register_profile(
-    "output-fast", max_examples=12, stateful_step_count=5, deadline=None, derandomize=True,
+    "output-fast", max_examples=20, stateful_step_count=6, deadline=None, derandomize=True,
     database=None, phases=(Phase.explicit, Phase.generate), print_blob=False,
     suppress_health_check=list(HealthCheck))
 settings.register_profile(
@@ -78,6 +78,7 @@ BASE = ('[base]\nscenario.steps = 5\n'
 ESTIMATE = ('[estimate]\nevent = "min_box_sv0 < 5.0"\nmethod = "design"\nper_level = 50\n'
             'batch = 50\nbudget = 100\nmax_levels = 1\nrel_error = 0.5\n')
 TIMING = ("_ms_",)  # wall-time columns: not a function of the inputs
+LOCK_TEXT = b"pid 4242 on host laptop, since 2026-12-01T10:00:00+00:00\n"
 
 
 def _sweep(folder: Path, name: str, seed: int, planners=PLANNERS, extra: str = "") -> Path:
@@ -234,6 +235,7 @@ PLANTS = [
     ("summary.png", "copy"),
     ("estimate.png", "copy"), ("episodes/planner=dmpc/part-0000000009.parquet", "hardlink"),
     ("episodes/planner=dmpc/part-0000000009.parquet", "symlink"), (".mcjax.lock", "symlink"),
+    (".mcjax.lock", "hardlink"),
     ("episodes/planner=dmpc", "symlink-folder"), ("episodes/README.txt", "copy"),
     ("quarantine/mine.txt", "copy"), ("notes.txt", "symlink"),
     (".", "chmod 555"), ("episodes", "chmod 000"), ("episodes/planner=dmpc", "chmod 000"),
@@ -267,8 +269,16 @@ class OutputFolder(RuleBasedStateMachine):
             p = self.user / name
             p.write_bytes(rng.bytes(64) + b"the user's own bytes\n")
             self.sources[p] = _sha(p)
+        # files a hard link under the lock's name may point to: text that only the lock's
+        # single-name check tells from a lock of mcjax's (a user's copy of an old lock), and
+        # an empty placeholder
+        for name, data in (("lock-copy.txt", LOCK_TEXT), ("empty.txt", b"")):
+            p = self.user / name
+            p.write_bytes(data)
+            self.sources[p] = _sha(p)
         self.planted: dict[Path, tuple[str, object]] = {}  # path in out -> (how, identity)
         self.damaged: dict[Path, str] = {}  # file of out -> sha256 after the damage
+        self.sealed: set[str] = set()  # sha256 of manifests as mcjax wrote them
         self.chmodded: list[Path] = []
         self.kind: str | None = None  # the output kind the folder holds
 
@@ -457,15 +467,17 @@ class OutputFolder(RuleBasedStateMachine):
         self._act(then)
 
     @precondition(lambda self: self._manifest() is not None)
-    @rule(flag=st.sampled_from(["--resume", "--overwrite", ""]))
-    def link_lock(self, flag):
+    @rule(flag=st.sampled_from(["--resume", "--overwrite"]),
+          source=st.sampled_from(["lock-copy.txt", "lock-copy.txt", "empty.txt", "letter.txt"]))
+    def link_lock(self, flag, source):
         """A hard link to the user's file under the lock's name, the one name mcjax opens
         again (a symbolic link there is one of ``plant``'s); then the folder's own command,
-        which takes the lock."""
-        self._plant(self.out / ".mcjax.lock", "hardlink")
+        which takes the lock. Mostly the user's copy of an old lock: only the lock's
+        single-name check tells it from mcjax's own."""
+        self._plant(self.out / ".mcjax.lock", "hardlink", self.user / source)
         self._act(f"{self.kind or 'run'} {flag}".strip())
 
-    def _plant(self, dest: Path, how: str) -> None:
+    def _plant(self, dest: Path, how: str, src: Path | None = None) -> None:
         if how.startswith("chmod"):
             self._chmod(dest, int(how.split()[1], 8))
             return
@@ -479,8 +491,10 @@ class OutputFolder(RuleBasedStateMachine):
         elif dest.is_dir():
             _chmod_back(dest.parent)
             shutil.rmtree(dest)
-        src = self.user / ("folder" if how == "symlink-folder" else
-                           "picture.png" if dest.suffix == ".png" else "letter.txt")
+        src = src or self.user / ("folder" if how == "symlink-folder" else
+                                  "picture.png" if dest.suffix == ".png" else
+                                  "lock-copy.txt" if dest.name == ".mcjax.lock" else
+                                  "letter.txt")
         if how == "hardlink":
             os.link(src, dest)
             ident: object = os.stat(src).st_ino
@@ -542,6 +556,81 @@ class OutputFolder(RuleBasedStateMachine):
                 b.unlink()
             shutil.copyfile(a, b)
         self.damaged[dest] = _sha(dest)
+
+    def _parts(self) -> list[Path]:
+        """mcjax's episode parts in the folder (not in quarantine, not the user's)."""
+        return [p for p in self._own_files() if _PART.fullmatch(p.name)
+                and p.relative_to(self.out).parts[0] == "episodes"]
+
+    @precondition(lambda self: bool(self._parts()))
+    @rule(pick=st.integers(0, 10_000), how=st.sampled_from(["delete", "duplicate"]),
+          then=st.sampled_from(THEN))
+    def reseal(self, pick, how, then):
+        """A row deleted from one of the parts, or one written twice, and its checksum file
+        recomputed by hand (the part's own metadata, its identity, kept): only the rows
+        counted against the manifest notice it; then a report and a command."""
+        self._reseal(pick, how)
+        self._act("report")
+        self._act(then)
+
+    def _reseal(self, pick: int, how: str) -> None:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        parts = self._parts()
+        part = parts[pick % len(parts)]
+        try:
+            t = pq.read_table(part)
+        except Exception:  # noqa: BLE001 - a part damaged before, or unreadable: left alone
+            return
+        if not t.num_rows:
+            return
+        i = pick % t.num_rows  # the row deleted, or written twice
+        t = (pa.concat_tables([t.slice(0, i), t.slice(i + 1)]) if how == "delete" else
+             pa.concat_tables([t, t.slice(i, 1)]))
+        try:
+            pq.write_table(t, part)
+            data = part.read_bytes()
+            _side(part).write_text(f"{hashlib.sha256(data).hexdigest()} {len(data)}\n")
+        except OSError:
+            return
+
+    @precondition(lambda self: self._manifest() is not None)
+    @rule(edit=st.sampled_from(["status", "version dropped", "format 2", "rows"]),
+          then=st.sampled_from(THEN))
+    def edit_manifest(self, edit, then):
+        """The manifest edited by hand, as valid JSON: its status (an unfinished output called
+        complete, or the other way round), a version field dropped, the format downgraded
+        with the digest dropped, or the row count; then a report and a command."""
+        self._edit_manifest(edit)
+        self._act("report")
+        self._act(then)
+
+    def _edit_manifest(self, edit: str) -> None:
+        path = self.out / "manifest.json"
+        m = self._manifest()
+        if m is None or path.is_symlink():
+            return
+        if path not in self._active_damage():  # as mcjax wrote it
+            self.sealed.add(_sha(path))
+        if edit == "status":
+            m["status"] = "interrupted" if m.get("status") == "complete" else "complete"
+        elif edit == "version dropped":
+            m.pop("jax", None)
+        elif edit == "format 2":
+            m["format"] = 2
+            m.pop("digest", None)
+        else:
+            counts = m.get("counts") if isinstance(m.get("counts"), dict) else {}
+            m["counts"] = {**counts, "rows": int(counts.get("rows") or 0) + 1}
+        try:
+            path.write_text(json.dumps(m, indent=2))
+        except OSError:
+            return
+        if _sha(path) in self.sealed:  # an edit undone by the next: mcjax's bytes again
+            self.damaged.pop(path, None)
+        else:
+            self.damaged[path] = _sha(path)
 
     # ----------------------------------------------------------------------- invariants
 
