@@ -95,6 +95,9 @@ OLD = ".mcjax-old"  # in a staging folder: the old output's entries, removed aft
 # every name an output of mcjax may hold in DIR; which of them an output holds is recorded
 # in its manifest ("entries"): a name it does not record is the user's and is never touched
 FIGURES = {"run": "summary.png", "estimate": "estimate.png"}
+# the figures drawn into an output before its manifest completes (mcjax run's), whose digests
+# the manifest records ("figures"); an estimate's figure is drawn by its command afterwards
+DIGESTED_FIGURES = {"summary.png"}
 OWN_ENTRIES = {MANIFEST, "episodes", "steps", "episodes.csv", QUARANTINE, LOCK,
                *FIGURES.values()}
 KINDS = ("run", "estimate")
@@ -240,7 +243,7 @@ def provenance() -> dict[str, Any]:
 # the manifest's fields that mcjax reads back, with their types
 _MANIFEST_TYPES = {"sweep": dict, "points": list, "status": str, "counts": dict,
                    "inputs": dict, "format": int, "options": dict, "entries": list,
-                   "kind": str}
+                   "kind": str, "figures": dict}
 
 
 def output_entries(kind: str, options: dict, figures=()) -> list[str]:
@@ -852,6 +855,7 @@ class OutputDir:
             if not self._pending_swap:
                 self._old_entries = recorded_entries(manifest)
                 self._check_own_tree()
+                self._check_figures(manifest)
         check_lock_file(r / LOCK, f"--out {self.label}")
         if st.is_dir() and not st.is_symlink():
             check_lock_file(st / LOCK, repr(str(st)))
@@ -901,6 +905,30 @@ class OutputDir:
                 f"--out {self.label}: {str(f)!r} is {what}; mcjax never moves, writes or "
                 "deletes through it or beside it in its own folders (move it out of "
                 f"{str(f.relative_to(r).parts[0])!r} yourself); nothing was changed")
+
+    def _check_figures(self, manifest: dict) -> None:
+        """A figure under a name the manifest records is mcjax's only if it is the file the
+        manifest records (its digest): a user's file put in its place is never written over
+        or removed. A run draws its figure before its manifest records it, so a run's figure
+        the manifest does not record is not mcjax's either (an older manifest records none;
+        an estimate's figure is drawn after its manifest, and not checked)."""
+        recorded = manifest.get("figures")
+        if not isinstance(recorded, dict):
+            return
+        for name in sorted(DIGESTED_FIGURES & self._old_entries):
+            p = self.root / name
+            if not os.path.lexists(p):
+                continue
+            try:
+                ok = name in recorded and p.is_file() and _digest_file(p) == recorded[name]
+            except OSError as e:
+                raise unreadable(p, e) from None
+            if not ok:
+                raise OutputError(
+                    f"--out {self.label}: {name!r} is not the figure mcjax wrote (its manifest "
+                    f"{'records another' if name in recorded else 'records none'}), so it is "
+                    "yours; mcjax never writes over or removes it (move it away, or choose "
+                    "another --out); nothing was changed")
 
     def _check_movable(self) -> None:
         """Before any work: every folder of the old output that the swap moves or empties
@@ -1024,6 +1052,13 @@ class OutputDir:
             raise OutputError(f"--out {self.label}: a manifest of kind {manifest['kind']!r} "
                               f"for an output of kind {self.kind!r}")
         manifest["entries"] = list(self.entries)
+        # the figures in the output now, mcjax's (checked before the run, or drawn by it)
+        figures = {}
+        for name in sorted(DIGESTED_FIGURES & set(self.entries)):
+            p = self.work / name
+            if p.is_file() and not p.is_symlink():
+                figures[name] = _digest_file(p)
+        manifest["figures"] = figures
         text = json.dumps(sealed(manifest), indent=2)
         self.expect = Expect(True, identity(manifest))
         atomic_write(self.work / MANIFEST, lambda t: Path(t).write_text(text))

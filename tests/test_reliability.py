@@ -20,6 +20,14 @@ below follow them in order:
    grid values, a metric module beside the sweep.
 6. The tests pass on a busy machine: the signal tests wait for mcjax's signal handlers and
    for process deaths with deadlines, never a fixed delay.
+
+Round 3 (``test_r3_<rule><case>_*``, after them) follows docs/design.md §4.4's mechanisms: 1
+names mcjax did not create (hard-linked lock, a user's figure, a user's file or a link inside
+its folders, staging names too long); 2 identity and verified manifest (foreign parts, rows
+deleted or duplicated behind a checksum, edited manifests, an unknown format); 3 one output
+kind; 4 unreadable is an error; 5 user code is contained; 6 resources and threads (ulimit -v,
+a memory failure while a part is decoded, ulimit -f while the figure is written, two threads).
+The random sequences of tests/test_output_property.py check the same rules together.
 """
 
 import dataclasses
@@ -2041,6 +2049,22 @@ def test_r3_1b_a_users_figure_not_written_by_the_run_stays_where_it_is(tmp_path,
     assert _keys(mcjax.load(out)) == NEW_KEYS and (out / "summary.png").is_file()
 
 
+@pytest.mark.parametrize("how", ["resume", "overwrite"])
+def test_r3_1b_a_users_file_in_place_of_the_runs_own_figure_is_never_written_over(
+        tmp_path, complete_run, new_run, how):
+    """Found by tests/test_output_property.py: the user put their own summary.png in place
+    of the run's (a name its manifest records); --resume drew the figure over it and
+    --overwrite removed it. A figure is mcjax's only if it is the file the manifest records
+    (its digest)."""
+    sweep = complete_run[0] if how == "resume" else new_run[0]
+    out = _copy(complete_run[1], tmp_path / "out")
+    (out / "summary.png").write_bytes(b"\x89PNG my own figure")
+    before = _tree(out)
+    r = _mcjax("run", sweep, "--out", out, f"--{how}", "--executor", "serial", "--quiet")
+    _refused_untouched(r, out, before, "'summary.png' is not the figure mcjax wrote")
+    assert _staging_folders(tmp_path) == []
+
+
 @pytest.mark.parametrize("how, where", [("overwrite", "episodes/README.txt"),
                                         ("resume", "episodes/planner=dmpc/notes.txt"),
                                         ("overwrite", "quarantine/notes.txt")])
@@ -2676,16 +2700,17 @@ def test_r3_6d_two_threads_calling_mcjax_run_at_once_both_work(tmp_path):
 # resource limits --------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("command", ["run", "estimate"])
-def test_r3_6a_an_address_space_limit_too_small_for_jax_is_one_line(tmp_path, command):
+@pytest.mark.parametrize("command,gib", [("run", 1.5), ("estimate", 1.5), ("run", 1.8)])
+def test_r3_6a_an_address_space_limit_too_small_for_jax_is_one_line(tmp_path, command, gib):
     """Before: under ulimit -v 1.5 GB a run spun, ignored SIGTERM and SIGINT and printed
     nothing (a library call waiting for a thread it could not start), until the deadline
-    here. Now one line naming the limit, before JAX loads, and nothing written."""
+    here; a little higher JAX died while it loaded. Now one line naming the limit, before
+    JAX loads, and nothing written."""
     sweep = _sweep(tmp_path, 2, extra=ESTIMATE_TABLE if command == "estimate" else "")
     out = tmp_path / "out"
-    r = _mcjax_with_limit("RLIMIT_AS", int(1.5 * 2**30), command, sweep, "--out", out,
+    r = _mcjax_with_limit("RLIMIT_AS", int(gib * 2**30), command, sweep, "--out", out,
                           "--executor", "serial", "--quiet", env=ONLY_OUT, timeout=120)
-    _one_line_error(r, "the address-space limit (ulimit -v) is 1.50 GiB")
+    _one_line_error(r, f"the address-space limit (ulimit -v) is {gib:.2f} GiB")
     assert f"mcjax {command} needs at least" in r.stderr
     assert not out.exists()
 
