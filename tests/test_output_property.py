@@ -20,6 +20,27 @@ and checks after every step that
 Commands run in this process (``mcjax.cli.main``, SystemExit and the streams captured);
 only the ones to be killed run as subprocesses. The fast profile runs in ``make test``, the
 long one (``-m slow``) in ``make test-all``; both are deterministic (derandomized).
+
+What the fast profile catches when one fix of mcjax/io.py is reverted (by hand, never
+committed; wall times of the whole test on a machine with a load of about 7 on 2 cores):
+
+- the machine as first written (12 examples of 5 steps, a hard link to the user's letter
+  under the lock's name, no resealed rows, no edited manifest): (b) the part-identity check
+  reverted: caught (a part of seed 4 copied in, its rows loaded; 27 s). Not caught: (a) the
+  lock's single-name / regular-file check (the letter's text is refused by the lock-text
+  check alone: nothing was lost), (c) the row count against the manifest, (d) the manifest
+  digest. Unreverted: passes, 44 s.
+- with the user's copy of an old lock and an empty file as hard-link targets, resealed
+  parts and hand-edited manifests, still 12 of 5: (a) caught (lock-copy.txt truncated, 33 s);
+  (b) caught (a manifest edited to format 2 without digest accepted: the same check,
+  Expect.check, 32 s); (d) caught (an edited status accepted by report, 31 s); (c) not
+  caught (the one resealed deletion removed a row that had been duplicated before).
+  Unreverted: passes, 46 s.
+- as now (20 examples of 6 steps, the deleted row drawn, the hard-linked lock also among the
+  planted entries): with (a) reverted it failed on a defect of its own, a user's file put in
+  place of the run's summary.png, which --resume drew over (fixed since; a named test in
+  tests/test_reliability.py). Unreverted: passes (141 s; with the figure fixed, 12 min
+  while other test suites held both cores).
 """
 
 from __future__ import annotations
