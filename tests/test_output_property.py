@@ -36,11 +36,17 @@ committed; wall times of the whole test on a machine with a load of about 7 on 2
   Expect.check, 32 s); (d) caught (an edited status accepted by report, 31 s); (c) not
   caught (the one resealed deletion removed a row that had been duplicated before).
   Unreverted: passes, 46 s.
-- as now (20 examples of 6 steps, the deleted row drawn, the hard-linked lock also among the
-  planted entries): with (a) reverted it failed on a defect of its own, a user's file put in
-  place of the run's summary.png, which --resume drew over (fixed since; a named test in
-  tests/test_reliability.py). Unreverted: passes (141 s; with the figure fixed, 12 min
-  while other test suites held both cores).
+- 20 examples of 6 steps, the deleted row drawn, the hard-linked lock also among the planted
+  entries: with (a) reverted it failed on a defect of its own, a user's file put in place of
+  the run's summary.png, which --resume drew over (fixed since; a named test in
+  tests/test_reliability.py). With that fixed: (b) caught (a part of seed 4 copied in,
+  accepted by report; 35 s), also with only the comparison with the manifest reverted (33 s);
+  (c) caught (a resealed deletion, a report of a complete run with a row missing; 22 s); (d)
+  caught (an edited status accepted by report; 14 s); (a) not caught (102 s). Unreverted:
+  passes (141 s; 12 min while other test suites held both cores).
+- as now (the same, and a third of the examples start with the user's copy of an old lock
+  hard-linked under the lock's name): (a) caught (a hard link to lock-copy.txt, truncated by
+  run --overwrite; 30 s). Unreverted: passes, 82 s. (b)-(d): see below.
 """
 
 from __future__ import annotations
@@ -374,12 +380,17 @@ class OutputFolder(RuleBasedStateMachine):
 
     # ----------------------------------------------------------------------- rules
 
-    @initialize(start=st.sampled_from(["run", "run", "run", "estimate", "empty"]))
-    def start(self, start):
+    @initialize(start=st.sampled_from(["run", "run", "run", "estimate", "empty"]),
+                linked=st.sampled_from([False, False, True]))
+    def start(self, start, linked):
+        """A copy of a finished output (or nothing); in some, the user's copy of an old lock
+        hard-linked under the lock's name from the start."""
         if start != "empty":
             src = self.world.run_out if start == "run" else self.world.est_out
             shutil.copytree(src, self.out, symlinks=True)
             self.kind = start
+            if linked:
+                self._plant(self.out / ".mcjax.lock", "hardlink", self.user / "lock-copy.txt")
 
     # a command alone (every meddling rule below ends with a command of its own too)
     @rule(action=st.sampled_from(ACTS), sig=st.sampled_from(SIGNALS), when=st.sampled_from(WHEN))
