@@ -46,7 +46,9 @@ committed; wall times of the whole test on a machine with a load of about 7 on 2
   passes (141 s; 12 min while other test suites held both cores).
 - as now (the same, and a third of the examples start with the user's copy of an old lock
   hard-linked under the lock's name): (a) caught (a hard link to lock-copy.txt, truncated by
-  run --overwrite; 30 s). Unreverted: passes, 82 s. (b)-(d): see below.
+  run --overwrite; 30 s); (b) caught (an estimate's part copied into the run, its rows
+  loaded after a resume; 22 s); (c) caught (a resealed deletion; 47 s); (d) caught (an edited
+  status accepted by report; 23 s). Unreverted: passes, 82 s.
 """
 
 from __future__ import annotations
