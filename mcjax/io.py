@@ -76,7 +76,7 @@ import pandas as pd
 
 __all__ = ["OutputDir", "OutputError", "CorruptFile", "load", "load_traces", "provenance",
            "atomic_write", "file_sha256", "code_fingerprint", "read_manifest", "leftovers",
-           "MANIFEST", "FORMAT", "DEPENDENCIES"]
+           "resource_named", "MANIFEST", "FORMAT", "DEPENDENCIES"]
 
 log = logging.getLogger("mcjax")
 
@@ -95,6 +95,9 @@ OLD = ".mcjax-old"  # in a staging folder: the old output's entries, removed aft
 # every name an output of mcjax may hold in DIR; which of them an output holds is recorded
 # in its manifest ("entries"): a name it does not record is the user's and is never touched
 FIGURES = {"run": "summary.png", "estimate": "estimate.png"}
+# the figures drawn into an output before its manifest completes (mcjax run's), whose digests
+# the manifest records ("figures"); an estimate's figure is drawn by its command afterwards
+DIGESTED_FIGURES = {"summary.png"}
 OWN_ENTRIES = {MANIFEST, "episodes", "steps", "episodes.csv", QUARANTINE, LOCK,
                *FIGURES.values()}
 KINDS = ("run", "estimate")
@@ -102,6 +105,21 @@ DATASETS = ("episodes", "steps")
 # the packages whose versions shape the results: a resume refuses to mix them
 DEPENDENCIES = ("mcjax", "python", "jax", "jaxlib", "casadi", "numpy", "scipy", "pandas",
                 "pyarrow", "osqp", "qpsolvers", "daqp")
+
+
+# errno -> the resource of the system an OSError names (docs/design.md §4.4: a limit ends in
+# one line that names it)
+RESOURCES = {errno.EFBIG: "the file-size limit (ulimit -f)",
+             errno.ENOSPC: "no space left on the device",
+             errno.EDQUOT: "the disk quota",
+             errno.ENOMEM: "out of memory (ulimit -v or the machine's memory)",
+             errno.EMFILE: "the open-files limit (ulimit -n)",
+             errno.EAGAIN: "the process or thread limit (ulimit -u) or memory"}
+
+
+def resource_named(e: BaseException) -> str | None:
+    """The resource of the system that the OSError ``e`` names (None: none of them)."""
+    return RESOURCES.get(getattr(e, "errno", None))
 
 
 class OutputError(RuntimeError):
@@ -225,7 +243,7 @@ def provenance() -> dict[str, Any]:
 # the manifest's fields that mcjax reads back, with their types
 _MANIFEST_TYPES = {"sweep": dict, "points": list, "status": str, "counts": dict,
                    "inputs": dict, "format": int, "options": dict, "entries": list,
-                   "kind": str}
+                   "kind": str, "figures": dict}
 
 
 def output_entries(kind: str, options: dict, figures=()) -> list[str]:
@@ -437,7 +455,7 @@ def _read_table(path: Path, expect: Expect | bool, columns: list[str] | None = N
         _verify_bytes(path, data)
     try:
         table = pq.read_table(pa.BufferReader(data), columns=columns)
-    except MemoryError:
+    except MemoryError:  # pyarrow's ArrowMemoryError too: out of memory, the part intact
         raise
     except Exception as e:  # noqa: BLE001 - pyarrow raises several kinds
         raise CorruptFile(path, f"unreadable part file ({type(e).__name__})") from None
@@ -474,6 +492,8 @@ def expect_of(root: Path, manifest: dict | None) -> Expect:
             for p in [*part_files(root / "episodes"), *part_files(root / "steps")]:
                 try:
                     meta = pq.read_schema(p).metadata or {}
+                except MemoryError:
+                    raise
                 except Exception:  # noqa: BLE001, S112 - a bad part is named when read
                     continue
                 Expect(verify, None, root / MANIFEST).check(p, meta)
@@ -835,6 +855,7 @@ class OutputDir:
             if not self._pending_swap:
                 self._old_entries = recorded_entries(manifest)
                 self._check_own_tree()
+                self._check_figures(manifest)
         check_lock_file(r / LOCK, f"--out {self.label}")
         if st.is_dir() and not st.is_symlink():
             check_lock_file(st / LOCK, repr(str(st)))
@@ -884,6 +905,30 @@ class OutputDir:
                 f"--out {self.label}: {str(f)!r} is {what}; mcjax never moves, writes or "
                 "deletes through it or beside it in its own folders (move it out of "
                 f"{str(f.relative_to(r).parts[0])!r} yourself); nothing was changed")
+
+    def _check_figures(self, manifest: dict) -> None:
+        """A figure under a name the manifest records is mcjax's only if it is the file the
+        manifest records (its digest): a user's file put in its place is never written over
+        or removed. A run draws its figure before its manifest records it, so a run's figure
+        the manifest does not record is not mcjax's either (an older manifest records none;
+        an estimate's figure is drawn after its manifest, and not checked)."""
+        recorded = manifest.get("figures")
+        if not isinstance(recorded, dict):
+            return
+        for name in sorted(DIGESTED_FIGURES & self._old_entries):
+            p = self.root / name
+            if not os.path.lexists(p):
+                continue
+            try:
+                ok = name in recorded and p.is_file() and _digest_file(p) == recorded[name]
+            except OSError as e:
+                raise unreadable(p, e) from None
+            if not ok:
+                raise OutputError(
+                    f"--out {self.label}: {name!r} is not the figure mcjax wrote (its manifest "
+                    f"{'records another' if name in recorded else 'records none'}), so it is "
+                    "yours; mcjax never writes over or removes it (move it away, or choose "
+                    "another --out); nothing was changed")
 
     def _check_movable(self) -> None:
         """Before any work: every folder of the old output that the swap moves or empties
@@ -1007,6 +1052,13 @@ class OutputDir:
             raise OutputError(f"--out {self.label}: a manifest of kind {manifest['kind']!r} "
                               f"for an output of kind {self.kind!r}")
         manifest["entries"] = list(self.entries)
+        # the figures in the output now, mcjax's (checked before the run, or drawn by it)
+        figures = {}
+        for name in sorted(DIGESTED_FIGURES & set(self.entries)):
+            p = self.work / name
+            if p.is_file() and not p.is_symlink():
+                figures[name] = _digest_file(p)
+        manifest["figures"] = figures
         text = json.dumps(sealed(manifest), indent=2)
         self.expect = Expect(True, identity(manifest))
         atomic_write(self.work / MANIFEST, lambda t: Path(t).write_text(text))
@@ -1212,6 +1264,8 @@ def _merge_trace_parts(d: Path, metadata: dict[str, str], expect: Expect | bool 
             verify_file(p)
         try:
             schema = pq.read_schema(p)
+        except MemoryError:  # pyarrow's ArrowMemoryError too: out of memory, the part intact
+            raise
         except Exception as e:  # noqa: BLE001 - pyarrow raises several kinds
             raise CorruptFile(p, f"unreadable part file ({type(e).__name__})") from None
         expect.check(p, schema.metadata)
@@ -1386,6 +1440,8 @@ def load_traces(root: str | Path, planner: str | list[str] | None = None,
             verify_file(f)
         try:
             schema = ds.dataset(str(f), format="parquet").schema
+        except MemoryError:
+            raise
         except Exception as e:  # noqa: BLE001 - pyarrow raises several kinds
             raise CorruptFile(f, f"unreadable part file ({type(e).__name__})") from None
         expect.check(f, schema.metadata)
