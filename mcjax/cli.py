@@ -453,14 +453,11 @@ def estimate_cmd(sweep_path, out_dir, event, score, threshold, direction, rel_er
                            scheduler=scheduler, dask_local=dask_local, dask_batch=dask_batch,
                            resume=resume, overwrite=overwrite, quiet=quiet,
                            progress=progress or sys.stderr.isatty())
-    from pathlib import Path
 
     from mcjax.estimation import report_lines
     from mcjax.io import load, read_manifest
-    from mcjax.plots import estimate_figure
 
     man, df = read_manifest(out_dir), load(out_dir)  # read and verified once
-    estimate_figure(man, df, Path(out_dir) / "estimate.png")
     for line in report_lines(man, df):
         click.echo(line)
     click.echo(f"wrote {out_dir}/episodes/, manifest.json, estimate.png")

@@ -1441,6 +1441,17 @@ def run_estimate(sweep: Sweep, out_dir: str | Path, opts: EstimateOptions, *,
         if missing:
             raise IncompleteRun(f"--out {out.label}: {len(missing)} requested episodes have no "
                                 "row; `mcjax estimate ... --resume` computes them")
+        # the figure is drawn into the output before it completes, so that the manifest
+        # records its digest and a user's file in its place is never written over
+        from mcjax.io import FIGURES
+        from mcjax.plots import estimate_figure
+
+        fig = out.work / FIGURES["estimate"]
+        try:
+            estimate_figure({**manifest, "status": "complete"}, df, fig)
+        except OSError as e:  # the plotting library's write names no file: this one
+            e.filename = e.filename or str(fig)
+            raise
         manifest.update({"status": "complete", "finished": _now(), "wall_s": round(wall, 2),
                          "counts": {"rows": int(len(df)), "new": run.new_rows,
                                     "reused": run.reused}})

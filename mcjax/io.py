@@ -95,9 +95,9 @@ OLD = ".mcjax-old"  # in a staging folder: the old output's entries, removed aft
 # every name an output of mcjax may hold in DIR; which of them an output holds is recorded
 # in its manifest ("entries"): a name it does not record is the user's and is never touched
 FIGURES = {"run": "summary.png", "estimate": "estimate.png"}
-# the figures drawn into an output before its manifest completes (mcjax run's), whose digests
-# the manifest records ("figures"); an estimate's figure is drawn by its command afterwards
-DIGESTED_FIGURES = {"summary.png"}
+# the figures drawn into an output before its manifest completes (mcjax run's and mcjax
+# estimate's), whose digests the manifest records ("figures")
+DIGESTED_FIGURES = {"summary.png", "estimate.png"}
 OWN_ENTRIES = {MANIFEST, "episodes", "steps", "episodes.csv", QUARANTINE, LOCK,
                *FIGURES.values()}
 KINDS = ("run", "estimate")
@@ -910,8 +910,8 @@ class OutputDir:
         """A figure under a name the manifest records is mcjax's only if it is the file the
         manifest records (its digest): a user's file put in its place is never written over
         or removed. A run draws its figure before its manifest records it, so a run's figure
-        the manifest does not record is not mcjax's either (an older manifest records none;
-        an estimate's figure is drawn after its manifest, and not checked)."""
+        the manifest does not record is not mcjax's either (an older manifest records
+        none)."""
         recorded = manifest.get("figures")
         if not isinstance(recorded, dict):
             return

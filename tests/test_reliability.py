@@ -2065,6 +2065,23 @@ def test_r3_1b_a_users_file_in_place_of_the_runs_own_figure_is_never_written_ove
     assert _staging_folders(tmp_path) == []
 
 
+def test_r3_1b_a_users_file_in_place_of_the_estimates_own_figure_is_never_written_over(
+        tmp_path, complete_estimate):
+    """The same for an estimate: its figure is drawn into the output before the manifest
+    completes (it was drawn by the command afterwards, so its digest was never recorded and
+    --overwrite removed a user's file put in its place)."""
+    sweep, done = complete_estimate
+    from mcjax.io import read_manifest
+
+    assert set(read_manifest(done)["figures"]) == {"estimate.png"}
+    out = _copy(done, tmp_path / "out")
+    (out / "estimate.png").write_bytes(b"\x89PNG my own figure")
+    before = _tree(out)
+    r = _mcjax(*_estimate_args(sweep, out, "--overwrite"))
+    _refused_untouched(r, out, before, "'estimate.png' is not the figure mcjax wrote")
+    assert _staging_folders(tmp_path) == []
+
+
 @pytest.mark.parametrize("how, where", [("overwrite", "episodes/README.txt"),
                                         ("resume", "episodes/planner=dmpc/notes.txt"),
                                         ("overwrite", "quarantine/notes.txt")])
