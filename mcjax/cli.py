@@ -22,7 +22,7 @@ if __name__ == "__main__":  # python -m mcjax.cli: as the console script (mcjax.
 import click  # noqa: E402
 
 from mcjax.config import MAX_EPISODES, MAX_SEED, ConfigError, load_config, parse_override, to_toml
-from mcjax.stop import Terminated, install_signal_handlers
+from mcjax.stop import Terminated, signal_handlers
 
 
 def _overrides(sets: tuple[str, ...]) -> dict:
@@ -70,15 +70,15 @@ class _Group(click.Group):
 
     def main(self, *args, **kwargs):
         """Click's own usage errors (a bad option value) as one line too."""
-        install_signal_handlers()
-        try:
-            return super().main(*args, standalone_mode=False, **kwargs)
-        except click.exceptions.Exit as e:
-            sys.exit(e.exit_code)
-        except click.Abort:
-            sys.exit(130)
-        except click.ClickException as e:
-            _fail(e.format_message().replace("\n", " "))
+        with signal_handlers():
+            try:
+                return super().main(*args, standalone_mode=False, **kwargs)
+            except click.exceptions.Exit as e:
+                sys.exit(e.exit_code)
+            except click.Abort:
+                sys.exit(130)
+            except click.ClickException as e:
+                _fail(e.format_message().replace("\n", " "))
 
     def resolve_command(self, ctx, args):
         name, cmd, rest = super().resolve_command(ctx, args)

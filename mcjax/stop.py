@@ -12,7 +12,8 @@ import signal
 import threading
 import time
 
-__all__ = ["Terminated", "install_signal_handlers", "check_stop", "users_interrupt",
+__all__ = ["Terminated", "install_signal_handlers", "signal_handlers", "check_stop",
+           "users_interrupt",
            "noting_sigint"]
 
 
@@ -20,9 +21,10 @@ class Terminated(KeyboardInterrupt):
     """SIGTERM: stops a run like Ctrl-C does."""
 
 
-_STOP: dict[str, int | None] = {"signal": None}
+_STOP: dict[str, int | None] = {"signal": None, "acted": 0}
 _NOTED = {"sigint": False}  # a SIGINT seen by :func:`noting_sigint`'s handler
-_WATCHER: dict[str, int | None] = {"fd": None}  # the wakeup fd of the signal watcher
+# the wakeup fd of the signal watcher, and the one it replaced
+_WATCHER: dict[str, int | None] = {"fd": None, "old": -1}
 
 
 def install_signal_handlers() -> None:
@@ -48,7 +50,38 @@ def install_signal_handlers() -> None:
     _start_watcher()
 
 
+@contextlib.contextmanager
+def signal_handlers():
+    """:func:`install_signal_handlers` for the duration of a command, then the process's
+    own handlers, wakeup fd and stop state back (a command run in a longer-lived process,
+    e.g. ``mcjax.cli.main`` called from Python, leaves nothing behind that would act on a
+    later signal)."""
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    main = threading.current_thread() is threading.main_thread()
+    install_signal_handlers()
+    try:
+        yield
+    finally:
+        _stop_watcher()
+        if main:
+            for s, h in old.items():
+                signal.signal(s, h if h is not None else signal.SIG_DFL)
+        _STOP.update(signal=None, acted=0)
+
+
 STOP_GRACE_S = 60.0  # a stop request not acted upon within this is acted upon by the watcher
+_WAKE_STOP = 0  # the byte that tells the watcher to end (no signal's number)
+
+
+def _stop_watcher() -> None:
+    w = _WATCHER["fd"]
+    if w is None:
+        return
+    _WATCHER["fd"] = None
+    with contextlib.suppress(ValueError, OSError):
+        signal.set_wakeup_fd(_WATCHER.get("old", -1) or -1)
+    with contextlib.suppress(OSError):
+        os.write(w, bytes([_WAKE_STOP]))
 
 
 def _start_watcher() -> None:
@@ -57,7 +90,7 @@ def _start_watcher() -> None:
     r, w = os.pipe()
     os.set_blocking(w, False)
     try:
-        signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+        _WATCHER["old"] = signal.set_wakeup_fd(w, warn_on_full_buffer=False)
     except ValueError:  # not the main thread: the handlers above are all there is
         os.close(r)
         os.close(w)
@@ -76,10 +109,19 @@ def _start_watcher() -> None:
         while True:
             timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
             ready, _, _ = select.select([r], [], [], timeout)
-            if not ready:  # the grace ran out: the main thread is stuck in a library call
+            if not ready:
+                if _STOP["acted"]:  # a safe point was reached: the main thread is not stuck
+                    deadline = None
+                    continue
+                # the grace ran out: the main thread is stuck in a library call
                 exit_now(_STOP["signal"] or signal.SIGTERM,
                          f"no safe point reached within {STOP_GRACE_S:g} s of the request")
-            for signum in os.read(r, 64):
+            data = os.read(r, 64)
+            if _WAKE_STOP in data:  # the command is over: its handlers are gone
+                os.close(r)
+                os.close(w)
+                return
+            for signum in data:
                 if signum not in (signal.SIGINT, signal.SIGTERM):
                     continue
                 seen += 1
@@ -94,6 +136,7 @@ def check_stop() -> None:
     """Raise KeyboardInterrupt (Ctrl-C) or :class:`Terminated` (SIGTERM) if one was asked."""
     s = _STOP["signal"]
     if s is not None:
+        _STOP["acted"] = 1
         raise Terminated() if s == signal.SIGTERM else KeyboardInterrupt()
 
 

@@ -2798,3 +2798,26 @@ def test_r3_6c_a_file_size_limit_while_the_figure_is_written_is_one_line_naming_
     r = _mcjax("run", sweep, "--out", out, "--resume", "--executor", "serial", "--quiet")
     assert r.returncode == 0, r.stderr[-2000:]
     assert (out / "summary.png").stat().st_size > 0 and _manifest(out)["status"] == "complete"
+
+
+def test_r3_6e_a_command_run_in_process_leaves_no_signal_handler_or_watcher_behind():
+    """mcjax.cli.main called from Python (a notebook, a test runner's worker): afterwards the
+    process's own SIGINT handler is back and the stop watcher has ended, so a later Ctrl-C is
+    Python's KeyboardInterrupt, not an exit 60 s on (a test worker died so)."""
+    import threading
+
+    from mcjax import cli
+
+    before = signal.getsignal(signal.SIGINT)
+    try:
+        cli.main.main(["config"], prog_name="mcjax")
+    except SystemExit as e:
+        assert e.code in (0, None)
+    assert signal.getsignal(signal.SIGINT) is before
+    deadline = time.monotonic() + 10
+    while any(t.name == "mcjax-stop-watcher" for t in threading.enumerate()):
+        assert time.monotonic() < deadline, "the stop watcher is still running"
+        time.sleep(0.01)
+    with pytest.raises(KeyboardInterrupt):
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(5)  # the handler runs at the next bytecode; never reached
