@@ -274,6 +274,7 @@ def test_splitting_keeps_every_planner_on_the_same_first_draws():
     assert (a.n, a.k, a.replicates, a.budget) == (50, 0.1, 4, 1000)
 
 
+@pytest.mark.slow
 def test_an_interrupted_splitting_estimate_resumes_on_the_pool_to_the_same_result(split_run,
                                                                                   tmp_path):
     """SIGTERM once 3 parts are written (serial), then --resume on the process pool: the
