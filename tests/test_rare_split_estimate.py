@@ -280,28 +280,13 @@ def test_an_interrupted_splitting_estimate_resumes_on_the_pool_to_the_same_resul
     """SIGTERM once 3 parts are written (serial), then --resume on the process pool: the
     stored rows are reused (their inputs and genealogy checked) and the estimate, its
     replicates and its rows are the uninterrupted serial run's, exactly."""
-    import signal
-    import time
+    from test_rare_estimate import _interrupt_then_resume
 
     from mcjax.io import load, read_manifest
 
     d, _, _ = split_run
     out = tmp_path / "o"
-    p = subprocess.Popen([*MCJAX, "estimate", str(d / "s.toml"), "--out", str(out),
-                          "--executor", "serial"], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 600
-    while time.monotonic() < deadline and p.poll() is None:
-        if len(list((out / "episodes").glob("planner=*/part-*.parquet"))) >= 3:
-            break
-        time.sleep(0.05)
-    assert p.poll() is None, "the run ended before it could be interrupted"
-    p.send_signal(signal.SIGTERM)
-    assert p.wait(timeout=120) == 143
-    r = _cli("estimate", d / "s.toml", "--out", out, "--executor", "process", "--workers", "2",
-             "--resume")
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert "from the rows" in r.stderr
+    _interrupt_then_resume(d / "s.toml", out)
     want = read_manifest(d / "o")["estimate"]["results"][0]
     got = read_manifest(out)["estimate"]["results"][0]
     assert got["estimate"] == want["estimate"]
