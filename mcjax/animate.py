@@ -292,21 +292,14 @@ def recorded_episode(root: str | Path, point: int, planner: str, episode: int
     fold_in(PRNGKey(seed), episode), every occupancy policy of the sweep's planners, in
     ``run.occupancy_dtype``)."""
     from mcjax.config import config_hash, from_dict
-    from mcjax.io import OutputError, load, read_manifest
+    from mcjax.io import OutputError, load, read_run_manifest
     from mcjax.planners import get_spec
     from mcjax.plugins import import_modules, resolve_plugins
     from mcjax.study import policies_of, task_traffic
     from mcjax.traffic.phase import traffic_batch
 
     label = str(root)
-    if not Path(root).is_dir():
-        raise ConfigError(f"--from {label!r}: not a folder")
-    m = read_manifest(root)
-    if m is None:
-        raise ConfigError(f"--from {label!r}: no manifest.json (not an mcjax run)")
-    if m.get("kind", "run") != "run":
-        raise ConfigError(f"--from {label!r}: an output of `mcjax {m['kind']}`; episodes are "
-                          "replayed from `mcjax run` outputs")
+    m = read_run_manifest(root, f"--from {label!r}", "episodes are replayed from")
     sweep = m["sweep"]
     planners = list(sweep.get("planners", []))
     if planner not in planners:

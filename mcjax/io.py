@@ -332,6 +332,24 @@ def read_manifest(root: str | Path) -> dict[str, Any] | None:
     return data
 
 
+def read_run_manifest(root: str | Path, where: str, reader: str) -> dict[str, Any]:
+    """The manifest of the `mcjax run` output ``root`` that a command reads (``mcjax episode
+    --from``, ``mcjax export``), or one :class:`mcjax.config.ConfigError` line: not a folder,
+    no manifest, or an output of another kind. ``where`` names the folder in the message,
+    ``reader`` says what reads it."""
+    from mcjax.config import ConfigError
+
+    if not Path(root).is_dir():
+        raise ConfigError(f"{where}: not a folder")
+    manifest = read_manifest(root)
+    if manifest is None:
+        raise ConfigError(f"{where}: no manifest.json (not an mcjax run)")
+    if manifest.get("kind", "run") != "run":
+        raise ConfigError(f"{where}: an output of `mcjax {manifest['kind']}`; {reader} "
+                          "`mcjax run` outputs")
+    return manifest
+
+
 # ----------------------------------------------------------------------------- checksums
 
 

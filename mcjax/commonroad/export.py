@@ -191,18 +191,11 @@ def export_run(root: str | Path, out: str | Path, *, points: Sequence[int] | Non
         state_mismatches,
         write_episode,
     )
-    from mcjax.io import OutputError, file_sha256, load, read_manifest
+    from mcjax.io import OutputError, file_sha256, load, read_run_manifest
 
     root, out = Path(root), Path(out)
     label = str(root)
-    if not root.is_dir():
-        raise ConfigError(f"{label!r}: not a folder")
-    manifest = read_manifest(root)
-    if manifest is None:
-        raise ConfigError(f"{label!r}: no manifest.json (not an mcjax run)")
-    if manifest.get("kind", "run") != "run":
-        raise ConfigError(f"{label!r}: an output of `mcjax {manifest['kind']}`; export reads "
-                          "`mcjax run` outputs")
+    manifest = read_run_manifest(root, repr(label), "export reads")
     _check_out(out)
     rows = load(root)
     keys, skipped = _select(manifest, rows, label, points, planners, episodes)
