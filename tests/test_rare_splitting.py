@@ -363,3 +363,28 @@ def test_shipped_rule_covers_on_the_ladder(lad):
     assert abs(row["coverage"] - 0.95) < 3 * se
     assert abs(row["bias_se"]) < 3
     assert row["reached"] == 1.0
+
+
+def _replicate(p, roots, extinct=False):
+    from mcjax.rare.splitting import Replicate
+
+    e = np.zeros(0, np.int64)
+    return Replicate(p=p, reached=not extinct, extinct=extinct, budget_ended=False,
+                     levels=(1.0,), killed=(10,), episodes=110, events=3, roots=roots,
+                     parent=e, branch=e, iteration=e, root=e, final=e)
+
+
+def test_final_populations_from_too_few_first_draws_are_not_validated():
+    """The roots rule: 4 replicates whose final populations descend from 2 first draws on
+    average (below MIN_ROOTS = 3) are marked not validated with a line saying what to do;
+    from 3 on they are validated; an extinct replicate is never."""
+    from mcjax.rare.splitting import MIN_ROOTS, result_of
+
+    assert MIN_ROOTS == 3.0
+    ps = [1.0e-4, 2.0e-4, 1.5e-4, 1.2e-4]
+    few = result_of([_replicate(p, r) for p, r in zip(ps, (1, 2, 2, 3), strict=True)], 0.0)
+    assert not few.validated and any("2.0 first draws on average" in w for w in few.warnings)
+    ok = result_of([_replicate(p, r) for p, r in zip(ps, (3, 3, 2, 4), strict=True)], 0.0)
+    assert ok.validated and not ok.warnings
+    gone = result_of([_replicate(p, 5) for p in ps[:3]] + [_replicate(0.0, 5, True)], 0.0)
+    assert not gone.validated
