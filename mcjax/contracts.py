@@ -57,9 +57,9 @@ class Task:
     user_metrics: tuple[str, ...] = ()  # module:function specs to import in the worker
     modules: tuple[str, ...] = ()  # the sweep's modules, imported in the worker
     import_paths: tuple[str, ...] = ()  # folders appended to sys.path in the worker
-    # also the metrics on every prefix of the episode (steps 0..k+1 for k = 0..K-1): the
-    # running score of splitting along time (docs/design.md §6.7)
-    running: bool = False
+    # these metrics also on every prefix of the episode (states 0..k+1 for k = 0..K-1):
+    # the running score of splitting along time (docs/design.md §6.7); None: none
+    running: tuple[str, ...] | None = None
     # fault injection for the tests: the worker dies / a solver call never returns
     die: bool = False
     hang_s: float = 0.0

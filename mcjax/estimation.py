@@ -27,6 +27,7 @@ digest) and computes only the episodes that have no row yet. The manifest (``kin
 
 from __future__ import annotations
 
+import ast
 import contextlib
 import functools
 import hashlib
@@ -464,7 +465,8 @@ class _ClosedLoop:
                                    cfg_key=self.cfg_key, cfg=self.cfg_data,
                                    traffic=task_traffic(batch, j, self.policy),
                                    metrics=metrics, user_metrics=sv.metrics, modules=sv.modules,
-                                   import_paths=sv.import_paths, running=self.running)
+                                   import_paths=sv.import_paths,
+                                   running=self._prefix_metrics(metrics))
 
             index = {eps[i]: i for i in todo}
             fresh: list[dict] = []
@@ -517,6 +519,17 @@ class _ClosedLoop:
             return subset_margin(self.score, self.event, df)
         thr = self.score.oriented_threshold
         return _defined(self.score.values(df), thr - 1.0, cap=thr - 1.0)
+
+    def _prefix_metrics(self, metrics: tuple[str, ...]) -> tuple[str, ...] | None:
+        """With splitting, the metrics whose columns the score and the event read, computed
+        on every prefix; None otherwise."""
+        if not self.running:
+            return None
+        from mcjax.metrics import metrics_of_columns
+
+        cols = self.event.names() | {n.id for n in ast.walk(self.score.tree)
+                                     if isinstance(n, ast.Name)}
+        return metrics_of_columns(sorted(cols), metrics)
 
     def undefined_warning(self) -> list[str]:
         """One line when the score was undefined (NaN) in every episode this callback ran:

@@ -214,7 +214,7 @@ def _run_task(task: Task) -> TaskResult:
         row = {"point": task.point, "planner": task.planner, "episode": task.episode,
                "failed": False, "error": "", "init_draws": int(tr.init_draws)}
         row.update(res.metrics)
-        running = prefix_metrics(res.log, cfg, task.metrics) if task.running else None
+        running = None if task.running is None else prefix_metrics(res.log, cfg, task.running)
         return TaskResult.of(task, row=row, trace=res.trace, running=running)
     except EpisodeTimeout as e:
         return TaskResult.of(task, row=failure_row(task, f"episode_timeout: {e}"))

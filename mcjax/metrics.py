@@ -644,3 +644,23 @@ def prefix_metrics(log: EpisodeLog, cfg: Config, names: tuple[str, ...] | None =
     along time (docs/design.md §6.7); the last is the whole episode's."""
     k_steps = len(log.ev) - 1
     return [compute_metrics(prefix_log(log, k + 1), cfg, names) for k in range(k_steps)]
+
+
+def metrics_of_columns(columns, names: tuple[str, ...]) -> tuple[str, ...]:
+    """The metrics among ``names`` that give ``columns`` (the others are not metrics'
+    columns: keys, bookkeeping, swept parameters), in ``names``' order; every one of
+    ``names`` when a column may be a user metric's named column, whose owner only its
+    episode shows."""
+    fixed, per_sv = _builtin_shapes()
+    users = [n for n in names if n not in BUILTIN]
+    need = set()
+    for col in columns:
+        m = _PER_SV.fullmatch(col)
+        owner = fixed.get(col) or (per_sv.get(m.group(1)) if m else None) \
+            or column_owner(col, users)
+        if owner is not None:
+            need.add(owner)
+        elif users and column_clash(col) is None:
+            return tuple(names)  # perhaps a column of a user metric's mapping
+    return tuple(n for n in names if n in need)
+

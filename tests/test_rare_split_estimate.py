@@ -304,3 +304,17 @@ def test_every_split_column_is_reserved_and_written():
     split = {"split_replicate", "split_episode", "split_parent", "split_branch_step",
              "split_root", "split_score"}
     assert split <= set(WEIGHT_COLUMNS) and all(column_clash(c) for c in split)
+
+
+def test_only_the_metrics_the_score_and_event_read_run_on_every_prefix():
+    """Built-in columns map to their metric (a per-SV column to its stem's, a mapping's
+    key to the metric that returns it), keys and bookkeeping to none; a column that may be
+    a user metric's key keeps every metric."""
+    from mcjax.metrics import BUILTIN, metrics_of_columns
+
+    assert metrics_of_columns(["min_d_sv0", "failure_cause", "point", "failed"],
+                              BUILTIN) == ("outcome", "min_d")
+    assert metrics_of_columns(["min_dpred_sv1"], BUILTIN) == ("min_dpred",)
+    assert metrics_of_columns(["min_d_sv0", "mine"], (*BUILTIN, "other")) == \
+        (*BUILTIN, "other")
+    assert metrics_of_columns(["mine_sv1"], (*BUILTIN, "mine")) == ("mine",)
