@@ -910,8 +910,7 @@ def replay_splitting(manifest: dict, df: pd.DataFrame, r: dict):
 
     est = manifest.get("estimate") or {}
     sc = est.get("score") or {}
-    opts = options_from({k: v for k, v in (est.get("options") or {}).items()
-                         if v is not None}, {})
+    opts = opts_of(manifest)
     g = df[(df["point"] == r["point"]) & (df["planner"] == r["planner"])]
     g = g[g["stage"] == "splitting"] if "stage" in g else g.iloc[0:0]
     event = parse_event(opts.event, g.columns)
@@ -986,11 +985,6 @@ def splitting_record(res, pt, planner: str, opts: EstimateOptions, score, checke
                      "depends on later inputs or is not deterministic, so the clones are not "
                      "draws given their past; use a score of the episode so far and a "
                      "deterministic planner")
-    if opts.time_scaled and validated:  # a result replayed by an older rule
-        from mcjax.rare.splitting import TIME_SCALED_WARNING
-
-        validated = False
-        warns.append(TIME_SCALED_WARNING)
     if not validated and not any(w.startswith(NOT_VALIDATED) for w in warns):
         warns.append(f"{NOT_VALIDATED}the interval is not the rule the known-answer ladder "
                      "validates (docs/design.md §6.7)")

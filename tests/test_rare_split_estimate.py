@@ -235,6 +235,8 @@ def test_a_splitting_estimate_is_its_definition_computed_from_its_rows(split_run
     res = man["estimate"]["results"][0]
     reps = res["splitting"]["replicates"]
     assert obj["method"] == "splitting" and len(reps) == 4
+    # a time-scaled interval is never the validated rule, and says so
+    assert not obj["trusted"] and any("time-scaled" in w for w in obj["warnings"])
     assert set(df["stage"]) == {"splitting"} and len(df) == obj["episodes"] <= 2000
     pilot = df[df["split_replicate"] == -1]
     assert len(pilot) == 50 and (pilot["split_parent"] == -1).all()
