@@ -2318,6 +2318,12 @@ def unprivileged(tmp_path):
         d, env = tmp_path, {}
     elif shutil.which("setpriv") is None:
         pytest.skip("running as root without setpriv: no way to meet a permission error")
+    elif subprocess.run(["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups",
+                         sys.executable, "-c", "import mcjax"], capture_output=True,
+                        cwd="/", timeout=120).returncode != 0:
+        pytest.skip("the user nobody cannot run this checkout's interpreter and mcjax (a "
+                    "clone inside a folder only root may enter): no way to meet a "
+                    "permission error")
     else:
         import tempfile
 
