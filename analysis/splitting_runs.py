@@ -25,6 +25,7 @@ def rows_of(out: Path) -> list[dict]:
     """One record per result of an estimate output, recomputed from its rows."""
     from mcjax.estimation import (
         _Pt,
+        fallback_from_rows,
         opts_of,
         plain_mc_episodes,
         prefix_check,
@@ -61,6 +62,11 @@ def rows_of(out: Path) -> list[dict]:
                                  f"{r['estimate']['p']}")
         else:
             e = r["estimate"]
+            if r.get("fallback") == "splitting":  # auto's plain MC: recomputed from the rows
+                s = fallback_from_rows(man, df, r)
+                if abs(s.p - e["p"]) > 1e-12 or abs(s.hi - e["hi"]) > 1e-12:
+                    raise SystemExit(f"{out}: the rows give p = {s.p} [.., {s.hi}], the "
+                                     f"manifest {e['p']} [.., {e['hi']}]")
             rec.update(p=e["p"], lo=e["lo"], hi=e["hi"], rel=e["rel_half_width"],
                        episodes=r["episodes"], events=e["failures"],
                        validated=not e["warnings"], warnings=warnings_of(r, e["warnings"]),

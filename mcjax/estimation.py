@@ -911,6 +911,10 @@ def replay_splitting(manifest: dict, df: pd.DataFrame, r: dict):
     est = manifest.get("estimate") or {}
     sc = est.get("score") or {}
     opts = opts_of(manifest)
+    # the budget splitting ran with: --method auto gives it what its pilot left
+    budget = ((r.get("splitting") or {}).get("options") or {}).get("budget")
+    if budget is not None:
+        opts = replace(opts, budget=int(budget))
     g = df[(df["point"] == r["point"]) & (df["planner"] == r["planner"])]
     g = g[g["stage"] == "splitting"] if "stage" in g else g.iloc[0:0]
     event = parse_event(opts.event, g.columns)
@@ -1002,7 +1006,8 @@ def splitting_record(res, pt, planner: str, opts: EstimateOptions, score, checke
                          "diagnostics": res.diagnostics, "clones_checked": checked[0],
                          "clones_prefix_differs": checked[1], "shape": list(shape),
                          "options": {"n": opts.population, "k": opts.kill,
-                                     "replicates": opts.replicates}},
+                                     "replicates": opts.replicates,
+                                     "budget": opts.budget}},
            "proposal": None, "episodes": res.episodes, "adaptation_episodes": 0,
            "adaptation_levels": max((x.iterations for x in reps), default=0),
            "ce_warnings": undefined,
@@ -1078,9 +1083,14 @@ def _auto_one(run: _Run, pt, planner: str, score, event, dist, lay,
     if method == "splitting":
         rest = replace(opts, budget=opts.budget - b)
         r = _splitting_one(run, pt, planner, score, event, dist, lay, rest, seed)
-        return {**r, "auto_reason": reason, "episodes": r["episodes"] + b,
-                **_vs_plain_mc(r["estimate"]["p"], r["estimate"]["rel_half_width"],
-                               r["episodes"] + b)}
+        r = {**r, "auto_reason": reason, "episodes": r["episodes"] + b,
+             **_vs_plain_mc(r["estimate"]["p"], r["estimate"]["rel_half_width"],
+                            r["episodes"] + b)}
+        if r["estimate"]["validated"]:
+            return r
+        d = r["splitting"]["diagnostics"]
+        return auto_fallback(r, int(np.sum(fails[0])), b, int(d["plain_events"]),
+                             int(d["plain_draws"]), opts, nominal.to_dict())
     # the size is fixed by the pilot (1.2 times what its p projects, at most the budget),
     # never by the running estimate, whose stopping would bias the interval
     p = float(np.mean(fails[0]))
@@ -1098,6 +1108,37 @@ def _auto_one(run: _Run, pt, planner: str, score, event, dist, lay,
             "proposal": nominal.to_dict(), "episodes": est.n, "adaptation_episodes": 0,
             "adaptation_levels": 0, "ce_warnings": [],
             **_vs_plain_mc(est.p, est.rel_half_width, est.n)}
+
+
+def auto_fallback(split: dict, pilot_events: int, pilot_n: int, plain_events: int,
+                  plain_n: int, opts: EstimateOptions, nominal: dict) -> dict:
+    """``--method auto``'s answer when the splitting it chose is not validated: plain MC
+    (Clopper-Pearson) from the plain episodes among those it ran, the pilot's and splitting's
+    first draws (both draws of the inputs' own law), so that auto is never less precise than
+    plain MC from them. The splitting result is kept, as ``splitting_attempt``, with the
+    reason it was set aside; ``episodes`` still counts every episode run."""
+    from mcjax.rare import summarise
+
+    k, n = pilot_events + plain_events, pilot_n + plain_n
+    fail = np.zeros(n)
+    fail[:k] = 1.0
+    est = summarise(np.zeros(n), fail, 0.5, max_weight=1.0)
+    e = est.to_dict()
+    why = next((w for w in split["estimate"]["warnings"] if not w.startswith(NOT_VALIDATED)),
+               split["estimate"]["warnings"][0] if split["estimate"]["warnings"] else "")
+    reason = (f"{split['auto_reason']}; its interval was not validated ({why}), so the answer "
+              f"is plain MC from the {n} plain episodes among the {split['episodes']} run (the "
+              f"pilot's {pilot_n} and splitting's {plain_n} first draws)")
+    return {**{k2: split[k2] for k2 in ("point", "params", "planner", "event", "score")},
+            "method": "plain", "auto_reason": reason, "fallback": "splitting",
+            "reached": bool(est.rel_half_width <= opts.rel_error), "estimate": e,
+            "proposal": nominal, "episodes": split["episodes"], "adaptation_episodes": 0,
+            "adaptation_levels": 0, "ce_warnings": [],
+            "splitting": split["splitting"],
+            "splitting_attempt": {key: split["estimate"][key] for key in
+                                  ("p", "lo", "hi", "rel_half_width", "warnings")},
+            "pilot": {"episodes": pilot_n, "events": pilot_events},
+            **_vs_plain_mc(est.p, est.rel_half_width, split["episodes"])}
 
 
 def _jax_fold(key, i: int):
@@ -1528,6 +1569,12 @@ def report_lines(manifest: dict, df: pd.DataFrame) -> list[str]:
     if not rows.empty:
         event = parse_event(opts.get("event", ""), rows.columns)
     for r in est.get("results", []):
+        if r.get("fallback") == "splitting":
+            s = fallback_from_rows(manifest, df, r)
+            lines.append(_report_row(r, s.p, s.lo, s.hi, s.rel_half_width, s.failures,
+                                     r["episodes"], s.ess, "– (no weights) | –",
+                                     warnings_of(r, s.warnings)))
+            continue
         if r.get("method") == "splitting":
             x = replay_splitting(manifest, df, r)
             rec = splitting_record(x, _Pt(r), r["planner"], opts_of(manifest), None,
@@ -1556,6 +1603,30 @@ def report_lines(manifest: dict, df: pd.DataFrame) -> list[str]:
                                  r["episodes"], s.ess, f"{s.max_share:.3f} | {s.k_hat:.2f}",
                                  warnings_of(r, s.warnings)))
     return lines
+
+
+def fallback_from_rows(manifest: dict, df: pd.DataFrame, r: dict):
+    """The plain-MC answer of ``--method auto`` that set its splitting aside
+    (:func:`auto_fallback`), recomputed from the stored rows: the pilot's events from its
+    rows, splitting's first draws' from the replay of its replicates (which reads every one of
+    its rows back). Returns the Estimate."""
+    from mcjax.rare import summarise
+    from mcjax.rare.event import parse_event
+
+    opts = (manifest.get("estimate") or {}).get("options") or {}
+    g = estimate_rows(df)
+    g = g[(g["point"] == r["point"]) & (g["planner"] == r["planner"])]
+    want = int((r.get("pilot") or {}).get("episodes", -1))
+    if len(g) != want:
+        raise OutputError(f"{r['planner']} (point {r['point']}): the auto pilot has {len(g)} "
+                          f"rows, the run recorded {want}")
+    k = int(parse_event(opts.get("event", ""), g.columns).evaluate(g).sum()) if len(g) else 0
+    x = replay_splitting(manifest, df, r)
+    k += int(x.diagnostics["plain_events"])
+    n = want + int(x.diagnostics["plain_draws"])
+    fail = np.zeros(n)
+    fail[:k] = 1.0
+    return summarise(np.zeros(n), fail, 0.5, max_weight=1.0)
 
 
 def _report_row(r: dict, p: float, lo: float, hi: float, rel: float, failures: int,

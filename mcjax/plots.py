@@ -415,7 +415,7 @@ def estimate_figure(manifest: dict, df: pd.DataFrame, path: str | Path) -> None:
     if any(r.get("method") == "subset" for r in est.get("results", [])):
         _subset_figure(manifest, df, path)
         return
-    if any(r.get("method") == "splitting" for r in est.get("results", [])):
+    if any("splitting" in (r.get("method"), r.get("fallback")) for r in est.get("results", [])):
         _splitting_figure(manifest, df, path)
         return
     score = est.get("score") or {}

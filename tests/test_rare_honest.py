@@ -477,3 +477,34 @@ def test_auto_stays_plain_mc_when_the_event_is_not_rare(tmp_path):
     assert (np.exp(df.log_weight) == 1.0).all() and len(df) == obj["episodes"] <= 300
     assert obj["p_hat"] == pytest.approx(k / len(df), rel=1e-12) and obj["failures"] == k
     assert 0 <= obj["ci_low"] < obj["p_hat"] < obj["ci_high"] <= 1
+
+
+def test_auto_falls_back_to_plain_mc_when_its_splitting_is_not_validated(tmp_path):
+    """A pilot of 50 without an event chooses splitting; with 2 replicates (< 4) its interval
+    is not validated, so the answer is plain MC from the plain episodes among those run: the
+    pilot's 50 and the 2 x 10 first draws of splitting, counted from the rows (split_parent
+    -1), with Clopper and Pearson's interval from scipy; --json counts every episode run, and
+    `mcjax report` recomputes the same answer from the rows."""
+    from mcjax.io import load
+
+    sw = tmp_path / "fb.toml"
+    sw.write_text(UNDEFINED.replace('"scenario.steps" = 5', '"scenario.steps" = 12')
+                  .replace('method = "design"\n', "")
+                  .replace("min_d_sv0 < 1.0", "min_d_sv0 < 3.9")
+                  .replace("batch = 200", "batch = 50\npopulation = 10\nreplicates = 2"))
+    r = _cli("estimate", sw, "--out", tmp_path / "o", "--executor", "serial", "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    obj = json.loads(next(x for x in r.stdout.splitlines() if x.startswith("{")))
+    df = load(tmp_path / "o")
+    assert obj["method"] == "plain" and "not validated" in obj["method_reason"]
+    plain = df[(df.stage == "estimate") | ((df.stage == "splitting") & (df.split_parent == -1))]
+    assert len(df[df.stage == "estimate"]) == 50 and len(plain) == 70
+    assert obj["episodes"] == len(df) > len(plain)
+    n, k = len(plain), int((plain.min_d_sv0 < 3.9).sum())
+    assert obj["failures"] == k and obj["p_hat"] == pytest.approx(k / n, rel=1e-12)
+    assert obj["ci_high"] == pytest.approx(stats.beta.ppf(0.975, k + 1, n - k), rel=1e-9)
+    lo = stats.beta.ppf(0.025, k, n - k + 1) if k else 0.0
+    assert obj["ci_low"] == pytest.approx(lo, rel=1e-9, abs=1e-15)
+    rep = _cli("report", tmp_path / "o")
+    assert rep.returncode == 0, rep.stderr[-2000:]
+    assert f"{obj['p_hat']:.3g} [{obj['ci_low']:.3g}, {obj['ci_high']:.3g}]" in rep.stdout

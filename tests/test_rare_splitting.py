@@ -388,3 +388,19 @@ def test_final_populations_from_too_few_first_draws_are_not_validated():
     assert ok.validated and not ok.warnings
     gone = result_of([_replicate(p, 5) for p in ps[:3]] + [_replicate(0.0, 5, True)], 0.0)
     assert not gone.validated
+
+
+@pytest.mark.parametrize("time_scaled", [False, True])
+def test_plain_draws_are_the_first_draws_and_the_pilot_with_their_events(lad, time_scaled):
+    """diagnostics plain_draws / plain_events (what --method auto falls back on): the episodes
+    the scores callback got as first draws (iteration 0, no parent) and as the time-scaling
+    pilot (replicate -1), and the events among them counted from their own scores."""
+    b = lad.threshold_for(0.1)
+    opts = SplittingOptions(n=30, k=0.1, replicates=3, budget=10 ** 5, seed=5,
+                            time_scaled=time_scaled)
+    rec, res = run_recorded(lad.level_score, (lad.STEPS, 1), b, opts)
+    first = [key for key, m in rec.meta.items() if m["parent"] == -1]
+    assert len(first) == 3 * 30 + 30 * time_scaled
+    events = sum(int(lad.level_score(rec.z[key][None])[0].max() >= b) for key in first)
+    assert res.diagnostics["plain_draws"] == len(first)
+    assert res.diagnostics["plain_events"] == events > 0

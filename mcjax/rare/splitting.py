@@ -247,6 +247,10 @@ def splitting(scores: Scores, shape: tuple[int, int], threshold: float,
     ``(info: dict[str, np.ndarray]) -> None`` called before each ``scores`` call with, for
     each episode of the batch, its ``replicate``, ``episode`` (number within the
     replicate), ``parent``, ``branch``, ``iteration`` and ``root``.
+
+    The result's diagnostics hold ``plain_draws`` and ``plain_events``: the first draws of
+    every replicate and the time-scaling pilot, which are plain draws of the inputs' law, and
+    the events among them (plain MC from them, a caller's fallback).
     """
     opts = options or SplittingOptions()
     t_steps, d = shape
@@ -289,6 +293,11 @@ def splitting(scores: Scores, shape: tuple[int, int], threshold: float,
     m = s.max(axis=2)                                                         # f[R, N]
     for r, ln in enumerate(lanes):
         ln.events = int(np.sum(m[r] >= thr))
+    # the first draws (and the pilot) are plain draws of the inputs' law: plain MC from them
+    # is what a caller can fall back on (diagnostics "plain_draws", "plain_events")
+    plain_n = reps * n + pilot
+    plain_k = sum(ln.events for ln in lanes) + (int(np.sum(sp.max(axis=1) >= thr0))
+                                                if pilot else 0)
     steps = np.arange(t_steps)
     it = 0
     while True:
@@ -372,6 +381,9 @@ def splitting(scores: Scores, shape: tuple[int, int], threshold: float,
                              iteration=np.concatenate(ln.iteration),
                              root=np.concatenate(ln.root), final=ln.slot.copy()))
     res = result_of(out, float(threshold))
+    res = SplittingResult(**{**{f: getattr(res, f) for f in res.__dataclass_fields__},
+                             "diagnostics": {**res.diagnostics, "plain_draws": plain_n,
+                                             "plain_events": plain_k}})
     if scale is None:
         return res
     # the ladder's time-scaled intervals cover too rarely at small p: never validated
