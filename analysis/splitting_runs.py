@@ -14,6 +14,8 @@ import math
 import sys
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
@@ -120,10 +122,75 @@ def table(recs: list[dict], plain: dict | None = None) -> str:
     return "\n".join(lines) + "\n"
 
 
+def answer(rec: dict) -> str:
+    """What a user may say of one result: the interval when it is trusted, else the upper
+    end plain MC's bound gives when no event was seen, else that it is not trusted."""
+    if rec["validated"] and not rec["warnings"]:
+        return f"p = {_p(rec['p'])} [{_p(rec['lo'])}, {_p(rec['hi'])}]"
+    if rec["p"] == 0 and rec["method"] == "plain" and rec["hi"] < 1:
+        return f"rarer than {_p(rec['hi'])} at 95 % (no event in {rec['plain_n']:,} plain episodes)"
+    return "not trusted: " + (rec["warnings"][0] if rec["warnings"] else "not validated")
+
+
+def paired(out: Path) -> dict | None:
+    """The pilot's common random numbers: the plain episodes every planner ran on the same
+    inputs (the same digest), and in how many the event happened to both, to one only, to
+    none. None when the output has fewer than two planners."""
+    from mcjax.io import load, read_manifest
+    from mcjax.rare.event import parse_event
+
+    man = read_manifest(out)
+    df = load(out)
+    g = df[df["stage"] == "estimate"] if "stage" in df else df.iloc[0:0]
+    names = list(dict.fromkeys(g["planner"])) if len(g) else []
+    if len(names) != 2:
+        return None
+    ev = parse_event(man["estimate"]["options"]["event"], g.columns)
+    a, b = (g[g["planner"] == n].set_index("z_sha") for n in names)
+    common = a.index.intersection(b.index)
+    ea = np.asarray(ev.evaluate(a.loc[common]), bool)
+    eb = np.asarray(ev.evaluate(b.loc[common]), bool)
+    return {"planners": names, "n": len(common), "both": int(np.sum(ea & eb)),
+            "first": int(np.sum(ea & ~eb)), "second": int(np.sum(~ea & eb)),
+            "none": int(np.sum(~ea & ~eb))}
+
+
+def planners_section(outs: list[Path]) -> str:
+    """The planner section: every planner of each output side by side, the answer a user may
+    quote, and the pilot's paired outcomes on common random numbers."""
+    lines = ["## The planners side by side", "",
+             "Each output runs every planner on the same random inputs (common random "
+             "numbers: the same pilot, the same first draws). The answer is the interval "
+             "where it is trusted; where no event was seen in plain episodes, the bound "
+             "Clopper-Pearson's interval gives.", "",
+             "| run | event | planner | method | episodes | events seen | p_hat [95 %] | "
+             "answer |", "|---|---|---|---|---|---|---|---|"]
+    pairs = []
+    for out in outs:
+        for r in rows_of(out):
+            lines.append(f"| `{Path(r['run']).name}` | `{r['event']}` | {r['planner']} | "
+                         f"{r['method']} | {r['episodes']:,} | {r['events']} | "
+                         f"{_p(r['p'])} [{_p(r['lo'])}, {_p(r['hi'])}] | {answer(r)} |")
+        pr = paired(out)
+        if pr:
+            pairs.append((out, pr))
+    if pairs:
+        lines += ["", "The pilots' paired outcomes (the same inputs for both planners):", "",
+                  "| run | paired episodes | event for both | only the first | only the "
+                  "second | for neither |", "|---|---|---|---|---|---|"]
+        for out, pr in pairs:
+            a, b = pr["planners"]
+            lines.append(f"| `{out.name}` ({a}, {b}) | {pr['n']:,} | {pr['both']} | "
+                         f"{pr['first']} ({a}) | {pr['second']} ({b}) | {pr['none']:,} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("outs", nargs="+", type=Path)
     ap.add_argument("--plain", type=Path, default=None, help="a plain run of the same sweep")
+    ap.add_argument("--planners", type=Path, nargs="*", default=[],
+                    help="outputs with several planners, for the planner section")
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args(argv)
     recs = [x for o in a.outs for x in rows_of(o)]
@@ -131,6 +198,8 @@ def main(argv=None) -> int:
     if a.plain is not None:
         plain = {"run": a.plain.name, **plain_reference(a.plain, recs[0]["event"])}
     text = table(recs, plain)
+    if a.planners:
+        text += "\n" + planners_section(a.planners)
     print(text, end="")
     if a.out is not None:
         a.out.write_text(text)

@@ -395,9 +395,10 @@ def run_cmd(sweep_path, out_dir, episodes, executor, workers, scheduler, dask_lo
               type=click.Choice(["auto", "splitting", "design", "ice", "ce", "axes",
                                  "subset-is", "subset"]),
               default=None,
-              help="auto: a plain pilot chooses plain MC (the event is not rare) or subset "
-                   "simulation, and says why; splitting: adaptive multilevel splitting along "
-                   "the episode's time (clones of the episodes closest to failure, branched "
+              help="auto: a plain pilot chooses plain MC (the event is not rare) or "
+                   "splitting, and says why (plain MC from its plain episodes when "
+                   "splitting's interval is not validated); splitting: adaptive "
+                   "multilevel splitting along the episode's time (clones of the episodes closest to failure, branched "
                    "off where they passed the level); importance sampling adapted by design "
                    "points of a local linear fit, improved or plain cross-entropy, "
                    "cross-entropy of a mixture of one-column shifts (axes), or subset "

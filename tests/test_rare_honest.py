@@ -344,9 +344,9 @@ def test_subset_simulation_stops_at_a_level_that_ties_the_threshold():
 def test_run_until_sizes_its_second_stage_from_the_squared_ratio():
     """Every 20th episode an event (weight 1): the pilot stops at 50 events (1000
     episodes); the second stage is 1.2 n_pilot (rel_pilot / rel_error)^2 rounded up to
-    batches, with rel_pilot from Hall's interval solved by root finding; its events are
-    again every 20th, so it reaches rel_error at once. An event-free run spends exactly the
-    budget."""
+    batches, with rel_pilot from Clopper and Pearson's interval for 50 of 1000 (scipy: the
+    draws are plain); its events are again every 20th, so it reaches rel_error at once. An
+    event-free run spends exactly the budget."""
     from mcjax.rare import MixtureProposal, run_until
 
     count = {"n": 0}
@@ -361,11 +361,8 @@ def test_run_until_sizes_its_second_stage_from_the_squared_ratio():
 
     est = run_until(jax.random.PRNGKey(0), prop, every_20th, 0.5, rel_error=0.1,
                     budget=100_000, batch=100)
-    y = (np.arange(1000) % 20 == 0).astype(float)
-    p, sd = y.mean(), y.std(ddof=1)
-    dev = y - p
-    gamma = np.mean(dev ** 3) / np.mean(dev ** 2) ** 1.5
-    lo, hi = _hall_by_root(p, sd, gamma, 1000)
+    p = 50 / 1000
+    lo, hi = stats.beta.ppf(0.025, 50, 951), stats.beta.ppf(0.975, 51, 950)
     want = math.ceil(1.2 * 1000 * ((hi - lo) / (2 * p) / 0.1) ** 2 / 100) * 100
     assert est.n == want and est.n_spent == 1000 + want and est.rel_half_width <= 0.1
     none = run_until(jax.random.PRNGKey(0), prop, lambda z, _lw=None: np.zeros(len(z)), 0.5,
@@ -508,3 +505,19 @@ def test_auto_falls_back_to_plain_mc_when_its_splitting_is_not_validated(tmp_pat
     rep = _cli("report", tmp_path / "o")
     assert rep.returncode == 0, rep.stderr[-2000:]
     assert f"{obj['p_hat']:.3g} [{obj['ci_low']:.3g}, {obj['ci_high']:.3g}]" in rep.stdout
+
+
+@pytest.mark.parametrize("n, k", [(1000, 22), (70, 3), (200, 1), (50, 49)])
+def test_plain_draws_get_clopper_pearsons_interval_and_no_weight_warning(n, k):
+    """Every weight 1 (plain MC): the interval is Clopper and Pearson's for k of n (scipy's
+    beta quantiles), which covers at any count, so no 'too few failures' warning."""
+    f = np.zeros(n)
+    f[:k] = 1.0
+    e = summarise(np.zeros(n), f, 0.5, max_weight=1.0)
+    assert e.p == pytest.approx(k / n, rel=1e-12)
+    assert e.lo == pytest.approx(stats.beta.ppf(0.025, k, n - k + 1), rel=1e-9)
+    assert e.hi == pytest.approx(stats.beta.ppf(0.975, k + 1, n - k), rel=1e-9)
+    assert e.warnings == ()
+    # weighted draws with as few events keep the warning
+    lw = np.log(np.full(n, 0.5))
+    assert any("failures seen" in w for w in summarise(lw, f, 0.5, max_weight=2.0).warnings)

@@ -185,12 +185,27 @@ def zero_event_bound(n: int, max_weight: float | None, level: float = 0.95) -> f
     return min(1.0, max_weight * -math.expm1(math.log(a) / n))
 
 
+def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
+    """Clopper and Pearson's two-sided interval for k events of n Bernoulli draws: the
+    beta(k, n - k + 1) and beta(k + 1, n - k) quantiles of (1 -+ level) / 2."""
+    from scipy.stats import beta
+
+    a = (1.0 - level) / 2.0
+    lo = float(beta.ppf(a, k, n - k + 1)) if k > 0 else 0.0
+    hi = float(beta.ppf(1.0 - a, k + 1, n - k)) if k < n else 1.0
+    return lo, hi
+
+
 def probability_interval(p: float, sd: float, skew: float, n: int, events: int,
                          max_weight: float | None, level: float = 0.95) -> tuple[float, float]:
     """The interval of a probability estimated from n terms y = w 1_F with ``events``
     non-zero ones: Hall's (E2) clipped to [0, 1] (a probability's interval never leaves
     it); with no event the zero-event bound (E4) instead of the degenerate [0, 0], and with
-    every draw an event of equal weights (sd = 0) its mirror image for 1 - p."""
+    every draw an event of equal weights (sd = 0) its mirror image for 1 - p. Plain draws
+    (``max_weight`` <= 1: every weight is 1) get Clopper and Pearson's exact interval for
+    ``events`` of n, which covers at any count (E2 needs many events)."""
+    if max_weight is not None and max_weight <= 1.0 and n >= 1:
+        return clopper_pearson(events, n, level)
     if events == 0:
         return 0.0, zero_event_bound(n, max_weight, level)
     if sd == 0 and events == n:
@@ -257,17 +272,21 @@ def _finish(mo: Mapping[str, Any], log_w: np.ndarray, fail: np.ndarray,
     wm, wse = float(mo["wm"]), float(mo["wse"])
     ess, share = float(mo["ess"]), float(mo["share"])
     warns = []
-    if nf < limits.min_failures:
+    # every weight 1 (the nominal law): the interval is Clopper and Pearson's, exact at any
+    # count, and the weights' diagnostics have nothing to say; a weight that is not 1 (a
+    # defect) is still flagged below
+    plain = max_weight is not None and max_weight <= 1.0
+    if nf < limits.min_failures and not plain:
         warns.append(f"failures seen: {nf} < {limits.min_failures}: too few for the interval; "
                      "raise --budget, or try another --method (subset needs no weights)")
-    if nf and ess < limits.min_ess:
+    if nf and ess < limits.min_ess and not plain:
         warns.append(f"ESS of the failure weights: {ess:.1f} < {limits.min_ess:g}: a few "
                      "weights carry the estimate; try another --method, or a larger --budget")
-    if nf and share > limits.max_share:
+    if nf and share > limits.max_share and not plain:
         warns.append(f"largest failure weight's share: {share:.3f} > {limits.max_share:g}: one "
                      "episode dominates (a missed failure mode?); try --method subset, or "
                      "--method axes for a union of modes")
-    if math.isfinite(k_hat) and k_hat > limits.max_khat:
+    if math.isfinite(k_hat) and k_hat > limits.max_khat and not plain:
         warns.append(f"Pareto k-hat of the failure weights: {k_hat:.2f} > {limits.max_khat:g}: "
                      "heavy weight tail, the interval is unreliable; try another --method or "
                      "a larger --alpha")
