@@ -74,8 +74,9 @@ rare-estimates: $(STAMP)
 	  --overwrite --event 'min_d_sv0 < 0.25' --quiet > /dev/null
 
 # docs/splitting_ladder.md (the known-answer ladder of splitting along time) and
-# docs/splitting_runs.md (DMPC in the loop: its collisions by --method auto, its near misses
-# by splitting with the running gap, time-scaled, and with the anticipated gap as the score)
+# docs/splitting_runs.md (DMPC in the loop: its near misses by splitting with the running gap,
+# time-scaled, and with the anticipated gap as the score; then DMPC and the proposed planner
+# side by side on collisions and near misses by --method auto, on common random numbers)
 SPLIT := results/splitting
 splitting: $(STAMP)
 	$(BIN)/python analysis/splitting_ladder.py --repeats 200 --out docs/splitting_ladder.md \
@@ -83,16 +84,18 @@ splitting: $(STAMP)
 	$(MAKE) splitting-runs
 
 splitting-runs: $(STAMP)
-	$(BIN)/mcjax estimate sweeps/dmpc_collisions.toml --out $(SPLIT)/collisions_auto \
-	  --method auto --overwrite --quiet > /dev/null
 	$(BIN)/mcjax estimate sweeps/rare_near_miss.toml --out $(SPLIT)/near_miss_gap \
 	  --method splitting --population 100 --replicates 4 --budget 8000 --time-scaled \
 	  --overwrite --quiet > /dev/null
 	$(BIN)/mcjax estimate sweeps/rare_near_miss.toml --out $(SPLIT)/near_miss_dpred \
 	  --method splitting --population 100 --replicates 4 --budget 8000 \
 	  --score min_dpred_sv0 --threshold 0.3 --direction below --overwrite --quiet > /dev/null
-	$(BIN)/python analysis/splitting_runs.py $(SPLIT)/collisions_auto $(SPLIT)/near_miss_gap \
-	  $(SPLIT)/near_miss_dpred --out docs/splitting_runs.md > /dev/null
+	for s in collisions near_miss; do \
+	  $(BIN)/mcjax estimate sweeps/planners_$$s.toml --out $(SPLIT)/planners_$$s \
+	    --overwrite --quiet > /dev/null || exit 1; done
+	$(BIN)/python analysis/splitting_runs.py $(SPLIT)/near_miss_gap $(SPLIT)/near_miss_dpred \
+	  --planners $(SPLIT)/planners_collisions \
+	  $(SPLIT)/planners_near_miss --out docs/splitting_runs.md > /dev/null
 
 # docs/figures/episode.gif (README): IA-BMPC's episode 0 of sweeps/ia_bmpc.toml, run as a study
 # and then replayed from the run's recorded inputs (the replay checks the row's metrics)
