@@ -1031,20 +1031,31 @@ def auto_choice(events: int, n: int, opts: EstimateOptions) -> tuple[str, str]:
     kill, kappa = -ln(1 - k) (relative variance L / N a replicate of L / kappa iterations
     of k N clones each after its N first draws, docs/design.md §6.7). Splitting when the
     pilot saw no event (the event is rare), or when plain MC's variance is at least
-    AUTO_MARGIN times splitting's ideal one and the rest of the budget holds every
-    replicate's first draws; plain MC otherwise, so that an estimate is never less precise
-    than plain MC from the same episodes. Returns (method, the reason in one line)."""
-    room = opts.budget - n >= opts.population * (opts.replicates + opts.time_scaled)
+    AUTO_MARGIN times splitting's ideal one, and in both cases only if the rest of the
+    budget holds every replicate's first draws and its ideal iterations down to the pilot's
+    p (Clopper-Pearson's upper end without an event); plain MC otherwise, so that an
+    estimate is never less precise than plain MC from the same episodes. Returns (method,
+    the reason in one line)."""
+    kappa = -math.log1p(-opts.kill)
+    # the least splitting needs: every replicate's N first draws and, at the ideal rate of
+    # one factor (1 - k) an iteration, the ln(1 / p) / kappa iterations of k N clones down to
+    # the pilot's p (without an event, Clopper-Pearson's upper end: p is smaller still)
+    p_room = events / n if events else 1.0 - 0.025 ** (1.0 / n)
+    iters = math.ceil(math.log(1 / p_room) / kappa) if p_room < 1 else 0
+    clones = max(1, round(opts.kill * opts.population))  # k N, as SplittingOptions rounds
+    need = opts.replicates * (opts.population + iters * clones) \
+        + opts.population * opts.time_scaled
+    room = opts.budget - n >= need
+    short = (f"the rest of the budget ({opts.budget - n}) cannot hold splitting's least "
+             f"{need} episodes ({opts.replicates} replicates of {opts.population} first "
+             f"draws and {iters} iterations down to p = {p_room:.3g})")
     if not events:
         if room:
             return "splitting", (f"auto: splitting, the pilot saw no event in {n} episodes "
                                  "(the event is rare)")
-        return "plain", (f"auto: plain MC, the pilot saw no event in {n} episodes, but the "
-                         f"rest of the budget ({opts.budget - n}) cannot hold splitting's "
-                         f"{opts.replicates} x {opts.population} first draws")
+        return "plain", f"auto: plain MC, the pilot saw no event in {n} episodes, but {short}"
     p = events / n
     big = math.log(1 / p) if p < 1 else 0.0
-    kappa = -math.log1p(-opts.kill)
     ratio = ((1 - p) / p) / (big * (1 + opts.kill * big / kappa)) if big > 0 else 0.0
     if ratio >= AUTO_MARGIN and room:
         return "splitting", (f"auto: splitting, the pilot saw {events} events in {n} episodes "
@@ -1053,8 +1064,8 @@ def auto_choice(events: int, n: int, opts: EstimateOptions) -> tuple[str, str]:
     return "plain", (f"auto: plain MC, the pilot saw {events} events in {n} episodes (p about "
                      f"{p:.3g}): splitting could at best be {ratio:.1f}x more precise, less "
                      f"than the {AUTO_MARGIN:g}x it needs" if room or ratio < AUTO_MARGIN else
-                     f"auto: plain MC, the rest of the budget ({opts.budget - n}) cannot hold "
-                     f"splitting's {opts.replicates} x {opts.population} first draws")
+                     f"auto: plain MC, the pilot saw {events} events in {n} episodes, but "
+                     f"{short}")
 
 
 def _auto_one(run: _Run, pt, planner: str, score, event, dist, lay,

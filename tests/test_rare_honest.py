@@ -454,6 +454,25 @@ def test_auto_chooses_splitting_only_where_it_beats_plain_mc_by_the_margin():
     assert method == "plain" and "cannot hold" in why
 
 
+def test_auto_leaves_splitting_out_when_the_budget_cannot_take_it_to_the_pilots_p():
+    """By hand: a pilot of 200 without an event bounds p by 1 - 0.025^(1/200) = 0.01827
+    (Clopper-Pearson), which the ideal splitting reaches in ceil(ln(1 / 0.01827) / -ln 0.9)
+    = 38 iterations of 10 clones: 8 replicates x (100 + 380) = 3,840 episodes after the
+    pilot. A budget of 4,040 holds them, 4,039 does not (plain MC, and the reason says so)."""
+    from mcjax.estimation import auto_choice, options_from
+
+    def opts(budget):
+        return options_from({"event": "a < 1", "budget": budget, "batch": 200}, {})
+
+    assert auto_choice(0, 200, opts(4040))[0] == "splitting"
+    method, why = auto_choice(0, 200, opts(4039))
+    assert method == "plain" and "3840 episodes" in why and "38 iterations" in why
+    # with pilot events: p = 2 / 2000 = 1e-3 needs ceil(6.908 / 0.10536) = 66 iterations,
+    # 8 x (100 + 660) = 6,080 after the pilot
+    assert auto_choice(2, 2000, opts(8080))[0] == "splitting"
+    assert auto_choice(2, 2000, opts(8079))[0] == "plain"
+
+
 def test_auto_stays_plain_mc_when_the_event_is_not_rare(tmp_path):
     """12 steps, min_d_sv0 < 4.37 (about one plain episode in five): a pilot of 50 chooses
     plain MC, and the estimate is plain MC from every episode it ran: p = events / episodes
