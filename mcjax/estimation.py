@@ -844,18 +844,20 @@ def split_shape(lay) -> tuple[int, int, int]:
     return lay.steps, sv + (lay.d - lay.steps * sv), sv
 
 
-def splitting_options(opts: EstimateOptions, seed: int, point: int):
+def splitting_options(opts: EstimateOptions, seed: int, point: int, abort: bool = False):
     """The AMS options of an estimate: N = population, k = kill, R = replicates, the budget,
-    and a stream of its own per (seed, point): every planner gets the same first draws."""
+    and a stream of its own per (seed, point): every planner gets the same first draws.
+    abort: stop as soon as the interval can no longer be validated (``--method auto``)."""
     from mcjax.rare.splitting import SplittingOptions
 
     s = int(np.random.SeedSequence([seed, point, 7_919]).generate_state(1)[0])
     return SplittingOptions(n=opts.population, k=opts.kill, replicates=opts.replicates,
-                            budget=opts.budget, seed=s, time_scaled=opts.time_scaled)
+                            budget=opts.budget, seed=s, time_scaled=opts.time_scaled,
+                            abort_invalid=abort)
 
 
 def _splitting_one(run: _Run, pt, planner: str, score, event, dist, lay,
-                   opts: EstimateOptions, seed: int) -> dict:
+                   opts: EstimateOptions, seed: int, abort: bool = False) -> dict:
     """Adaptive multilevel splitting along the episode's time for one (point, planner)
     (mcjax.rare.splitting): closed-loop episodes in batches (the first draws of every
     replicate, then every clone of one iteration), each clone's prefix replayed from its
@@ -893,10 +895,13 @@ def _splitting_one(run: _Run, pt, planner: str, score, event, dist, lay,
         return m
 
     res = splitting(scores, (steps, dk), score.oriented_threshold,
-                    splitting_options(opts, seed, pt.index), on_batch=on_batch)
-    run.progress.shrink(opts.budget - ev.evaluated)
-    return splitting_record(res, pt, planner, opts, score, checked,
-                            ev.undefined_warning(), (steps, dk, sv))
+                    splitting_options(opts, seed, pt.index, abort), on_batch=on_batch)
+    if not abort:  # auto spends what splitting left on plain MC
+        run.progress.shrink(opts.budget - ev.evaluated)
+    out = splitting_record(res, pt, planner, opts, score, checked, ev.undefined_warning(),
+                           (steps, dk, sv))
+    out["splitting"]["options"]["abort_invalid"] = abort
+    return out
 
 
 def replay_splitting(manifest: dict, df: pd.DataFrame, r: dict):
@@ -912,9 +917,9 @@ def replay_splitting(manifest: dict, df: pd.DataFrame, r: dict):
     sc = est.get("score") or {}
     opts = opts_of(manifest)
     # the budget splitting ran with: --method auto gives it what its pilot left
-    budget = ((r.get("splitting") or {}).get("options") or {}).get("budget")
-    if budget is not None:
-        opts = replace(opts, budget=int(budget))
+    so = (r.get("splitting") or {}).get("options") or {}
+    if so.get("budget") is not None:
+        opts = replace(opts, budget=int(so["budget"]))
     g = df[(df["point"] == r["point"]) & (df["planner"] == r["planner"])]
     g = g[g["stage"] == "splitting"] if "stage" in g else g.iloc[0:0]
     event = parse_event(opts.event, g.columns)
@@ -939,7 +944,8 @@ def replay_splitting(manifest: dict, df: pd.DataFrame, r: dict):
         return marg[np.asarray(idx, int)]
 
     return splitting(scores, (int(steps), int(dk)), score.oriented_threshold,
-                     splitting_options(opts, int(manifest["master_seed"]), int(r["point"])))
+                     splitting_options(opts, int(manifest["master_seed"]), int(r["point"]),
+                                       bool(so.get("abort_invalid", False))))
 
 
 def prefix_check(df: pd.DataFrame, r: dict) -> tuple[int, int]:
@@ -1049,6 +1055,12 @@ def auto_choice(events: int, n: int, opts: EstimateOptions) -> tuple[str, str]:
     short = (f"the rest of the budget ({opts.budget - n}) cannot hold splitting's least "
              f"{need} episodes ({opts.replicates} replicates of {opts.population} first "
              f"draws and {iters} iterations down to p = {p_room:.3g})")
+    from mcjax.rare.splitting import MIN_REPLICATES
+
+    if opts.replicates < MIN_REPLICATES:
+        return "plain", (f"auto: plain MC, the pilot saw {events} event{'s' * (events != 1)} "
+                         f"in {n} episodes, and splitting with {opts.replicates} replicates "
+                         f"(< {MIN_REPLICATES}) could not give a validated interval")
     if not events:
         if room:
             return "splitting", (f"auto: splitting, the pilot saw no event in {n} episodes "
@@ -1093,15 +1105,25 @@ def _auto_one(run: _Run, pt, planner: str, score, event, dist, lay,
     method, reason = auto_choice(int(np.sum(fails[0])), b, opts)
     if method == "splitting":
         rest = replace(opts, budget=opts.budget - b)
-        r = _splitting_one(run, pt, planner, score, event, dist, lay, rest, seed)
+        r = _splitting_one(run, pt, planner, score, event, dist, lay, rest, seed, abort=True)
         r = {**r, "auto_reason": reason, "episodes": r["episodes"] + b,
              **_vs_plain_mc(r["estimate"]["p"], r["estimate"]["rel_half_width"],
                             r["episodes"] + b)}
         if r["estimate"]["validated"]:
+            run.progress.shrink(opts.budget - r["episodes"])
             return r
+        # splitting stopped as soon as its interval could no longer be validated: the rest
+        # of the budget, in whole batches, goes to fresh plain draws (its size fixed by the
+        # budget and what splitting spent, never by the running estimate)
+        more = (opts.budget - r["episodes"]) // b
+        for _ in range(more):
+            draw()
+        run.progress.shrink(opts.budget - r["episodes"] - more * b)
         d = r["splitting"]["diagnostics"]
+        extra = [int(np.sum(f)) for f in fails[1:]]
         return auto_fallback(r, int(np.sum(fails[0])), b, int(d["plain_events"]),
-                             int(d["plain_draws"]), opts, nominal.to_dict())
+                             int(d["plain_draws"]), opts, nominal.to_dict(),
+                             sum(extra), more * b)
     # the size is fixed by the pilot (1.2 times what its p projects, at most the budget),
     # never by the running estimate, whose stopping would bias the interval
     p = float(np.mean(fails[0]))
@@ -1122,34 +1144,40 @@ def _auto_one(run: _Run, pt, planner: str, score, event, dist, lay,
 
 
 def auto_fallback(split: dict, pilot_events: int, pilot_n: int, plain_events: int,
-                  plain_n: int, opts: EstimateOptions, nominal: dict) -> dict:
+                  plain_n: int, opts: EstimateOptions, nominal: dict, after_events: int = 0,
+                  after_n: int = 0) -> dict:
     """``--method auto``'s answer when the splitting it chose is not validated: plain MC
-    (Clopper-Pearson) from the plain episodes among those it ran, the pilot's and splitting's
-    first draws (both draws of the inputs' own law), so that auto is never less precise than
-    plain MC from them. The splitting result is kept, as ``splitting_attempt``, with the
-    reason it was set aside; ``episodes`` still counts every episode run."""
+    (Clopper-Pearson) from the plain episodes among those it ran, the pilot's, splitting's
+    first draws and the fresh plain draws after it (all draws of the inputs' own law), so
+    that auto is never less precise than plain MC from them. The splitting result is kept,
+    as ``splitting_attempt``, with the reason it was set aside; ``episodes`` counts every
+    episode run."""
     from mcjax.rare import summarise
 
-    k, n = pilot_events + plain_events, pilot_n + plain_n
+    k = pilot_events + plain_events + after_events
+    n = pilot_n + plain_n + after_n
     fail = np.zeros(n)
     fail[:k] = 1.0
     est = summarise(np.zeros(n), fail, 0.5, max_weight=1.0)
     e = est.to_dict()
     why = next((w for w in split["estimate"]["warnings"] if not w.startswith(NOT_VALIDATED)),
                split["estimate"]["warnings"][0] if split["estimate"]["warnings"] else "")
+    total = split["episodes"] + after_n
     reason = (f"{split['auto_reason']}; its interval was not validated ({why}), so the answer "
-              f"is plain MC from the {n} plain episodes among the {split['episodes']} run (the "
-              f"pilot's {pilot_n} and splitting's {plain_n} first draws)")
+              f"is plain MC from the {n} plain episodes among the {total} run (the pilot's "
+              f"{pilot_n}, splitting's {plain_n} first draws and {after_n} plain draws after "
+              "it)")
     return {**{k2: split[k2] for k2 in ("point", "params", "planner", "event", "score")},
             "method": "plain", "auto_reason": reason, "fallback": "splitting",
             "reached": bool(est.rel_half_width <= opts.rel_error), "estimate": e,
-            "proposal": nominal, "episodes": split["episodes"], "adaptation_episodes": 0,
+            "proposal": nominal, "episodes": total, "adaptation_episodes": 0,
             "adaptation_levels": 0, "ce_warnings": [],
             "splitting": split["splitting"],
             "splitting_attempt": {key: split["estimate"][key] for key in
                                   ("p", "lo", "hi", "rel_half_width", "warnings")},
             "pilot": {"episodes": pilot_n, "events": pilot_events},
-            **_vs_plain_mc(est.p, est.rel_half_width, split["episodes"])}
+            "plain_after": {"episodes": after_n, "events": after_events},
+            **_vs_plain_mc(est.p, est.rel_half_width, total)}
 
 
 def _jax_fold(key, i: int):
@@ -1618,19 +1646,20 @@ def report_lines(manifest: dict, df: pd.DataFrame) -> list[str]:
 
 def fallback_from_rows(manifest: dict, df: pd.DataFrame, r: dict):
     """The plain-MC answer of ``--method auto`` that set its splitting aside
-    (:func:`auto_fallback`), recomputed from the stored rows: the pilot's events from its
-    rows, splitting's first draws' from the replay of its replicates (which reads every one of
-    its rows back). Returns the Estimate."""
+    (:func:`auto_fallback`), recomputed from the stored rows: the events of the pilot and of
+    the plain draws after splitting from their rows, splitting's first draws' from the replay
+    of its replicates (which reads every one of its rows back). Returns the Estimate."""
     from mcjax.rare import summarise
     from mcjax.rare.event import parse_event
 
     opts = (manifest.get("estimate") or {}).get("options") or {}
     g = estimate_rows(df)
     g = g[(g["point"] == r["point"]) & (g["planner"] == r["planner"])]
-    want = int((r.get("pilot") or {}).get("episodes", -1))
+    want = int((r.get("pilot") or {}).get("episodes", -1)) + int(
+        (r.get("plain_after") or {}).get("episodes", 0))
     if len(g) != want:
-        raise OutputError(f"{r['planner']} (point {r['point']}): the auto pilot has {len(g)} "
-                          f"rows, the run recorded {want}")
+        raise OutputError(f"{r['planner']} (point {r['point']}): auto's plain draws have "
+                          f"{len(g)} rows, the run recorded {want}")
     k = int(parse_event(opts.get("event", ""), g.columns).evaluate(g).sum()) if len(g) else 0
     x = replay_splitting(manifest, df, r)
     k += int(x.diagnostics["plain_events"])

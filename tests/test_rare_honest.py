@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 from scipy import stats
 
@@ -496,26 +497,29 @@ def test_auto_stays_plain_mc_when_the_event_is_not_rare(tmp_path):
 
 
 def test_auto_falls_back_to_plain_mc_when_its_splitting_is_not_validated(tmp_path):
-    """A pilot of 50 without an event chooses splitting; with 2 replicates (< 4) its interval
-    is not validated, so the answer is plain MC from the plain episodes among those run: the
-    pilot's 50 and the 2 x 10 first draws of splitting, counted from the rows (split_parent
-    -1), with Clopper and Pearson's interval from scipy; --json counts every episode run, and
-    `mcjax report` recomputes the same answer from the rows."""
+    """A pilot of 50 without an event chooses splitting (4 replicates of 10); it stops as
+    soon as its interval can no longer be validated, and the rest of the budget of 300 goes to
+    plain draws in whole batches of 50. The answer is plain MC from every plain episode run:
+    the pilot and the draws after splitting (stage "estimate") and splitting's 4 x 10 first
+    draws (split_parent -1), counted from the rows, with Clopper and Pearson's interval from
+    scipy; --json counts every episode run, and `mcjax report` recomputes the same answer."""
     from mcjax.io import load
 
     sw = tmp_path / "fb.toml"
     sw.write_text(UNDEFINED.replace('"scenario.steps" = 5', '"scenario.steps" = 12')
                   .replace('method = "design"\n', "")
                   .replace("min_d_sv0 < 1.0", "min_d_sv0 < 3.9")
-                  .replace("batch = 200", "batch = 50\npopulation = 10\nreplicates = 2"))
+                  .replace("batch = 200", "batch = 50\npopulation = 10\nreplicates = 4"))
     r = _cli("estimate", sw, "--out", tmp_path / "o", "--executor", "serial", "--json")
     assert r.returncode == 0, r.stderr[-2000:]
     obj = json.loads(next(x for x in r.stdout.splitlines() if x.startswith("{")))
     df = load(tmp_path / "o")
-    assert obj["method"] == "plain" and "not validated" in obj["method_reason"]
-    plain = df[(df.stage == "estimate") | ((df.stage == "splitting") & (df.split_parent == -1))]
-    assert len(df[df.stage == "estimate"]) == 50 and len(plain) == 70
-    assert obj["episodes"] == len(df) > len(plain)
+    assert obj["method"] == "plain" and "stopped early" in obj["method_reason"]
+    est = df[df.stage == "estimate"]
+    first = df[(df.stage == "splitting") & (df.split_parent == -1)]
+    assert len(first) == 40 and len(est) % 50 == 0 and len(est) > 50
+    assert obj["episodes"] == len(df) and 0 <= 300 - len(df) < 50
+    plain = pd.concat([est, first])
     n, k = len(plain), int((plain.min_d_sv0 < 3.9).sum())
     assert obj["failures"] == k and obj["p_hat"] == pytest.approx(k / n, rel=1e-12)
     assert obj["ci_high"] == pytest.approx(stats.beta.ppf(0.975, k + 1, n - k), rel=1e-9)
@@ -524,6 +528,15 @@ def test_auto_falls_back_to_plain_mc_when_its_splitting_is_not_validated(tmp_pat
     rep = _cli("report", tmp_path / "o")
     assert rep.returncode == 0, rep.stderr[-2000:]
     assert f"{obj['p_hat']:.3g} [{obj['ci_low']:.3g}, {obj['ci_high']:.3g}]" in rep.stdout
+
+
+def test_auto_never_chooses_splitting_that_cannot_be_validated():
+    """Fewer than 4 replicates are never the validated rule: auto stays plain MC."""
+    from mcjax.estimation import auto_choice, options_from
+
+    o = options_from({"event": "a < 1", "replicates": 3}, {})
+    method, why = auto_choice(0, 500, o)
+    assert method == "plain" and "3 replicates" in why
 
 
 @pytest.mark.parametrize("n, k", [(1000, 22), (70, 3), (200, 1), (50, 49)])

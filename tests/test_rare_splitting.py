@@ -404,3 +404,27 @@ def test_plain_draws_are_the_first_draws_and_the_pilot_with_their_events(lad, ti
     events = sum(int(lad.level_score(rec.z[key][None])[0].max() >= b) for key in first)
     assert res.diagnostics["plain_draws"] == len(first)
     assert res.diagnostics["plain_events"] == events > 0
+
+
+def test_abort_invalid_stops_where_the_interval_can_no_longer_be_validated(lad):
+    """The level score at 1e-5 with N = 20: the populations collapse onto fewer than
+    MIN_ROOTS first draws. With abort_invalid every replicate stops there: the run is a prefix
+    of the one without it (the same levels and kill counts, the stopping draws no random
+    numbers), each replicate marked aborted, the mean roots below MIN_ROOTS, never validated;
+    without it, the run goes on and its final roots are fewer still (they never rise)."""
+    from mcjax.rare.splitting import MIN_ROOTS
+
+    b = lad.threshold_for(1e-5)
+    base = dict(n=20, k=0.1, replicates=4, budget=10 ** 6, seed=11)
+    full = splitting(lad.level_score, (lad.STEPS, 1), b, SplittingOptions(**base))
+    cut = splitting(lad.level_score, (lad.STEPS, 1), b,
+                    SplittingOptions(**base, abort_invalid=True))
+    assert all(x.aborted for x in cut.replicates) and not cut.validated
+    assert np.mean([x.roots for x in cut.replicates]) < MIN_ROOTS
+    assert any("stopped early" in w for w in cut.warnings)
+    assert cut.episodes < full.episodes
+    for a, f in zip(cut.replicates, full.replicates, strict=True):
+        m = len(a.levels)
+        assert a.levels == f.levels[:m] and a.killed == f.killed[:m] and m < len(f.levels)
+    assert np.mean([x.roots for x in full.replicates]) <= np.mean(
+        [x.roots for x in cut.replicates])

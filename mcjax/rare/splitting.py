@@ -73,7 +73,10 @@ class SplittingOptions:
     fraction of n in (0, 1) (rounded, at least 1); replicates: independent replicates R;
     budget: episodes in all, split evenly between the replicates; seed: the random streams;
     time_scaled: the score is first scaled by how much it still rises from each step on, as
-    a pilot of n episodes of its own stream shows (:func:`time_scale`).
+    a pilot of n episodes of its own stream shows (:func:`time_scale`); abort_invalid: stop
+    every replicate as soon as the interval can no longer be the validated rule (a replicate
+    extinct, or the populations descending from fewer than MIN_ROOTS first draws on average,
+    which only falls), so that a caller can spend the rest of its budget otherwise.
     """
 
     n: int = 100
@@ -82,6 +85,7 @@ class SplittingOptions:
     budget: int = 1_000_000
     seed: int = 0
     time_scaled: bool = False
+    abort_invalid: bool = False
 
     def __post_init__(self):
         if not isinstance(self.n, int) or isinstance(self.n, bool) or self.n < 2:
@@ -138,6 +142,7 @@ class Replicate:
     iteration: np.ndarray = field(repr=False)
     root: np.ndarray = field(repr=False)
     final: np.ndarray = field(repr=False)  # episode numbers of the final population
+    aborted: bool = False
 
     @property
     def iterations(self) -> int:
@@ -145,7 +150,8 @@ class Replicate:
 
     def to_dict(self) -> dict[str, Any]:
         return {"p": self.p, "reached": self.reached, "extinct": self.extinct,
-                "budget_ended": self.budget_ended, "levels": list(self.levels),
+                "budget_ended": self.budget_ended, "aborted": self.aborted,
+                "levels": list(self.levels),
                 "killed": list(self.killed), "episodes": self.episodes,
                 "events": self.events, "roots": self.roots}
 
@@ -304,6 +310,12 @@ def splitting(scores: Scores, shape: tuple[int, int], threshold: float,
         live = [r for r, ln in enumerate(lanes) if ln.end is None]
         if not live:
             break
+        if opts.abort_invalid and (
+                any(ln.end == "extinct" for ln in lanes)
+                or np.mean([len(np.unique(ln.roots)) for ln in lanes]) < MIN_ROOTS):
+            for r in live:   # the interval can no longer be the validated rule
+                lanes[r].end = "aborted"
+            break
         it += 1
         level = np.partition(m[live], k - 1, axis=1)[:, k - 1]
         jobs = []   # (r, killed slots, parents' slots, level)
@@ -373,7 +385,8 @@ def splitting(scores: Scores, shape: tuple[int, int], threshold: float,
         share_ev = float(np.mean(m[r] >= thr))  # thr: 0 on the scaled score
         p = math.exp(ln.log_c) * share_ev if ln.end != "extinct" else 0.0
         out.append(Replicate(p=p, reached=ln.end == "reached", extinct=ln.end == "extinct",
-                             budget_ended=ln.end == "budget", levels=tuple(ln.levels),
+                             budget_ended=ln.end == "budget", aborted=ln.end == "aborted",
+                             levels=tuple(ln.levels),
                              killed=tuple(ln.killed), episodes=ln.next, events=ln.events,
                              roots=len(np.unique(ln.roots)),
                              parent=np.concatenate(ln.parent),
@@ -438,6 +451,16 @@ def result_of(reps: list[Replicate], thr: float) -> SplittingResult:
         else:
             warns.append(f"replicate {i}: extinct at level {x.levels[-1]:.4g} (all N max "
                          "scores tied): its p is 0; a finer score or a larger N avoids it")
+    stopped = [i for i, x in enumerate(reps) if x.aborted]
+    if stopped:
+        validated = False
+        roots_now = float(np.mean([x.roots for x in reps]))
+        cause = ("a replicate went extinct" if any(x.extinct for x in reps) else
+                 f"the populations descend from {roots_now:.1f} first draws on average, < "
+                 f"{MIN_ROOTS:g}")
+        warns.append(f"stopped early, replicate{'s' if len(stopped) > 1 else ''} "
+                     f"{', '.join(map(str, stopped))} below the threshold: the interval could no "
+                     f"longer be the validated rule ({cause})")
     ended = [i for i, x in enumerate(reps) if x.budget_ended]
     if ended:
         validated = False
@@ -461,7 +484,7 @@ def result_of(reps: list[Replicate], thr: float) -> SplittingResult:
                      "raise n or the budget")
     rel = (hi - lo) / (2 * p) if p > 0 else math.inf
     diag = {"iterations": [x.iterations for x in reps], "extinctions": len(ext),
-            "budget_ended": ended, "roots": [x.roots for x in reps],
+            "budget_ended": ended, "aborted": stopped, "roots": [x.roots for x in reps],
             "replicate_p": [x.p for x in reps], "threshold": thr}
     return SplittingResult(p=p, lo=lo, hi=hi, rel_half_width=rel, validated=validated,
                            episodes=sum(x.episodes for x in reps),
