@@ -49,6 +49,7 @@ def pair_run(tmp_path_factory):
     return d / "o"
 
 
+@pytest.mark.slow
 def test_paired_counts_the_pilots_common_inputs_by_hand(mod, pair_run):
     from mcjax.io import load
 
