@@ -385,10 +385,18 @@ class DaskExecutor:
 
     def __init__(self, scheduler: str | None = None, local_workers: int | None = None,
                  setup: WorkerSetup | None = None, batch: int = 4):
+        import logging
+
         from dask.distributed import Client, LocalCluster
 
         self.batch = max(1, batch)
         self._cluster, self._warm, self._lost = None, [], False
+        # a closed connection (a scheduler that died) is logged by distributed's batched
+        # sender at INFO with a traceback, from its own thread, before the run can say so in
+        # one line; its real errors are logged at ERROR and still show
+        self._batched = logging.getLogger("distributed.batched")
+        self._batched_level = self._batched.level
+        self._batched.setLevel(max(logging.WARNING, self._batched_level))
         if scheduler:
             try:
                 self._client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
@@ -475,6 +483,8 @@ class DaskExecutor:
         if self._cluster is not None:
             with contextlib.suppress(Exception):
                 self._cluster.close()
+        if not self._lost:
+            self._batched.setLevel(self._batched_level)
 
 
 class ExecutorError(RuntimeError):
