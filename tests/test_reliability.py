@@ -2654,7 +2654,18 @@ def test_r3_5d_a_column_of_two_kinds_across_workers_is_refused_by_the_collector(
         col._check_kinds({**base, "free": True})
 
 
-def test_r3_5a_a_users_ctrl_c_is_told_from_a_keyboard_interrupt_raised_by_plugin_code():
+@pytest.fixture
+def python_sigint():
+    """Python's own Ctrl-C handler for the test: a process started in the background by a
+    shell without job control inherits SIGINT ignored, and Python then installs none."""
+    old = signal.getsignal(signal.SIGINT)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, old)
+
+
+def test_r3_5a_a_users_ctrl_c_is_told_from_a_keyboard_interrupt_raised_by_plugin_code(
+        python_sigint):
     import threading
 
     from mcjax import stop
@@ -2806,7 +2817,8 @@ def test_r3_6c_a_file_size_limit_while_the_figure_is_written_is_one_line_naming_
     assert (out / "summary.png").stat().st_size > 0 and _manifest(out)["status"] == "complete"
 
 
-def test_r3_6e_a_command_run_in_process_leaves_no_signal_handler_or_watcher_behind():
+def test_r3_6e_a_command_run_in_process_leaves_no_signal_handler_or_watcher_behind(
+        python_sigint):
     """mcjax.cli.main called from Python (a notebook, a test runner's worker): afterwards the
     process's own SIGINT handler is back and the stop watcher has ended, so a later Ctrl-C is
     Python's KeyboardInterrupt, not an exit 60 s on (a test worker died so)."""
