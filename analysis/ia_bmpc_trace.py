@@ -186,11 +186,18 @@ FAMILY_ORDER = ("keepout", "order", "margins", "fallback", "fallback_stop", "lan
                 "comfort")
 
 
+def _whole_tree(cfg: Config) -> Config:
+    """The recorder and the re-solves read the whole tree's NLP (its solver, its layout):
+    every step solved on it, not on the smaller NLP of its distinct branches
+    (``branch.merge_modes``, the same plans)."""
+    return cfg.replace(**{"branch.merge_modes": False})
+
+
 def trace_episode(cfg: Config, episode: int, which: str = "failed") -> tuple[pd.DataFrame,
                                                                           pd.DataFrame]:
     """(table of removals per step and level, the episode's trace)."""
     tr = episode_slice(traffic_batch(cfg, [episode]), 0)
-    planner = BranchPlanner(cfg, cfg.scenario.n_svs)
+    planner = BranchPlanner(_whole_tree(cfg), cfg.scenario.n_svs)
     with Recorder(planner) as rec:
         res = run_episode(cfg, "ia-bmpc", tr, planner, trace=True)
     nm = planner.nmpc
@@ -267,7 +274,7 @@ def trace_ahead(cfg: Config, episode: int, removals: bool | str = True) -> pd.Da
     makes merging ahead feasible is one that forbids it (``"first"``: at the first such
     step only)."""
     tr = episode_slice(traffic_batch(cfg, [episode]), 0)
-    planner = BranchPlanner(cfg, cfg.scenario.n_svs)
+    planner = BranchPlanner(_whole_tree(cfg), cfg.scenario.n_svs)
     with Recorder(planner) as rec:
         res = run_episode(cfg, "ia-bmpc", tr, planner, trace=True)
     nm, trace = planner.nmpc, res.trace

@@ -515,6 +515,11 @@ class BranchConfig:
     # shifted, then the emergency brake, as after any failed solve)
     rescue_penalty: float = 1e6
     max_iter: int = 200  # IPOPT iterations per relaxation level (a bounded effort)
+    # solve each step on the NLP of its distinct branches: an SV's modes with the same box,
+    # terminal order and order speed as one branch (their weights summed), the braking
+    # branch left out while it is off; the same optimum, a smaller KKT system per IPOPT
+    # iteration (false: every step on the whole tree)
+    merge_modes: bool = True
 
     def __post_init__(self) -> None:
         _positive("branch.k_sv", self.k_sv)

@@ -17,6 +17,7 @@ from mcjax.planners.branch import (
     accel_margin,
     ev_constant_velocity,
     front_max_accel,
+    mode_groups,
     mode_probabilities,
     order_speed,
     predict_modes,
@@ -512,7 +513,10 @@ def test_braking_branch_offered_at_its_limit_is_feasible(vb_cfg, vb_planner, v):
 
 
 def test_failed_solve_never_raises_and_falls_back(vb_cfg, vb_traffic):
-    cfg = vb_cfg.replace(**{"nmpc.max_iter": 1})  # every solve stops unconverged
+    # every solve stops unconverged; the solvers are swapped below, so every step is solved
+    # on the whole tree's NLP (not on the smaller one of its distinct branches)
+    whole = vb_cfg.replace(**{"branch.merge_modes": False})
+    cfg = whole.replace(**{"nmpc.max_iter": 1})
     pl = build_planner(cfg, "ia-bmpc", 2)
     pl.reset()
     x = np.array(cfg.scenario.ev_init, float)
@@ -520,7 +524,7 @@ def test_failed_solve_never_raises_and_falls_back(vb_cfg, vb_traffic):
     assert not p0.nmpc.success and p0.nmpc.fallback == "emergency_brake"
     np.testing.assert_allclose(p0.u0, [0.0, (cfg.nmpc.a_bounds_mps2[0] - x[4]) / 0.25])
     # with a previous plan, the fallback walks along it
-    ok = build_planner(vb_cfg, "ia-bmpc", 2)
+    ok = build_planner(whole, "ia-bmpc", 2)
     ok.reset()
     first = ok.plan(_obs(x, vb_traffic.sv_x[0], vb_traffic.sv_v[0]))
     assert first.nmpc.success
@@ -536,7 +540,7 @@ def test_failed_solve_never_raises_and_falls_back(vb_cfg, vb_traffic):
 
 
 def test_solver_exception_is_a_failure(vb_cfg, vb_traffic):
-    pl = build_planner(vb_cfg, "ia-bmpc", 2)
+    pl = build_planner(vb_cfg.replace(**{"branch.merge_modes": False}), "ia-bmpc", 2)
     pl.reset()
 
     def boom(**kw):
@@ -548,6 +552,73 @@ def test_solver_exception_is_a_failure(vb_cfg, vb_traffic):
     assert not plan.nmpc.success and plan.nmpc.status.startswith("exception")
     assert plan.nmpc.fallback == "emergency_brake"
     assert np.all(plan.x_pred[3] >= 0) and np.all(np.isfinite(plan.x_pred))
+
+
+def test_mode_groups_merge_only_equal_modes_of_one_sv():
+    n = 4
+    box = np.stack([np.arange(n) + 10.0, np.arange(n) + 18.0], -1)
+    boxes = np.stack([box, box, box - 3, box, box, box])  # SV 1's three modes equal SV 0's
+    order, v_end = np.zeros(6), np.full(6, 30.0)
+    np.testing.assert_array_equal(mode_groups(boxes, order, v_end, 2), [0, 0, 1, 2, 2, 2])
+    order[4] = 1.0  # the terminal order holds in one mode only: it is a branch of its own
+    np.testing.assert_array_equal(mode_groups(boxes, order, v_end, 2), [0, 0, 1, 2, 3, 2])
+    v_end[1] = 29.0  # the same box, another order speed
+    np.testing.assert_array_equal(mode_groups(boxes, order, v_end, 2), [0, 1, 2, 3, 4, 3])
+
+
+@pytest.mark.parametrize("key, value", [("branch.merge_modes", "maybe")])
+def test_speed_switches_reject_bad_values(key, value):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        Config().replace(**{key: value})
+
+
+def _closed_loop(cfg, traffic, steps):
+    """The first ``steps`` IA-BMPC steps of one episode (the plant: the EV model under u_0):
+    every step's plan and the planner."""
+    pl = BranchPlanner(cfg, 2)
+    pl.reset()
+    x, out = np.array(cfg.scenario.ev_init, float), []
+    for k in range(steps):
+        plan = pl.plan(_obs(x, traffic.sv_x[k], traffic.sv_v[k], k=k))
+        out.append((x, plan, pl.last))
+        x = ev_step(x, plan.u0, cfg.scenario.dt_s, cfg.vehicle.lf_m, cfg.vehicle.lr_m)
+    return out, pl
+
+
+def test_merged_modes_reach_the_whole_trees_optimum(vb_cfg, vb_traffic):
+    """branch.merge_modes solves a step on the NLP of its distinct branches (and without
+    the braking branch once it is off); every branch's plan is the whole tree's, from the
+    first step (cold) through the warm-started steps after the braking branch is off,
+    within the solver's tolerance."""
+    steps = 14
+    whole, _ = _closed_loop(vb_cfg.replace(**{"branch.merge_modes": False}), vb_traffic, steps)
+    merged, pl = _closed_loop(vb_cfg, vb_traffic, steps)
+    assert any(p.info["fallback_branch"] for _, p, _ in whole)
+    assert not all(p.info["fallback_branch"] for _, p, _ in whole)
+    for (xw, pw, bw), (xm, pm, bm) in zip(whole, merged, strict=True):
+        np.testing.assert_allclose(xm, xw, atol=1e-3)
+        assert pw.nmpc.success and pm.nmpc.success
+        # IPOPT's tolerance is on the KKT error; the cost is flat enough near the optimum
+        # (weights w_s P_sm q of order 1) that plans agree to about 1e-3 there
+        np.testing.assert_allclose(bm.u, bw.u, atol=1e-3)
+        np.testing.assert_allclose(bm.x, bw.x, atol=1e-2)
+        np.testing.assert_allclose(bm.slack, bw.slack, atol=1e-5)
+        assert bm.report == bw.report and bm.level == bw.level
+        np.testing.assert_array_equal(bm.hard, bw.hard)
+        assert (bm.fallback_x is None) == (bw.fallback_x is None)
+        if bm.fallback_x is not None:
+            # its cost (1e-3 per unit^2 of input) leaves its optimum flat: the same
+            # constraints met, not the same path to 1e-4
+            fx = bm.fallback_x
+            assert fx[1].max() <= vb_cfg.reachability.occupancy_y_m[0] - vb_cfg.nmpc.d_min_m + 1e-6
+            stop = fx[0, -1] + fx[3, -1] ** 2 / (2 * vb_cfg.branch.fallback_brake_mps2)
+            assert stop <= vb_cfg.scenario.x_ter_m + 1e-4
+        assert pm.info == pytest.approx(pw.info, abs=1e-3)
+    # smaller NLPs did the work: opt = keep for both SVs while that is safe, the braking
+    # branch off after the commit height
+    assert pl.nmpc._variants and all(v.n_branches < 6 or not v.with_fallback
+                                     for v in pl.nmpc._variants.values())
+    assert any(not v.with_fallback for v in pl.nmpc._variants.values())
 
 
 def test_nmpc_horizon_longer_than_prediction_is_rejected():

@@ -18,8 +18,9 @@ from ia_bmpc_trace import ahead_args, solve_ahead  # noqa: E402
 
 @pytest.fixture(scope="module")
 def first_step():
-    """The V-B scenario's first IA-BMPC step, with the solver arguments it used."""
-    cfg = Config().replace(**{"scenario.sv_x0_m": [815.0, 772.5]})
+    """The V-B scenario's first IA-BMPC step, with the solver arguments it used (on the
+    whole tree's NLP, as the analysis solves it)."""
+    cfg = Config().replace(**{"scenario.sv_x0_m": [815.0, 772.5], "branch.merge_modes": False})
     pl = BranchPlanner(cfg, 2)
     seen = {}
     orig = nmpc_mod.call_solver

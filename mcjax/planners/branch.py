@@ -107,6 +107,7 @@ __all__ = [
     "terminal_order",
     "brake_plan",
     "signed_distance_dual",
+    "mode_groups",
     "rollout_inputs",
 ]
 
@@ -303,14 +304,21 @@ class BranchNMPC(SolveCycle):
         cap = min(self.cfg.nmpc.max_iter, self.cfg.branch.max_iter)
         return super()._make_solver(warm, min(max_iter or cap, cap))
 
-    def __init__(self, cfg: Config, n_svs: int):
+    def __init__(self, cfg: Config, n_svs: int, n_branches: int | None = None,
+                 with_fallback: bool = True):
+        """``n_branches`` (default 3 S) and ``with_fallback`` size the NLP: the smaller
+        problems that :meth:`solve` hands a step whose modes coincide, or whose braking
+        branch is off (``branch.merge_modes``)."""
         import casadi as ca
 
         self.cfg = cfg
         c, br, sc = cfg.nmpc, cfg.branch, cfg.scenario
         n = self.np_ = c.horizon
         self.n_svs = n_svs
-        nb = self.n_branches = 3 * n_svs
+        nb = self.n_branches = 3 * n_svs if n_branches is None else n_branches
+        self.with_fallback = with_fallback
+        self._fb_keys = ["fb"] if with_fallback else []
+        self._variants: dict = {}  # (branches, with_fallback) -> a smaller BranchNMPC
         ks = self.shared = br.shared_steps
         f = ev_step_casadi(sc.dt_s, cfg.vehicle.lf_m, cfg.vehicle.lr_m)
         y_lo, y_hi = cfg.reachability.occupancy_y_m
@@ -332,7 +340,7 @@ class BranchNMPC(SolveCycle):
                 lay.add(("sig", b), 1)
                 lay.add(("sa", b), 1)
             lay.add(("sigT", b), 1)  # terminal speed-order slack
-        for k in range(n):  # the lane-1 braking branch
+        for k in range(n if with_fallback else 0):  # the lane-1 braking branch
             if k < ks:
                 lay.share(("u", "fb"), shared_u[k])
             else:
@@ -407,21 +415,30 @@ class BranchNMPC(SolveCycle):
             row(("term", b), order[b] * (v_sv_end[b] - prev[3]) - sig_t, -ca.inf, 0.0,
                 "order")
             cost += pen[b] * sig_t
-        us, xs, sa = lay[("u", "fb")], lay[("x", "fb")], lay[("sa", "fb")]
-        prev = x0_rel
-        y_fb = y_lo - c.d_min_m  # in lane 1, clear of every lane-2 box
-        for k in range(n):
-            uk, xk = w[us[k]], w[xs[k]]
-            for e in ca.vertsplit(xk - f(prev, uk)):
-                row(("rows", "fb"), e, 0.0, 0.0, "dynamics")
-            state_rows(("rows", "fb"), xk, w[sa[k][0]])
-            row(("rows", "fb"), fb_on * (xk[1] - y_fb), -ca.inf, 0.0,  # stays in lane 1
-                "fallback_lane1")
-            cost += 1e-3 * (uk[0] ** 2 + uk[1] ** 2) + br.comfort_penalty * w[sa[k][0]]
-            prev = xk
-        stop = prev[0] + x0[0] + prev[3] ** 2 / (2 * br.fallback_brake_mps2)
-        row("fb_stop", fb_on * (stop - sc.x_ter_m), -ca.inf, 0.0,  # can stop before the end
-            "fallback_stop")
+        if with_fallback:
+            us, xs, sa = lay[("u", "fb")], lay[("x", "fb")], lay[("sa", "fb")]
+            prev = x0_rel
+            y_fb = y_lo - c.d_min_m  # in lane 1, clear of every lane-2 box
+            for k in range(n):
+                uk, xk = w[us[k]], w[xs[k]]
+                for e in ca.vertsplit(xk - f(prev, uk)):
+                    row(("rows", "fb"), e, 0.0, 0.0, "dynamics")
+                state_rows(("rows", "fb"), xk, w[sa[k][0]])
+                row(("rows", "fb"), fb_on * (xk[1] - y_fb), -ca.inf, 0.0,  # stays in lane 1
+                    "fallback_lane1")
+                cost += 1e-3 * (uk[0] ** 2 + uk[1] ** 2) + br.comfort_penalty * w[sa[k][0]]
+                prev = xk
+            stop = prev[0] + x0[0] + prev[3] ** 2 / (2 * br.fallback_brake_mps2)
+            row("fb_stop", fb_on * (stop - sc.x_ter_m), -ca.inf, 0.0,  # can stop before the end
+                "fallback_stop")
+        else:
+            # what the switched-off braking branch adds on the shared steps (its states there
+            # are every branch's, its comfort slack branch 0's), so that only its input cost
+            # after them, free of every constraint but the road, is missing
+            for k in range(ks):
+                uk = w[lay[("u", 0)][k]]
+                cost += (1e-3 * (uk[0] ** 2 + uk[1] ** 2)
+                         + br.comfort_penalty * w[lay[("sa", 0)][k][0]])
         rows.freeze()
         self._nlp = {"x": w, "p": ca.vertcat(x0, v_nom, cw, pen, ca.vec(box), order, v_sv_end,
                                              fb_on),
@@ -431,10 +448,10 @@ class BranchNMPC(SolveCycle):
         self.solver = self._make_solver(warm=c.warm_start == "shift")
         lbx, ubx = np.full(lay.size, -np.inf), np.full(lay.size, np.inf)
         u_all = lay["u_shared"]
-        for key in [("u", b) for b in range(nb)] + [("u", "fb")]:
+        for key in [("u", b) for b in [*range(nb), *self._fb_keys]]:
             u_all = np.concatenate([u_all, lay[key]])
         lbx[u_all[:, 0]], ubx[u_all[:, 0]] = -c.delta_max_rad, c.delta_max_rad
-        x_all = np.concatenate([lay[("x", b)] for b in [*range(nb), "fb"]])
+        x_all = np.concatenate([lay[("x", b)] for b in [*range(nb), *self._fb_keys]])
         lbx[x_all[:, 1]], ubx[x_all[:, 1]] = br.road_y_m
         lbx[x_all[:, 3]], ubx[x_all[:, 3]] = c.v_bounds_mps
         ubx[x_all[:, 4]] = c.a_bounds_mps2[1]
@@ -443,7 +460,7 @@ class BranchNMPC(SolveCycle):
             lbx[lay[("lam", b)]] = 0.0
             lbx[lay[("sig", b)]] = 0.0
             lbx[lay[("sigT", b)]] = 0.0
-        sa_all = np.concatenate([lay[("sa", b)] for b in [*range(nb), "fb"]])
+        sa_all = np.concatenate([lay[("sa", b)] for b in [*range(nb), *self._fb_keys]])
         lbx[sa_all], ubx[sa_all] = 0.0, a_min - br.accel_emergency_mps2
         self.lbx, self.ubx = lbx, ubx
         self._x_rows = x_all[:, 0]
@@ -457,9 +474,12 @@ class BranchNMPC(SolveCycle):
         ``branch.rescue_penalty`` per metre (the plan that violates them least, rather than
         a stale plan checked against nothing), the lane-1 braking branch dropped. The road
         and the lane end stay hard at every level."""
-        v_nom, boxes, cw, pen, hard, fb_on, order, v_end = prob
+        v_nom, boxes, cw, pen, hard, fb_on, order, v_end = prob[:8]
         if level == 2:
-            pen = np.where(hard, self.cfg.branch.rescue_penalty, pen)
+            # the most likely modes at rescue_penalty; a merged branch (``_merged_cycle``)
+            # brings its members' sum as a ninth entry
+            pen = prob[8] if len(prob) > 8 else np.where(hard, self.cfg.branch.rescue_penalty,
+                                                         pen)
             fb_on = False
         p = np.concatenate([x0, [v_nom], cw, pen, boxes.reshape(-1), order, v_end,
                             [float(fb_on)]])
@@ -478,7 +498,7 @@ class BranchNMPC(SolveCycle):
         w = np.zeros(self._nw)
         y_lo, y_hi = self._y_box
         a_min = self.cfg.nmpc.a_bounds_mps2[0]
-        for b, key in enumerate([*range(self.n_branches), "fb"]):
+        for b, key in enumerate([*range(self.n_branches), *self._fb_keys]):
             xs = rollout_inputs(self.cfg, x0, u_all[b])[:, 1:]
             w[self.layout[("u", key)]] = u_all[b].T
             w[self.layout[("sa", key)]] = np.maximum(a_min - xs[4], 0.0)[:, None]
@@ -505,7 +525,8 @@ class BranchNMPC(SolveCycle):
 
     def _unpack(self, w: np.ndarray, x0: np.ndarray, x_ref: float):
         """Per-branch absolute states f[B, 5, Np+1], inputs f[B, 2, Np], keep-out and
-        comfort slacks f[B, Np], and the braking branch's states f[5, Np+1]."""
+        comfort slacks f[B, Np], and the braking branch's states f[5, Np+1] (None without
+        it)."""
         nb, lay = self.n_branches, self.layout
         u = np.stack([w[lay[("u", b)]].T for b in range(nb)])
         xs = np.stack([w[lay[("x", b)]].T for b in range(nb)])
@@ -513,10 +534,12 @@ class BranchNMPC(SolveCycle):
         x0a = np.broadcast_to(np.asarray(x0, float)[None, :, None], (nb, 5, 1))
         sig = np.stack([w[lay[("sig", b)]][:, 0] for b in range(nb)])
         sa = np.stack([w[lay[("sa", b)]][:, 0] for b in range(nb)])
-        fb = w[lay[("x", "fb")]].T.copy()
-        fb[0] += x_ref
-        return (np.concatenate([x0a, xs], axis=2), u, sig, sa,
-                np.concatenate([np.asarray(x0, float)[:, None], fb], axis=1))
+        fb = None
+        if self.with_fallback:
+            fb = w[lay[("x", "fb")]].T.copy()
+            fb[0] += x_ref
+            fb = np.concatenate([np.asarray(x0, float)[:, None], fb], axis=1)
+        return np.concatenate([x0a, xs], axis=2), u, sig, sa, fb
 
     def _levels(self, prob) -> int:
         br = self.cfg.branch
@@ -525,7 +548,7 @@ class BranchNMPC(SolveCycle):
         return 3 if br.rescue_penalty > 0 else 2
 
     def _decode(self, x0, prob, sol, st: dict, wall: float, level: int = 0) -> NMPCResult:
-        v_nom, boxes, cw, pen, hard, fb_on, order, v_end = prob
+        v_nom, boxes, cw, pen, hard, fb_on, order, v_end = prob[:8]
         w = np.asarray(sol["x"]).ravel() if sol is not None else np.full(self._nw, np.nan)
         xb, ub, sig, sa, fb = self._unpack(w, x0, float(x0[0]))
         finite = bool(np.all(np.isfinite(w)))
@@ -537,7 +560,8 @@ class BranchNMPC(SolveCycle):
         res.finite = finite
         hard = np.asarray(hard, bool) if level < 2 else np.zeros(len(hard), bool)
         res.branches = BranchSolution(xb, ub, boxes, cw, report, hard, sig, sa,
-                                      fb if fb_on and level < 2 else None, level,
+                                      fb if fb_on and level < 2 and fb is not None else None,
+                                      level,
                                       np.asarray(order, float), np.asarray(v_end, float))
         if ok and (sig.max() > RELAX_TOL or sa.max() > RELAX_TOL):
             # the problem with every constraint had no solution; "rescued": not even with
@@ -548,9 +572,11 @@ class BranchNMPC(SolveCycle):
     def _shifted(self, x0, prob, sol: dict) -> dict:
         """A solution shifted by one step (each branch's last step repeated), its x kept
         relative to the x_0 it was computed from (``x_ref``)."""
-        keys = [("u", b) for b in range(self.n_branches)] + [("u", "fb")]
+        fbk = self._fb_keys
+        keys = [("u", b) for b in [*range(self.n_branches), *fbk]]
         names = keys + [(n, b) for n in ("x", "lam", "sig", "sa")
-                        for b in range(self.n_branches)] + [("x", "fb"), ("sa", "fb")]
+                        for b in range(self.n_branches)] + [(n, b) for n in ("x", "sa")
+                                                            for b in fbk]
         report = int(np.argmax(prob[2]))
         out = {}
         for k in ("x", "lam_x"):
@@ -559,7 +585,7 @@ class BranchNMPC(SolveCycle):
             idx = self.layout[("u", report)]
             v[idx[:-1]] = sol[k][idx[1:]]
             out[k] = v
-        row_names = [("rows", b) for b in range(self.n_branches)] + [("rows", "fb")]
+        row_names = [("rows", b) for b in [*range(self.n_branches), *fbk]]
         out["lam_g"] = sol["lam_g"].copy()
         for name in row_names:
             blocks = self._rows[name].reshape(self.np_, -1)
@@ -616,9 +642,137 @@ class BranchNMPC(SolveCycle):
         pen = br.soft_penalty * cw
         order = np.zeros(nb) if order is None else np.asarray(order, float)
         v_end = np.zeros(nb) if v_end is None else np.asarray(v_end, float)
-        res = self._cycle(x0, (float(v_nom), boxes, cw, pen, hard.reshape(-1), fallback,
-                               order, v_end))
+        hard = hard.reshape(-1)
+        full = (float(v_nom), boxes, cw, pen, hard, fallback, order, v_end,
+                np.where(hard, br.rescue_penalty, pen))
+        group = mode_groups(boxes, order, v_end, self.n_svs) if br.merge_modes else None
+        if group is None or (group.max() + 1 == nb and fallback):
+            res = self._cycle(x0, full)
+        else:
+            res = self._merged_cycle(x0, full, group)
         return res, res.branches
+
+    # -- one smaller NLP for the step's distinct branches ------------------------------
+
+    def reset(self) -> None:
+        super().reset()
+        for v in self._variants.values():
+            v.reset()
+
+    def _variant(self, n_branches: int, with_fallback: bool) -> BranchNMPC:
+        key = (n_branches, with_fallback)
+        if key not in self._variants:  # built once, on the first step that needs it
+            self._variants[key] = BranchNMPC(self.cfg, self.n_svs, n_branches, with_fallback)
+        return self._variants[key]
+
+    def _merged_cycle(self, x0, prob, group: np.ndarray) -> NMPCResult:
+        """The step solved on the NLP of its distinct branches (``branch.merge_modes``):
+        the modes of one SV whose boxes, terminal order and its speed coincide are one
+        branch with the sum of their cost weights and penalties (hard if any is), and the
+        braking branch is left out while it is off. The warm start is carried over in the
+        full layout, so the next step may use another NLP; the result is every branch's."""
+        v_nom, boxes, cw, pen, hard, fb_on, order, v_end, pen_rescue = prob
+        ng = int(group.max()) + 1
+        rep = np.array([int(np.flatnonzero(group == j)[0]) for j in range(ng)])
+        sub = self._variant(ng, bool(fb_on))
+
+        def total(v):
+            return np.bincount(group, weights=np.asarray(v, float), minlength=ng)
+
+        sub_prob = (v_nom, boxes[rep], total(cw), total(pen), total(hard) > 0, fb_on,
+                    order[rep], v_end[rep], total(pen_rescue))
+        sub._prev = None if self._prev is None else self._contract(self._prev, sub, group,
+                                                                    rep)
+        res = sub._cycle(x0, sub_prob)
+        sub_cw = total(cw)
+        share = np.where(sub_cw[group] > 0, cw / np.where(sub_cw[group] > 0, sub_cw[group], 1),
+                         1.0 / np.bincount(group)[group])
+        self._prev = None if sub._prev is None else self._expand(sub._prev, sub, group,
+                                                                  share)
+        bs = res.branches
+        r = int(np.argmax(cw))
+        res.branches = BranchSolution(
+            bs.x[group], bs.u[group], boxes, cw, r, np.asarray(hard, bool) & bs.hard[group],
+            bs.slack[group],
+            bs.accel_slack[group], bs.fallback_x, bs.level,
+            None if bs.order is None else np.asarray(order, float),
+            None if bs.v_end is None else np.asarray(v_end, float))
+        res.u0, res.u_pred, res.x_pred = bs.u[group[r], :, 0].copy(), bs.u[group[r]], bs.x[
+            group[r]]
+        return res
+
+    _BRANCH_VARS = ("u", "x", "lam", "sig", "sa", "sigT")
+    _BRANCH_ROWS = ("rows", "term")
+
+    def _contract(self, prev: dict, sub: BranchNMPC, group: np.ndarray,
+                  rep: np.ndarray) -> dict:
+        """A warm start of this NLP's layout in ``sub``'s: each merged branch the states of
+        its first member and the sum of its members' multipliers; the braking branch's as
+        it is, if ``sub`` has one."""
+        x, lx, lg = np.zeros(sub._nw), np.zeros(sub._nw), np.zeros(len(sub.lbg))
+        for j, b in enumerate(rep):
+            members = np.flatnonzero(group == j)
+            for n in self._BRANCH_VARS:
+                x[sub.layout[(n, j)]] = prev["x"][self.layout[(n, b)]]
+                lx[sub.layout[(n, j)]] = sum(prev["lam_x"][self.layout[(n, m)]]
+                                             for m in members)
+            for n in self._BRANCH_ROWS:
+                lg[sub._rows[(n, j)]] = sum(prev["lam_g"][self._rows[(n, m)]] for m in members)
+        lx[sub.layout["u_shared"]] = prev["lam_x"][self.layout["u_shared"]]
+        if sub.with_fallback:
+            for n in ("u", "x", "sa"):
+                x[sub.layout[(n, "fb")]] = prev["x"][self.layout[(n, "fb")]]
+                lx[sub.layout[(n, "fb")]] = prev["lam_x"][self.layout[(n, "fb")]]
+            for n in (("rows", "fb"), "fb_stop"):
+                lg[sub._rows[n]] = prev["lam_g"][self._rows[n]]
+        x[sub.layout["u_shared"]] = prev["x"][self.layout["u_shared"]]
+        return {"x": x, "lam_x": lx, "lam_g": lg, "x_ref": prev["x_ref"]}
+
+    def _expand(self, prev: dict, sub: BranchNMPC, group: np.ndarray,
+                share: np.ndarray) -> dict:
+        """``sub``'s warm start in this NLP's layout: every member of a merged branch its
+        states and its share (by cost weight) of its multipliers; without a braking branch
+        in ``sub``, branch 0's plan in its place, with zero multipliers."""
+        x, lx, lg = np.zeros(self._nw), np.zeros(self._nw), np.zeros(len(self.lbg))
+        for b, j in enumerate(group):
+            for n in self._BRANCH_VARS:
+                x[self.layout[(n, b)]] = prev["x"][sub.layout[(n, j)]]
+                lx[self.layout[(n, b)]] = share[b] * prev["lam_x"][sub.layout[(n, j)]]
+            for n in self._BRANCH_ROWS:
+                lg[self._rows[(n, b)]] = share[b] * prev["lam_g"][sub._rows[(n, j)]]
+        lx[self.layout["u_shared"]] = prev["lam_x"][sub.layout["u_shared"]]
+        if sub.with_fallback:
+            for n in ("u", "x", "sa"):
+                x[self.layout[(n, "fb")]] = prev["x"][sub.layout[(n, "fb")]]
+                lx[self.layout[(n, "fb")]] = prev["lam_x"][sub.layout[(n, "fb")]]
+            for n in (("rows", "fb"), "fb_stop"):
+                lg[self._rows[n]] = prev["lam_g"][sub._rows[n]]
+        else:
+            for n in ("u", "x", "sa"):
+                x[self.layout[(n, "fb")]] = x[self.layout[(n, 0)]]
+        x[self.layout["u_shared"]] = prev["x"][sub.layout["u_shared"]]
+        return {"x": x, "lam_x": lx, "lam_g": lg, "x_ref": prev["x_ref"]}
+
+
+def mode_groups(boxes: np.ndarray, order: np.ndarray, v_end: np.ndarray,
+                n_svs: int) -> np.ndarray:
+    """Which branches are one (``branch.merge_modes``): the modes of an SV whose boxes
+    f[B, Np, 2], terminal order f[B] and its speed f[B] are equal (an SV the EV is not
+    ahead of has three equal modes; the safety-aware mode is the keep mode whenever that is
+    already safe). Returns int[B], each branch's group, numbered in order of first
+    member."""
+    group = np.empty(3 * n_svs, int)
+    reps: list[int] = []
+    for b in range(3 * n_svs):
+        for j, r in enumerate(reps):
+            if (r // 3 == b // 3 and order[r] == order[b] and v_end[r] == v_end[b]
+                    and np.array_equal(boxes[r], boxes[b])):
+                group[b] = j
+                break
+        else:
+            group[b] = len(reps)
+            reps.append(b)
+    return group
 
 
 # ----------------------------------------------------------------------------- planner
