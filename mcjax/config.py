@@ -520,6 +520,13 @@ class BranchConfig:
     # branch left out while it is off; the same optimum, a smaller KKT system per IPOPT
     # iteration (false: every step on the whole tree)
     merge_modes: bool = True
+    # leave out of a step's NLP every mode whose probability P_sm is below this (never an
+    # SV's most likely mode); 0: every mode
+    prune_prob: float = 0.0
+    # IPOPT's tolerance on the branch NLP (nmpc.tol is the motion NMPC's), and the
+    # acceptable level at which it may stop after one such iteration (0: IPOPT's default)
+    tol: float = 1e-8
+    acceptable_tol: float = 0.0
 
     def __post_init__(self) -> None:
         _positive("branch.k_sv", self.k_sv)
@@ -534,6 +541,10 @@ class BranchConfig:
         _nonneg("branch.accel_margin_cap_s", self.accel_margin_cap_s)
         _check(self.shared_steps >= 1, "branch.shared_steps", self.shared_steps, "must be >= 1")
         _check(self.max_iter >= 1, "branch.max_iter", self.max_iter, "must be >= 1")
+        _check(0.0 <= self.prune_prob < 1.0, "branch.prune_prob", self.prune_prob,
+               "must be in [0, 1)")
+        _positive("branch.tol", self.tol)
+        _nonneg("branch.acceptable_tol", self.acceptable_tol)
 
 
 @dataclass(frozen=True)

@@ -6,6 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+import mcjax.planners.nmpc as nmpc_mod
 from mcjax.config import Config, ConfigError
 from mcjax.dynamics import ev_step
 from mcjax.episode import run_episode
@@ -566,7 +567,9 @@ def test_mode_groups_merge_only_equal_modes_of_one_sv():
     np.testing.assert_array_equal(mode_groups(boxes, order, v_end, 2), [0, 1, 2, 3, 4, 3])
 
 
-@pytest.mark.parametrize("key, value", [("branch.merge_modes", "maybe")])
+@pytest.mark.parametrize("key, value", [("branch.merge_modes", "maybe"),
+                                        ("branch.prune_prob", 1.0), ("branch.prune_prob", -0.1),
+                                        ("branch.tol", 0.0), ("branch.acceptable_tol", -1e-4)])
 def test_speed_switches_reject_bad_values(key, value):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         Config().replace(**{key: value})
@@ -619,6 +622,78 @@ def test_merged_modes_reach_the_whole_trees_optimum(vb_cfg, vb_traffic):
     assert pl.nmpc._variants and all(v.n_branches < 6 or not v.with_fallback
                                      for v in pl.nmpc._variants.values())
     assert any(not v.with_fallback for v in pl.nmpc._variants.values())
+
+
+def test_pruned_modes_are_absent_from_the_nlp(vb_cfg, vb_traffic):
+    """branch.prune_prob: a mode below the threshold (never an SV's most likely) has no
+    branch in the step's NLP, whose optimum is the whole tree's with that mode's box
+    dropped (the same NLP built with the box moved far away, its weight zero)."""
+    cfg = vb_cfg.replace(**{"branch.prune_prob": 0.1})
+    x = np.array(cfg.scenario.ev_init, float)
+    pl = BranchPlanner(cfg, 2)
+    pl.reset()
+    plan = pl.plan(_obs(x, vb_traffic.sv_x[0], vb_traffic.sv_v[0]))
+    p = np.array([[plan.info[f"sv{s}_P_{m}"] for m in MODES] for s in range(2)]).reshape(-1)
+    pruned = pl.last.pruned
+    np.testing.assert_array_equal(pruned, p < 0.1)
+    assert pruned.any() and plan.nmpc.success
+    (sub,) = pl.nmpc._variants.values()
+    # the NLP solved has one branch per distinct kept mode, and none of a pruned mode's box
+    kept = mode_groups(pl.last.boxes, pl.last.order, pl.last.v_end, 2, pruned)
+    assert sub.n_branches == kept.max() + 1 < 6
+    seen = {}
+    orig = nmpc_mod.call_solver
+
+    def call(solver, args):
+        seen["p"] = np.array(args["p"], float)
+        return orig(solver, args)
+
+    nmpc_mod.call_solver = call
+    try:
+        pl.reset()
+        pl.plan(_obs(x, vb_traffic.sv_x[0], vb_traffic.sv_v[0]))
+    finally:
+        nmpc_mod.call_solver = orig
+    n = cfg.nmpc.horizon
+    nb = sub.n_branches
+    box_p = seen["p"][6 + 2 * nb: 6 + 2 * nb + 2 * nb * n]
+    for b in np.flatnonzero(pruned):
+        assert not np.isin(pl.last.boxes[b].ravel(), box_p).all()
+    # a pruned branch shows its SV's most likely plan, relaxed nowhere
+    for b in np.flatnonzero(pruned):
+        ml = 3 * (b // 3) + int(np.argmax(p[3 * (b // 3): 3 * (b // 3) + 3]))
+        np.testing.assert_array_equal(pl.last.u[b], pl.last.u[ml])
+        assert np.all(pl.last.slack[b] == 0) and not pl.last.hard[b]
+    # the reference: the whole tree with each pruned mode's box far behind and weight zero
+    ref = BranchNMPC(vb_cfg.replace(**{"branch.merge_modes": False}), 2)
+    md = pl.last_modes
+    boxes = pl.last.boxes.copy()
+    boxes[pruned] -= 500.0
+    prob = md.prob.reshape(-1) * np.where(pruned, 0.0, 1.0)
+    fb = pl.fallback_available(x)
+    res, bs = ref.solve(x, float(vb_traffic.sv_v[0][0]), boxes, prob, md.weight, fb,
+                        pl.last.order, pl.last.v_end)
+    assert res.success
+    keep = ~pruned
+    np.testing.assert_allclose(pl.last.u[keep], bs.u[keep], atol=1e-3)
+    np.testing.assert_allclose(pl.last.x[keep], bs.x[keep], atol=1e-2)
+
+
+def test_branch_tol_reaches_the_tight_optimum(vb_cfg, vb_traffic):
+    """branch.tol: IPOPT's tolerance on the branch NLP; a looser one stops earlier at a
+    plan within about its size of the tight one's."""
+    out = {}
+    for tol in (1e-8, 1e-6):
+        cfg = vb_cfg.replace(**{"branch.tol": tol})
+        pl = BranchPlanner(cfg, 2)
+        assert pl.nmpc.solver is not None
+        pl.reset()
+        x = np.array(cfg.scenario.ev_init, float)
+        plan = pl.plan(_obs(x, vb_traffic.sv_x[0], vb_traffic.sv_v[0]))
+        assert plan.nmpc.success
+        out[tol] = (plan.nmpc.iterations, pl.last)
+    assert out[1e-6][0] < out[1e-8][0]
+    np.testing.assert_allclose(out[1e-6][1].u, out[1e-8][1].u, atol=1e-3)
 
 
 def test_nmpc_horizon_longer_than_prediction_is_rejected():

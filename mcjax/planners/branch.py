@@ -85,6 +85,7 @@ from mcjax.planners.nmpc import (
     VariableLayout,
     brake_plan,
     dual_collision,
+    ipopt_options,
     rollout_inputs,
 )
 
@@ -239,6 +240,9 @@ class BranchSolution:
     level: int = 0  # the relaxation level solved (0 all hard, 1 less likely, 2 rescue)
     order: np.ndarray | None = None  # f[B] 1 where the terminal speed order holds
     v_end: np.ndarray | None = None  # f[B] the speed it holds the EV's last state above
+    # bool[B]: left out of this step's NLP (``branch.prune_prob``); such a branch shows its
+    # SV's most likely mode's plan, with zero slacks
+    pruned: np.ndarray | None = None
 
 
 RELAX_TOL = 1e-6  # a slack above this is a relaxed constraint
@@ -301,8 +305,15 @@ class BranchNMPC(SolveCycle):
     name = "ia_bmpc"
 
     def _make_solver(self, warm: bool, max_iter: int | None = None):
-        cap = min(self.cfg.nmpc.max_iter, self.cfg.branch.max_iter)
-        return super()._make_solver(warm, min(max_iter or cap, cap))
+        from mcjax.planners.codegen import compiled_nlpsol
+
+        br = self.cfg.branch
+        cap = min(self.cfg.nmpc.max_iter, br.max_iter)
+        opts = ipopt_options(self.cfg, warm, min(max_iter or cap, cap))
+        opts["ipopt"]["tol"] = br.tol
+        if br.acceptable_tol > 0:
+            opts["ipopt"].update({"acceptable_tol": br.acceptable_tol, "acceptable_iter": 1})
+        return compiled_nlpsol(self.name, "ipopt", self._nlp, opts, {}, self.cfg.nmpc.codegen)
 
     def __init__(self, cfg: Config, n_svs: int, n_branches: int | None = None,
                  with_fallback: bool = True):
@@ -634,6 +645,7 @@ class BranchNMPC(SolveCycle):
         cw = (prob * weight[:, None]).reshape(-1)
         hard = np.zeros((self.n_svs, 3), bool)
         hard[np.arange(self.n_svs), np.argmax(prob, axis=1)] = True  # most likely mode
+        most_likely = hard.reshape(-1).copy()
         if self.cfg.branch.keep_hard:
             hard[:, MODES.index("keep")] = True
         br = self.cfg.branch
@@ -645,11 +657,17 @@ class BranchNMPC(SolveCycle):
         hard = hard.reshape(-1)
         full = (float(v_nom), boxes, cw, pen, hard, fallback, order, v_end,
                 np.where(hard, br.rescue_penalty, pen))
-        group = mode_groups(boxes, order, v_end, self.n_svs) if br.merge_modes else None
+        pruned = (prob.reshape(-1) < br.prune_prob) & ~most_likely
+        group = None
+        if br.merge_modes or pruned.any():
+            group = mode_groups(boxes, order, v_end, self.n_svs, pruned, br.merge_modes)
         if group is None or (group.max() + 1 == nb and fallback):
             res = self._cycle(x0, full)
         else:
-            res = self._merged_cycle(x0, full, group)
+            # a pruned branch shows (and hands the next warm start) its SV's most likely plan
+            show = np.where(pruned, group[3 * (np.arange(nb) // 3)
+                                          + np.repeat(np.argmax(prob, axis=1), 3)], group)
+            res = self._merged_cycle(x0, full, group, show)
         return res, res.branches
 
     # -- one smaller NLP for the step's distinct branches ------------------------------
@@ -665,40 +683,43 @@ class BranchNMPC(SolveCycle):
             self._variants[key] = BranchNMPC(self.cfg, self.n_svs, n_branches, with_fallback)
         return self._variants[key]
 
-    def _merged_cycle(self, x0, prob, group: np.ndarray) -> NMPCResult:
+    def _merged_cycle(self, x0, prob, group: np.ndarray, show: np.ndarray) -> NMPCResult:
         """The step solved on the NLP of its distinct branches (``branch.merge_modes``):
         the modes of one SV whose boxes, terminal order and its speed coincide are one
         branch with the sum of their cost weights and penalties (hard if any is), and the
         braking branch is left out while it is off. The warm start is carried over in the
-        full layout, so the next step may use another NLP; the result is every branch's."""
+        full layout, so the next step may use another NLP; the result is every branch's.
+        ``group`` int[B]: each branch's branch in the smaller NLP, -1 if pruned
+        (``branch.prune_prob``); ``show``: the one whose plan it shows."""
         v_nom, boxes, cw, pen, hard, fb_on, order, v_end, pen_rescue = prob
         ng = int(group.max()) + 1
         rep = np.array([int(np.flatnonzero(group == j)[0]) for j in range(ng)])
         sub = self._variant(ng, bool(fb_on))
+        kept = group >= 0
 
         def total(v):
-            return np.bincount(group, weights=np.asarray(v, float), minlength=ng)
+            return np.bincount(group[kept], weights=np.asarray(v, float)[kept], minlength=ng)
 
         sub_prob = (v_nom, boxes[rep], total(cw), total(pen), total(hard) > 0, fb_on,
                     order[rep], v_end[rep], total(pen_rescue))
         sub._prev = None if self._prev is None else self._contract(self._prev, sub, group,
                                                                     rep)
         res = sub._cycle(x0, sub_prob)
-        sub_cw = total(cw)
-        share = np.where(sub_cw[group] > 0, cw / np.where(sub_cw[group] > 0, sub_cw[group], 1),
-                         1.0 / np.bincount(group)[group])
-        self._prev = None if sub._prev is None else self._expand(sub._prev, sub, group,
-                                                                  share)
+        sub_cw, size = total(cw), np.bincount(group[kept], minlength=ng)
+        share = np.where(sub_cw[show] > 0, cw / np.where(sub_cw[show] > 0, sub_cw[show], 1),
+                         1.0 / size[show]) * kept
+        self._prev = None if sub._prev is None else self._expand(sub._prev, sub, show, share)
         bs = res.branches
         r = int(np.argmax(cw))
+        zero = np.where(kept[:, None], 1.0, 0.0)
         res.branches = BranchSolution(
-            bs.x[group], bs.u[group], boxes, cw, r, np.asarray(hard, bool) & bs.hard[group],
-            bs.slack[group],
-            bs.accel_slack[group], bs.fallback_x, bs.level,
+            bs.x[show], bs.u[show], boxes, cw, r,
+            np.asarray(hard, bool) & bs.hard[show] & kept, bs.slack[show] * zero,
+            bs.accel_slack[show] * zero, bs.fallback_x, bs.level,
             None if bs.order is None else np.asarray(order, float),
-            None if bs.v_end is None else np.asarray(v_end, float))
-        res.u0, res.u_pred, res.x_pred = bs.u[group[r], :, 0].copy(), bs.u[group[r]], bs.x[
-            group[r]]
+            None if bs.v_end is None else np.asarray(v_end, float), ~kept)
+        res.u0, res.u_pred, res.x_pred = bs.u[show[r], :, 0].copy(), bs.u[show[r]], bs.x[
+            show[r]]
         return res
 
     _BRANCH_VARS = ("u", "x", "lam", "sig", "sa", "sigT")
@@ -754,18 +775,20 @@ class BranchNMPC(SolveCycle):
         return {"x": x, "lam_x": lx, "lam_g": lg, "x_ref": prev["x_ref"]}
 
 
-def mode_groups(boxes: np.ndarray, order: np.ndarray, v_end: np.ndarray,
-                n_svs: int) -> np.ndarray:
+def mode_groups(boxes: np.ndarray, order: np.ndarray, v_end: np.ndarray, n_svs: int,
+                pruned: np.ndarray | None = None, merge: bool = True) -> np.ndarray:
     """Which branches are one (``branch.merge_modes``): the modes of an SV whose boxes
     f[B, Np, 2], terminal order f[B] and its speed f[B] are equal (an SV the EV is not
     ahead of has three equal modes; the safety-aware mode is the keep mode whenever that is
     already safe). Returns int[B], each branch's group, numbered in order of first
-    member."""
-    group = np.empty(3 * n_svs, int)
+    member; -1 where ``pruned`` (bool[B], ``branch.prune_prob``)."""
+    group = np.full(3 * n_svs, -1)
     reps: list[int] = []
     for b in range(3 * n_svs):
+        if pruned is not None and pruned[b]:
+            continue
         for j, r in enumerate(reps):
-            if (r // 3 == b // 3 and order[r] == order[b] and v_end[r] == v_end[b]
+            if (merge and r // 3 == b // 3 and order[r] == order[b] and v_end[r] == v_end[b]
                     and np.array_equal(boxes[r], boxes[b])):
                 group[b] = j
                 break
