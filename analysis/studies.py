@@ -90,7 +90,9 @@ def _claims(df: pd.DataFrame) -> str:
     both = ia.set_index("episode")[["min_d_sv0"]].join(
         pr[["min_d_sv0"]].rename(columns={"min_d_sv0": "min_d_sv0_p"})).dropna()
     closer = int((both["min_d_sv0"] < both["min_d_sv0_p"]).sum())
-    return (f"IA-BMPC merged ahead of SV0 in {ahead} of {len(ia)} episodes (the paper: ahead); "
+    return (f"IA-BMPC was ahead of SV0 when it first reached lane 2 in {ahead} of {len(ia)} "
+            "episodes, the unsuccessful ones included (the table counts the successful ones; "
+            "the paper: ahead); "
             f"its minimum distance to SV0 was smaller than `proposed`'s in {closer} of "
             f"{len(both)} paired episodes (mean {both['min_d_sv0'].mean():.2f} m vs "
             f"{both['min_d_sv0_p'].mean():.2f} m).")
