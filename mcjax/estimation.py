@@ -1152,13 +1152,9 @@ def auto_fallback(split: dict, pilot_events: int, pilot_n: int, plain_events: in
     that auto is never less precise than plain MC from them. The splitting result is kept,
     as ``splitting_attempt``, with the reason it was set aside; ``episodes`` counts every
     episode run."""
-    from mcjax.rare import summarise
-
     k = pilot_events + plain_events + after_events
     n = pilot_n + plain_n + after_n
-    fail = np.zeros(n)
-    fail[:k] = 1.0
-    est = summarise(np.zeros(n), fail, 0.5, max_weight=1.0)
+    est = plain_estimate(k, n)
     e = est.to_dict()
     why = next((w for w in split["estimate"]["warnings"] if not w.startswith(NOT_VALIDATED)),
                split["estimate"]["warnings"][0] if split["estimate"]["warnings"] else "")
@@ -1649,7 +1645,6 @@ def fallback_from_rows(manifest: dict, df: pd.DataFrame, r: dict):
     (:func:`auto_fallback`), recomputed from the stored rows: the events of the pilot and of
     the plain draws after splitting from their rows, splitting's first draws' from the replay
     of its replicates (which reads every one of its rows back). Returns the Estimate."""
-    from mcjax.rare import summarise
     from mcjax.rare.event import parse_event
 
     opts = (manifest.get("estimate") or {}).get("options") or {}
@@ -1663,7 +1658,14 @@ def fallback_from_rows(manifest: dict, df: pd.DataFrame, r: dict):
     k = int(parse_event(opts.get("event", ""), g.columns).evaluate(g).sum()) if len(g) else 0
     x = replay_splitting(manifest, df, r)
     k += int(x.diagnostics["plain_events"])
-    n = want + int(x.diagnostics["plain_draws"])
+    return plain_estimate(k, want + int(x.diagnostics["plain_draws"]))
+
+
+def plain_estimate(k: int, n: int):
+    """The Estimate of plain MC with k events in n episodes (every weight 1: Clopper and
+    Pearson's interval), as :func:`mcjax.rare.summarise` gives it."""
+    from mcjax.rare import summarise
+
     fail = np.zeros(n)
     fail[:k] = 1.0
     return summarise(np.zeros(n), fail, 0.5, max_weight=1.0)
