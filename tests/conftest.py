@@ -10,3 +10,15 @@ os.environ.setdefault("MCJAX_CODEGEN", "0")
 from mcjax.traffic._jax import setup  # noqa: E402
 
 setup()
+
+
+def load_analysis(name: str):
+    """analysis/NAME.py as a module (the scripts are not a package)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "analysis" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

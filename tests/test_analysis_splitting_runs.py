@@ -5,12 +5,12 @@ the rows (the same input digest for both planners)."""
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from conftest import load_analysis
 from scipy import stats
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,11 +31,7 @@ rel_error = 0.5
 
 @pytest.fixture(scope="module")
 def mod():
-    spec = importlib.util.spec_from_file_location("splitting_runs",
-                                                  ROOT / "analysis" / "splitting_runs.py")
-    m = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(m)
-    return m
+    return load_analysis("splitting_runs")
 
 
 @pytest.fixture(scope="module")

@@ -6,12 +6,12 @@ and inputs, the estimator from the genealogy, the replicates' interval against s
 
 from __future__ import annotations
 
-import importlib.util
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import load_analysis
 from scipy import stats
 
 from mcjax.rare.splitting import (
@@ -27,11 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def lad():
     """analysis/splitting_ladder.py as a module."""
-    spec = importlib.util.spec_from_file_location("splitting_ladder",
-                                                  ROOT / "analysis" / "splitting_ladder.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_analysis("splitting_ladder")
 
 
 class Recorder:

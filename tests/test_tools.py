@@ -2,7 +2,6 @@
 benchmarks in smoke mode, the figures and the analysis/ scripts on a tiny run (each writes
 its file, and the file has the expected rows or panels)."""
 
-import importlib.util
 import json
 import math
 import re
@@ -13,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import load_analysis
 
 import mcjax
 from mcjax.config import Config
@@ -218,11 +218,7 @@ def test_studies_page_from_tiny_runs(tmp_path):
 def page(monkeypatch):
     """analysis/rare_events.py as a module (its own helpers on the path)."""
     monkeypatch.syspath_prepend(str(ROOT / "analysis"))
-    spec = importlib.util.spec_from_file_location("rare_events_page",
-                                                  ROOT / "analysis" / "rare_events.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_analysis("rare_events")
 
 
 def test_rare_events_page_bounds_an_event_by_a_trusted_interval(page):
