@@ -844,16 +844,19 @@ def split_shape(lay) -> tuple[int, int, int]:
     return lay.steps, sv + (lay.d - lay.steps * sv), sv
 
 
-def splitting_options(opts: EstimateOptions, seed: int, point: int, abort: bool = False):
+def splitting_options(opts: EstimateOptions, seed: int, point: int, abort: bool = False,
+                      short: bool | None = None):
     """The AMS options of an estimate: N = population, k = kill, R = replicates, the budget,
     and a stream of its own per (seed, point): every planner gets the same first draws.
-    abort: stop as soon as the interval can no longer be validated (``--method auto``)."""
+    abort: stop as soon as the interval can no longer be validated (``--method auto``);
+    short: also stop when a replicate is projected short of its budget (``abort_short``; by
+    default as ``abort``, what auto does: a replay passes what the run recorded)."""
     from mcjax.rare.splitting import SplittingOptions
 
     s = int(np.random.SeedSequence([seed, point, 7_919]).generate_state(1)[0])
     return SplittingOptions(n=opts.population, k=opts.kill, replicates=opts.replicates,
                             budget=opts.budget, seed=s, time_scaled=opts.time_scaled,
-                            abort_invalid=abort)
+                            abort_invalid=abort, abort_short=abort if short is None else short)
 
 
 def _splitting_one(run: _Run, pt, planner: str, score, event, dist, lay,
@@ -901,6 +904,7 @@ def _splitting_one(run: _Run, pt, planner: str, score, event, dist, lay,
     out = splitting_record(res, pt, planner, opts, score, checked, ev.undefined_warning(),
                            (steps, dk, sv))
     out["splitting"]["options"]["abort_invalid"] = abort
+    out["splitting"]["options"]["abort_short"] = abort
     return out
 
 
@@ -945,7 +949,8 @@ def replay_splitting(manifest: dict, df: pd.DataFrame, r: dict):
 
     return splitting(scores, (int(steps), int(dk)), score.oriented_threshold,
                      splitting_options(opts, int(manifest["master_seed"]), int(r["point"]),
-                                       bool(so.get("abort_invalid", False))))
+                                       bool(so.get("abort_invalid", False)),
+                                       bool(so.get("abort_short", False))))
 
 
 def prefix_check(df: pd.DataFrame, r: dict) -> tuple[int, int]:

@@ -530,6 +530,47 @@ def test_auto_falls_back_to_plain_mc_when_its_splitting_is_not_validated(tmp_pat
     assert f"{obj['p_hat']:.3g} [{obj['ci_low']:.3g}, {obj['ci_high']:.3g}]" in rep.stdout
 
 
+def test_auto_stops_splitting_projected_short_of_its_budget_and_report_replays_it(tmp_path):
+    """Auto's splitting (4 replicates of 20, 350 episodes after a pilot of 50) on an event
+    its levels approach too slowly: once ten levels show that even their mean rise cannot
+    bring a replicate to the threshold within its share, every replicate stops (the
+    recorded levels say so, recomputed here), the rest of the budget goes to plain draws,
+    and the replay of its rows (what `mcjax report` recomputes the answer from) stops where
+    the run did: the same levels, every replicate stopped; the report gives the same answer."""
+    from mcjax.estimation import replay_splitting
+    from mcjax.io import load
+
+    sw = tmp_path / "short.toml"
+    sw.write_text(UNDEFINED.replace('"scenario.steps" = 5', '"scenario.steps" = 12')
+                  .replace('method = "design"\n', "")
+                  .replace("min_d_sv0 < 1.0", "min_d_sv0 < 3.5")
+                  .replace("batch = 200", "batch = 50\npopulation = 20\nreplicates = 4")
+                  .replace("budget = 300", "budget = 400"))
+    r = _cli("estimate", sw, "--out", tmp_path / "o", "--executor", "serial", "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    obj = json.loads(next(x for x in r.stdout.splitlines() if x.startswith("{")))
+    assert obj["method"] == "plain" and "would need about" in obj["method_reason"]
+    man = json.loads((tmp_path / "o" / "manifest.json").read_text())
+    res = man["estimate"]["results"][0]
+    so = res["splitting"]["options"]
+    assert so["abort_short"] is True and so["budget"] == 350
+    share = so["budget"] // 4
+    for x in res["splitting"]["replicates"]:
+        assert x["aborted"] and len(x["levels"]) >= 10
+        lv, kl = x["levels"], x["killed"]
+        rise = (lv[-1] - lv[0]) / (len(lv) - 1)
+        assert math.ceil((-3.5 - lv[-1]) / rise) * np.mean(kl) > share - x["episodes"]
+    df = load(tmp_path / "o")
+    assert obj["episodes"] == len(df) and len(df[df.stage == "estimate"]) > 50
+    x = replay_splitting(man, df, res)
+    assert [y.levels for y in x.replicates] == \
+        [tuple(y["levels"]) for y in res["splitting"]["replicates"]]
+    assert all(y.aborted for y in x.replicates)
+    rep = _cli("report", tmp_path / "o")
+    assert rep.returncode == 0, rep.stderr[-2000:]
+    assert f"{obj['p_hat']:.3g} [{obj['ci_low']:.3g}, {obj['ci_high']:.3g}]" in rep.stdout
+
+
 def test_auto_never_chooses_splitting_that_cannot_be_validated():
     """Fewer than 4 replicates are never the validated rule: auto stays plain MC."""
     from mcjax.estimation import auto_choice, options_from

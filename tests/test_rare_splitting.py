@@ -424,3 +424,65 @@ def test_abort_invalid_stops_where_the_interval_can_no_longer_be_validated(lad):
         assert a.levels == f.levels[:m] and a.killed == f.killed[:m] and m < len(f.levels)
     assert np.mean([x.roots for x in full.replicates]) <= np.mean(
         [x.roots for x in cut.replicates])
+
+
+def test_short_of_budget_projects_the_mean_rise_of_the_levels():
+    """The projection against numbers worked by hand: ten levels 0..9 (a rise of 1 an
+    iteration) and 10 killed each, threshold 20: 11 more iterations of 10 clones, 110
+    episodes; fewer than ten finite levels say nothing; levels that have not risen need
+    every episode there is."""
+    from mcjax.rare.splitting import PROJECT_AFTER, short_of_budget
+
+    assert PROJECT_AFTER == 10
+    lv, kl = list(range(10)), [10] * 10
+    assert short_of_budget(lv, kl, 20.0, 100) == 10
+    assert short_of_budget(lv, kl, 20.0, 109) == 1
+    assert short_of_budget(lv, kl, 20.0, 110) == 0
+    assert short_of_budget(lv[:9], kl[:9], 20.0, 0) == 0
+    assert short_of_budget([-math.inf] + lv, [10] + kl, 20.0, 100) == 10
+    # the mean rise since the first level, not the last step's: 0, 5, 5.5, ..., 9 rise 1
+    assert short_of_budget([0, 5, 5.5, 6, 6.5, 7, 7.5, 8, 8.5, 9], kl, 20.0, 100) == 10
+    assert short_of_budget([3.0] * 10, kl, 20.0, 10 ** 9) == math.inf
+    # 12 and 8 killed: the mean count, 10
+    assert short_of_budget(lv, [12, 8] * 5, 20.0, 100) == 10
+
+
+def test_abort_short_stops_where_a_replicate_is_projected_short_of_its_budget(lad):
+    """The committor score at 1e-5 with a budget that ends every replicate below the
+    threshold.
+    With abort_short the run is a prefix of the one without it (the same levels and kill
+    counts), and it stops at the first iteration where, recomputed here from the full run's
+    levels, some replicate's mean rise since its first level cannot bring it to the
+    threshold within the episodes its share has left; every replicate is marked aborted and
+    the warning says why. With a budget that reaches the threshold it never stops early."""
+    sc, b = lad.committor_score(lad.threshold_for(1e-5)), 0.0
+    n, reps, budget = 100, 4, 4 * 900
+    base = dict(n=n, k=0.1, replicates=reps, budget=budget, seed=3)
+    full = splitting(sc, (lad.STEPS, 1), b, SplittingOptions(**base))
+    assert all(x.budget_ended for x in full.replicates)
+    cut = splitting(sc, (lad.STEPS, 1), b,
+                    SplittingOptions(**base, abort_short=True))
+    share = budget // reps
+
+    def short(levels, killed):
+        if len(levels) < 10:
+            return False
+        rise = (levels[-1] - levels[0]) / (len(levels) - 1)
+        need = math.ceil((b - levels[-1]) / rise) * np.mean(killed)
+        return need > share - (n + sum(killed))
+
+    stop = next(i for i in range(1, 10 ** 4)
+                if any(short(f.levels[:i], f.killed[:i]) for f in full.replicates))
+    assert stop < min(len(f.levels) for f in full.replicates)
+    for a, f in zip(cut.replicates, full.replicates, strict=True):
+        assert a.aborted and not a.budget_ended and a.iterations == stop
+        assert a.levels == f.levels[:stop] and a.killed == f.killed[:stop]
+        assert a.episodes == n + sum(f.killed[:stop])
+    assert not cut.validated and cut.episodes < full.episodes
+    assert any("stopped early" in w and "would need about" in w for w in cut.warnings)
+    # an ample budget: the same run with or without abort_short
+    roomy = dict(base, budget=10 ** 6)
+    a = splitting(sc, (lad.STEPS, 1), b, SplittingOptions(**roomy))
+    c = splitting(sc, (lad.STEPS, 1), b,
+                  SplittingOptions(**roomy, abort_short=True))
+    assert a.reached and c.reached and a.p == c.p and a.episodes == c.episodes

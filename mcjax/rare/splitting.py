@@ -54,7 +54,8 @@ from typing import Any
 import numpy as np
 
 __all__ = ["SplittingOptions", "Replicate", "SplittingResult", "splitting",
-           "combine_replicates", "result_of", "MIN_REPLICATES", "MIN_ROOTS"]
+           "combine_replicates", "result_of", "short_of_budget", "MIN_REPLICATES",
+           "MIN_ROOTS", "PROJECT_AFTER"]
 
 # the fewest replicates whose Student-t interval the ladder validates
 MIN_REPLICATES = 4
@@ -63,6 +64,8 @@ MIN_REPLICATES = 4
 # score that knows the time left gives 5-7 of 100 and covers; the one that ignores it
 # gives about 2 (fewer than 3 in 98 % of its estimates) and covers 83-90 % at 1e-5
 MIN_ROOTS = 3.0
+# a replicate's levels are projected only after this many finite ones (abort_short)
+PROJECT_AFTER = 10
 
 Scores = Callable[[np.ndarray], np.ndarray]
 
@@ -76,7 +79,10 @@ class SplittingOptions:
     a pilot of n episodes of its own stream shows (:func:`time_scale`); abort_invalid: stop
     every replicate as soon as the interval can no longer be the validated rule (a replicate
     extinct, or the populations descending from fewer than MIN_ROOTS first draws on average,
-    which only falls), so that a caller can spend the rest of its budget otherwise.
+    which only falls), so that a caller can spend the rest of its budget otherwise;
+    abort_short: stop every replicate too as soon as one of them, at the mean rate its levels
+    have risen so far, would need more episodes to reach the threshold than its share has
+    left (:func:`short_of_budget`), a replicate the budget would end below the threshold.
     """
 
     n: int = 100
@@ -86,6 +92,7 @@ class SplittingOptions:
     seed: int = 0
     time_scaled: bool = False
     abort_invalid: bool = False
+    abort_short: bool = False
 
     def __post_init__(self):
         if not isinstance(self.n, int) or isinstance(self.n, bool) or self.n < 2:
@@ -143,6 +150,7 @@ class Replicate:
     root: np.ndarray = field(repr=False)
     final: np.ndarray = field(repr=False)  # episode numbers of the final population
     aborted: bool = False
+    abort_cause: str = ""   # why abort_invalid or abort_short stopped it ("roots": too few)
 
     @property
     def iterations(self) -> int:
@@ -151,6 +159,7 @@ class Replicate:
     def to_dict(self) -> dict[str, Any]:
         return {"p": self.p, "reached": self.reached, "extinct": self.extinct,
                 "budget_ended": self.budget_ended, "aborted": self.aborted,
+                "abort_cause": self.abort_cause,
                 "levels": list(self.levels),
                 "killed": list(self.killed), "episodes": self.episodes,
                 "events": self.events, "roots": self.roots}
@@ -240,6 +249,7 @@ class _Lane:
         self.killed: list[int] = []
         self.events = 0
         self.end: str | None = None
+        self.cause: str | None = None   # why abort_invalid or abort_short stopped it
 
 
 def splitting(scores: Scores, shape: tuple[int, int], threshold: float,
@@ -310,12 +320,30 @@ def splitting(scores: Scores, shape: tuple[int, int], threshold: float,
         live = [r for r, ln in enumerate(lanes) if ln.end is None]
         if not live:
             break
-        if opts.abort_invalid and (
-                any(ln.end == "extinct" for ln in lanes)
-                or np.mean([len(np.unique(ln.roots)) for ln in lanes]) < MIN_ROOTS):
-            for r in live:   # the interval can no longer be the validated rule
-                lanes[r].end = "aborted"
-            break
+        if opts.abort_invalid or opts.abort_short:
+            cause = None
+            if opts.abort_invalid and any(ln.end == "extinct" for ln in lanes):
+                cause = "a replicate went extinct"
+            elif opts.abort_invalid and np.mean([len(np.unique(ln.roots))
+                                                 for ln in lanes]) < MIN_ROOTS:
+                cause = "roots"
+            elif opts.abort_short:
+                short = [(r, need) for r in live
+                         if (need := short_of_budget(lanes[r].levels, lanes[r].killed, thr,
+                                                     lanes[r].share - lanes[r].next))]
+                if short:
+                    r0, extra = short[0]
+                    left = lanes[r0].share - lanes[r0].next
+                    cause = (f"replicate {r0}'s levels have not risen in "
+                             f"{len(lanes[r0].levels)} iterations" if math.isinf(extra) else
+                             f"at the rate its levels rose, replicate {r0} would need about "
+                             f"{int(extra):,} episodes more than the {left:,} its share has "
+                             "left to reach the threshold")
+            if cause is not None:
+                for r in live:   # the interval can no longer be the validated rule
+                    lanes[r].end = "aborted"
+                    lanes[r].cause = cause
+                break
         it += 1
         level = np.partition(m[live], k - 1, axis=1)[:, k - 1]
         jobs = []   # (r, killed slots, parents' slots, level)
@@ -386,6 +414,7 @@ def splitting(scores: Scores, shape: tuple[int, int], threshold: float,
         p = math.exp(ln.log_c) * share_ev if ln.end != "extinct" else 0.0
         out.append(Replicate(p=p, reached=ln.end == "reached", extinct=ln.end == "extinct",
                              budget_ended=ln.end == "budget", aborted=ln.end == "aborted",
+                             abort_cause=ln.cause or "",
                              levels=tuple(ln.levels),
                              killed=tuple(ln.killed), episodes=ln.next, events=ln.events,
                              roots=len(np.unique(ln.roots)),
@@ -411,6 +440,24 @@ TIME_SCALED_WARNING = ("coverage not validated: the score was time-scaled, and o
                        "known-answer ladder such intervals cover too rarely at small p "
                        "(docs/splitting_ladder.md); run without time scaling for a validated "
                        "interval, or compare with another method")
+
+
+def short_of_budget(levels, killed, threshold: float, left: int) -> float:
+    """The episodes beyond ``left`` that a replicate would still need (inf if its levels
+    have not risen), 0 if none or too early to say: with L_1..L_i its finite levels (i >= PROJECT_AFTER) and r = (L_i - L_1) /
+    (i - 1) their mean rise per iteration, it needs ceil((threshold - L_i) / r) more
+    iterations of its mean kill count, every one if r <= 0. The mean rate since the first
+    level is the optimistic one, for levels rise ever more slowly in a tail: a replicate is
+    called short only when even that rate cannot bring it to the threshold."""
+    lv = [float(x) for x in levels if math.isfinite(x)]
+    if len(lv) < PROJECT_AFTER or left < 0:
+        return 0
+    rate = (lv[-1] - lv[0]) / (len(lv) - 1)
+    per = float(np.mean(killed))
+    if rate <= 0.0:
+        return math.inf
+    need = math.ceil(math.ceil((threshold - lv[-1]) / rate) * per)
+    return need - left if need > left else 0
 
 
 def time_scale(s: np.ndarray) -> np.ndarray:
@@ -455,9 +502,12 @@ def result_of(reps: list[Replicate], thr: float) -> SplittingResult:
     if stopped:
         validated = False
         roots_now = float(np.mean([x.roots for x in reps]))
-        cause = ("a replicate went extinct" if any(x.extinct for x in reps) else
-                 f"the populations descend from {roots_now:.1f} first draws on average, < "
-                 f"{MIN_ROOTS:g}")
+        cause = next((x.abort_cause for x in reps if x.aborted and x.abort_cause
+                      and x.abort_cause != "roots"), None)
+        if cause is None:
+            cause = ("a replicate went extinct" if any(x.extinct for x in reps) else
+                     f"the populations descend from {roots_now:.1f} first draws on average, "
+                     f"< {MIN_ROOTS:g}")
         warns.append(f"stopped early, replicate{'s' if len(stopped) > 1 else ''} "
                      f"{', '.join(map(str, stopped))} below the threshold: the interval could no "
                      f"longer be the validated rule ({cause})")
