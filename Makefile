@@ -90,11 +90,15 @@ splitting-runs: $(STAMP)
 	$(BIN)/mcjax estimate sweeps/rare_near_miss.toml --out $(SPLIT)/near_miss_dpred \
 	  --method splitting --population 100 --replicates 4 --budget 8000 \
 	  --score min_dpred_sv0 --threshold 0.3 --direction below --overwrite --quiet > /dev/null
+	$(BIN)/mcjax estimate sweeps/rare_near_miss.toml --out $(SPLIT)/near_miss_dpred025 \
+	  --method splitting --population 100 --replicates 4 --budget 4000 \
+	  --score min_dpred_sv0 --threshold 0.3 --direction below \
+	  --set metrics.anticipation_s=0.25 --overwrite --quiet > /dev/null
 	for s in collisions near_miss; do \
 	  $(BIN)/mcjax estimate sweeps/planners_$$s.toml --out $(SPLIT)/planners_$$s \
 	    --overwrite --quiet > /dev/null || exit 1; done
 	$(BIN)/python analysis/splitting_runs.py $(SPLIT)/near_miss_gap $(SPLIT)/near_miss_dpred \
-	  --planners $(SPLIT)/planners_collisions \
+	  $(SPLIT)/near_miss_dpred025 --planners $(SPLIT)/planners_collisions \
 	  $(SPLIT)/planners_near_miss --out docs/splitting_runs.md > /dev/null
 
 # docs/figures/episode.gif (README): IA-BMPC's episode 0 of sweeps/ia_bmpc.toml, run as a study
