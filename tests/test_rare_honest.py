@@ -530,7 +530,25 @@ def test_auto_falls_back_to_plain_mc_when_its_splitting_is_not_validated(tmp_pat
     assert f"{obj['p_hat']:.3g} [{obj['ci_low']:.3g}, {obj['ci_high']:.3g}]" in rep.stdout
 
 
-def test_auto_stops_splitting_projected_short_of_its_budget_and_report_replays_it(tmp_path):
+SHORT = (UNDEFINED.replace('"scenario.steps" = 5', '"scenario.steps" = 12')
+         .replace('method = "design"\n', "")
+         .replace("min_d_sv0 < 1.0", "min_d_sv0 < 3.5")
+         .replace("batch = 200", "batch = 50\npopulation = 20\nreplicates = 4")
+         .replace("budget = 300", "budget = 400"))
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    """Auto on an event whose splitting levels rise too slowly for its budget, serial."""
+    d = tmp_path_factory.mktemp("short")
+    (d / "short.toml").write_text(SHORT)
+    r = _cli("estimate", d / "short.toml", "--out", d / "o", "--executor", "serial",
+             "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    return d, json.loads(next(x for x in r.stdout.splitlines() if x.startswith("{")))
+
+
+def test_auto_stops_splitting_projected_short_of_its_budget_and_report_replays_it(short_run):
     """Auto's splitting (4 replicates of 20, 350 episodes after a pilot of 50) on an event
     its levels approach too slowly: once ten levels show that even their mean rise cannot
     bring a replicate to the threshold within its share, every replicate stops (the
@@ -540,17 +558,9 @@ def test_auto_stops_splitting_projected_short_of_its_budget_and_report_replays_i
     from mcjax.estimation import replay_splitting
     from mcjax.io import load
 
-    sw = tmp_path / "short.toml"
-    sw.write_text(UNDEFINED.replace('"scenario.steps" = 5', '"scenario.steps" = 12')
-                  .replace('method = "design"\n', "")
-                  .replace("min_d_sv0 < 1.0", "min_d_sv0 < 3.5")
-                  .replace("batch = 200", "batch = 50\npopulation = 20\nreplicates = 4")
-                  .replace("budget = 300", "budget = 400"))
-    r = _cli("estimate", sw, "--out", tmp_path / "o", "--executor", "serial", "--json")
-    assert r.returncode == 0, r.stderr[-2000:]
-    obj = json.loads(next(x for x in r.stdout.splitlines() if x.startswith("{")))
+    d, obj = short_run
     assert obj["method"] == "plain" and "would need about" in obj["method_reason"]
-    man = json.loads((tmp_path / "o" / "manifest.json").read_text())
+    man = json.loads((d / "o" / "manifest.json").read_text())
     res = man["estimate"]["results"][0]
     so = res["splitting"]["options"]
     assert so["abort_short"] is True and so["budget"] == 350
@@ -560,15 +570,68 @@ def test_auto_stops_splitting_projected_short_of_its_budget_and_report_replays_i
         lv, kl = x["levels"], x["killed"]
         rise = (lv[-1] - lv[0]) / (len(lv) - 1)
         assert math.ceil((-3.5 - lv[-1]) / rise) * np.mean(kl) > share - x["episodes"]
-    df = load(tmp_path / "o")
+    df = load(d / "o")
     assert obj["episodes"] == len(df) and len(df[df.stage == "estimate"]) > 50
     x = replay_splitting(man, df, res)
     assert [y.levels for y in x.replicates] == \
         [tuple(y["levels"]) for y in res["splitting"]["replicates"]]
     assert all(y.aborted for y in x.replicates)
-    rep = _cli("report", tmp_path / "o")
+    rep = _cli("report", d / "o")
     assert rep.returncode == 0, rep.stderr[-2000:]
     assert f"{obj['p_hat']:.3g} [{obj['ci_low']:.3g}, {obj['ci_high']:.3g}]" in rep.stdout
+
+
+def test_auto_interrupted_in_its_plain_draws_after_splitting_resumes_to_the_same_answer(
+        short_run, tmp_path):
+    """The same estimate SIGTERMed once the first batch of plain draws after the stopped
+    splitting is written (waited for with a deadline), then resumed: the resume reuses the
+    stored rows and ends with the uninterrupted run's rows (inputs, stages and outcomes) and
+    answer, exactly."""
+    import signal
+    import time
+
+    from mcjax.io import load, read_manifest
+
+    d, obj = short_run
+    want = load(d / "o")
+    est = want[want.stage == "estimate"]
+    first_after = int(est.episode.min()) + 50   # the pilot is the first 50 plain draws
+    n_after = len(est) - 50
+    assert n_after >= 100   # two batches or more: the first written, the next not
+    out = tmp_path / "o"
+    p = subprocess.Popen([*MCJAX, "estimate", str(d / "short.toml"), "--out", str(out),
+                          "--executor", "serial"], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 600
+
+    def rows_after() -> int:
+        n = 0
+        for f in (out / "episodes").glob("planner=*/part-*.parquet"):
+            try:
+                st = pd.read_parquet(f, columns=["stage", "episode"])
+            except Exception:   # a part being written
+                continue
+            n += int(((st.stage == "estimate") & (st.episode >= first_after)).sum())
+        return n
+
+    while time.monotonic() < deadline and p.poll() is None and rows_after() < 50:
+        time.sleep(0.05)
+    assert p.poll() is None, "the run ended before it could be interrupted"
+    p.send_signal(signal.SIGTERM)
+    assert p.wait(timeout=120) == 143
+    assert read_manifest(out)["status"] == "interrupted"
+    r = _cli("estimate", d / "short.toml", "--out", out, "--executor", "serial",
+             "--resume", "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    got = json.loads(next(x for x in r.stdout.splitlines() if x.startswith("{")))
+    assert {k: got[k] for k in ("p_hat", "ci_low", "ci_high", "episodes", "failures",
+                                "method", "method_reason")} == \
+        {k: obj[k] for k in ("p_hat", "ci_low", "ci_high", "episodes", "failures",
+                             "method", "method_reason")}
+    a = want.sort_values(["stage", "episode"]).reset_index(drop=True)
+    b = load(out).sort_values(["stage", "episode"]).reset_index(drop=True)
+    cols = ["point", "planner", "stage", "episode", "z_sha", "min_d_sv0"]
+    pd.testing.assert_frame_equal(a[cols], b[cols])
 
 
 def test_auto_never_chooses_splitting_that_cannot_be_validated():

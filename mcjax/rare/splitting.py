@@ -444,11 +444,12 @@ TIME_SCALED_WARNING = ("coverage not validated: the score was time-scaled, and o
 
 def short_of_budget(levels, killed, threshold: float, left: int) -> float:
     """The episodes beyond ``left`` that a replicate would still need (inf if its levels
-    have not risen), 0 if none or too early to say: with L_1..L_i its finite levels (i >= PROJECT_AFTER) and r = (L_i - L_1) /
-    (i - 1) their mean rise per iteration, it needs ceil((threshold - L_i) / r) more
-    iterations of its mean kill count, every one if r <= 0. The mean rate since the first
-    level is the optimistic one, for levels rise ever more slowly in a tail: a replicate is
-    called short only when even that rate cannot bring it to the threshold."""
+    have not risen), 0 if none or too early to say: with L_1..L_i its finite levels
+    (i >= PROJECT_AFTER) and r = (L_i - L_1) / (i - 1) their mean rise per iteration, it
+    needs ceil((threshold - L_i) / r) more iterations of its mean kill count. The mean rate
+    since the first level is the optimistic one, for levels rise ever more slowly in a
+    tail: a replicate is called short only when even that rate cannot bring it to the
+    threshold."""
     lv = [float(x) for x in levels if math.isfinite(x)]
     if len(lv) < PROJECT_AFTER or left < 0:
         return 0
