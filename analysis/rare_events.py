@@ -227,7 +227,11 @@ def _traffic_fns(cfg: Config):
 TRAFFIC_CASE = {"traffic.lead_acc_window_mps2": (-3.43, 2.27)}
 
 
-def traffic_only(n_brute: int, chunk: int = 200_000) -> dict:
+def traffic_only(n_brute: int, chunk: int = 200_000, is_budget: int = 200_000,
+                 per_level: int = 2000) -> dict:
+    """The traffic-only event against brute force: a threshold from one brute-force run of
+    ``n_brute``, the count in a second; CE importance sampling (to +-10 %, at most
+    ``is_budget`` episodes) and one subset simulation (``per_level`` a level) of it."""
     cfg = Config().replace(**TRAFFIC_CASE)
     by_key, by_z, lay = _traffic_fns(cfg)
     with x64():
@@ -252,11 +256,11 @@ def traffic_only(n_brute: int, chunk: int = 200_000) -> dict:
     t0 = time.perf_counter()
     ce = cross_entropy(jax.random.PRNGKey(11), evaluate, basis, thr, CEConfig(method="ce"))
     est = run_until(jax.random.PRNGKey(12), ce.proposal, evaluate, thr, rel_error=0.1,
-                    budget=200_000, batch=1000)
+                    budget=is_budget, batch=1000)
     is_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     ss = subset_simulation(jax.random.PRNGKey(13), evaluate, lay.d, thr,
-                           SubsetConfig(n_per_level=2000))
+                           SubsetConfig(n_per_level=per_level))
     ss_s = time.perf_counter() - t0
     used = ce.n_evaluated + est.n_spent
     return {"n_brute": n_brute, "threshold": thr, "count": count, "p_brute": count / n_brute,
@@ -614,13 +618,17 @@ def main() -> None:
                     help="mcjax estimate outputs of rarer planner events")
     ap.add_argument("--repeats", type=int, default=300)
     ap.add_argument("--brute", type=int, default=10_000_000)
+    ap.add_argument("--traffic-budget", type=int, default=200_000,
+                    help="the traffic-only importance sampling's largest budget")
+    ap.add_argument("--traffic-per-level", type=int, default=2000,
+                    help="the traffic-only subset simulation's episodes a level")
     ap.add_argument("--out", default="docs/rare_events.md")
     ap.add_argument("--json", default=None, help="Also write the computed figures as JSON.")
     a = ap.parse_args()
     # every output read (and verified) once, and an unfinished one refused before any work
     outputs = {d: read_complete(d) for d in (a.plain, *a.collision, *a.rare)}
     ka = known_answers(a.repeats)
-    tr = traffic_only(a.brute)
+    tr = traffic_only(a.brute, is_budget=a.traffic_budget, per_level=a.traffic_per_level)
     text = page(ka, tr, outputs, a.plain, a.collision, a.rare)
     atomic_write(Path(a.out), lambda t: Path(t).write_text(text))
     if a.json:

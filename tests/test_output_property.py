@@ -90,7 +90,7 @@ from mcjax.io import _PART, OutputError
 # included); the long one for make test-all. No shrinking in the fast one: a failure's steps
 # are printed as found, and shrinking would rerun real commands for minutes.
 settings.register_profile(
-    "output-fast", max_examples=20, stateful_step_count=6, deadline=None, derandomize=True,
+    "output-fast", max_examples=12, stateful_step_count=6, deadline=None, derandomize=True,
     database=None, phases=(Phase.explicit, Phase.generate), print_blob=False,
     suppress_health_check=list(HealthCheck))
 settings.register_profile(

@@ -276,7 +276,8 @@ def test_rare_events_page_from_tiny_runs(tmp_path):
         assert r.returncode == 0, r.stderr[-2000:]
     page = tmp_path / "rare.md"
     args = ["analysis/rare_events.py", "--plain", plain, "--collision", est, sus, "--rare",
-            est, sus, "--repeats", "2", "--brute", "200000", "--out", page]
+            est, sus, "--repeats", "2", "--brute", "200000", "--traffic-budget", "20000",
+            "--traffic-per-level", "500", "--out", page]
     r = _run(*args, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     text = page.read_text()
