@@ -199,11 +199,14 @@ def _float32_effect(cfg: Config, f32: Config, episodes: int, dist) -> dict:
 
 
 def bench_step(cfg: Config, planners=("proposed", "dmpc", "rmpc", "ia-bmpc"),
-               episodes: int = 2, interpreted: bool = True) -> dict:
+               episodes: int = 2, interpreted: bool = True,
+               compare: dict | None = None) -> dict:
     """Per-step wall time of the decision layer, the NMPC and their sum, with IPOPT
     iterations, per planner, with compiled NLP functions and (``interpreted``) with the
     interpreted ones side by side; plus the proposed planner's NMPC with each solver
-    (fatrop, IPOPT), warm-started and cold. The same episodes for every row."""
+    (fatrop, IPOPT), warm-started and cold; plus, for each ``compare`` override (dotted key
+    -> value), every planner but the proposed one with it (row ``"<planner> [key=value]"``),
+    so that two settings are measured in one run. The same episodes for every row."""
     from mcjax.episode import run_episode
     from mcjax.planners import planner_names
     from mcjax.traffic.phase import episode_slice, traffic_batch
@@ -215,6 +218,9 @@ def bench_step(cfg: Config, planners=("proposed", "dmpc", "rmpc", "ia-bmpc"),
         if p not in planner_names():
             continue
         runs.append((p, comp, p))
+        if p != "proposed":
+            for k, v in (compare or {}).items():
+                runs.append((f"{p} [{k}={v}]", comp.replace(**{k: v}), p))
         if interpreted:
             runs.append((f"{p} (interpreted)", cfg.replace(**{"nmpc.codegen": False}), p))
     if "proposed" in planners:
@@ -261,7 +267,8 @@ def bench_step(cfg: Config, planners=("proposed", "dmpc", "rmpc", "ia-bmpc"),
 
 
 _FUNCTION_STATS = ("t_wall_nlp_f", "t_wall_nlp_g", "t_wall_nlp_grad_f", "t_wall_nlp_jac_g",
-                   "t_wall_nlp_hess_l", "t_wall_nlp_grad", "t_wall_nlp_jac_f")
+                   "t_wall_nlp_hess_l", "t_wall_nlp_grad", "t_wall_nlp_jac_f",
+                   "t_wall_linearise")
 
 
 class _SolverCalls:

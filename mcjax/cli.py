@@ -577,15 +577,18 @@ def bench_traffic_cmd(episodes, loop_episodes, devices, closed_loop, as_json, se
 @click.option("--planner", "planners", multiple=True,
               default=("proposed", "dmpc", "rmpc", "ia-bmpc"), show_default=True)
 @click.option("--json", "as_json", is_flag=True, help="End with one JSON line of the figures.")
+@click.option("--compare", "compare", multiple=True, metavar="KEY=VALUE",
+              help="Also run every planner but the proposed one with this override, in the "
+                   "same run (repeatable: one extra row per override).")
 @set_option
-def bench_step_cmd(episodes, planners, as_json, sets):
+def bench_step_cmd(episodes, planners, as_json, compare, sets):
     """Median / p95 wall time per closed-loop step: decision, NMPC, total; iterations."""
     from mcjax.bench import bench_step
 
     cfg = load_config(None, _overrides(sets))
     import os
 
-    r = bench_step(cfg, planners, episodes)
+    r = bench_step(cfg, planners, episodes, compare=_overrides(compare))
     click.echo(f"per-step wall time [ms], {episodes} episodes per planner ({cfg.variant} variant)"
                + (" -- MCJAX_CODEGEN=0: every row interpreted"
                   if os.environ.get("MCJAX_CODEGEN") == "0" else ""))
@@ -600,7 +603,9 @@ def bench_step_cmd(episodes, planners, as_json, sets):
         click.echo(f"  {label:28s} {d['median']:8.3f} / {d['p95']:7.3f} "
                    f"{m['median']:7.2f} / {m['p95']:6.2f} {t['median']:7.2f} / {t['p95']:6.2f} "
                    f"{v['iterations']['median']:9.0f}"
-                   + (f"   interpreted/compiled {ratio:.2f}x" if ratio else ""))
+                   + (f"   interpreted/compiled {ratio:.2f}x" if ratio else "")
+                   + (f"   vs proposed mean {v['vs_proposed']['mean']:.1f}x "
+                      f"p95 {v['vs_proposed']['p95']:.1f}x" if "vs_proposed" in v else ""))
     if as_json:
         click.echo(json.dumps(r))
 
