@@ -527,6 +527,17 @@ class BranchConfig:
     # acceptable level at which it may stop after one such iteration (0: IPOPT's default)
     tol: float = 1e-8
     acceptable_tol: float = 0.0
+    # the branch NLP's solver: "ipopt" (solved to branch.tol), or "sqp": first a
+    # Gauss-Newton SQP whose convex QPs a sparse QP solver (PIQP) solves
+    # (mcjax.planners.sqp), from the same warm start, accepted once the NLP's constraints
+    # hold to sqp_tol at its iterate, within sqp_iter QPs; else IPOPT from that start, as
+    # with "ipopt". The relaxation / retry / fallback cycle is the same
+    solver: Literal["ipopt", "sqp"] = "ipopt"
+    sqp_iter: int = 4
+    sqp_tol: float = 1e-3
+    # the SQP's proximal weight on each step of the dual multipliers lambda (they have no
+    # cost of their own, and the keep-out rows are bilinear in them)
+    sqp_lam_reg: float = 1e-3
 
     def __post_init__(self) -> None:
         _positive("branch.k_sv", self.k_sv)
@@ -545,6 +556,9 @@ class BranchConfig:
                "must be in [0, 1)")
         _positive("branch.tol", self.tol)
         _nonneg("branch.acceptable_tol", self.acceptable_tol)
+        _check(self.sqp_iter >= 1, "branch.sqp_iter", self.sqp_iter, "must be >= 1")
+        _positive("branch.sqp_tol", self.sqp_tol)
+        _positive("branch.sqp_lam_reg", self.sqp_lam_reg)
 
 
 @dataclass(frozen=True)

@@ -246,6 +246,9 @@ class BranchSolution:
 
 
 RELAX_TOL = 1e-6  # a slack above this is a relaxed constraint
+# PIQP's iterations per QP of the SQP (``branch.solver = "sqp"``): its QPs take 10-20; one it
+# cannot solve in this many goes to IPOPT rather than costing the step hundreds more
+SQP_QP_MAX_ITER = 50
 
 
 def signed_distance_dual(px: np.ndarray, py: np.ndarray, x_lo: np.ndarray, x_hi: np.ndarray,
@@ -305,6 +308,31 @@ class BranchNMPC(SolveCycle):
     name = "ia_bmpc"
 
     def _make_solver(self, warm: bool, max_iter: int | None = None):
+        br = self.cfg.branch
+        if br.solver == "sqp":  # the SQP first, IPOPT from the same start when it fails
+            from mcjax.planners.sqp import FirstSuccess
+
+            return FirstSuccess([self.sqp_solver(), self._ipopt(warm, max_iter)],
+                                ["sqp", "ipopt"])
+        return self._ipopt(warm, max_iter)
+
+    def sqp_solver(self, max_iter: int | None = None, tol: float | None = None,
+                   qp_max_iter: int = SQP_QP_MAX_ITER):
+        """The Gauss-Newton SQP of this NLP (:class:`mcjax.planners.sqp.GaussNewtonSQP`):
+        ``branch.sqp_iter`` QPs and ``branch.sqp_tol`` unless given; the curvature of the
+        rows 1 - ||H^T lambda||^2 >= 0 kept (convex in lambda), a proximal weight
+        ``branch.sqp_lam_reg`` on each lambda's step and 1e-6 on every other variable's."""
+        from mcjax.planners.sqp import GaussNewtonSQP
+
+        br = self.cfg.branch
+        reg = np.full(self._nw, 1e-6)
+        for b in range(self.n_branches):
+            reg[self.layout[("lam", b)]] = br.sqp_lam_reg
+        norm_rows = self._rows_of("keepout")[1::3]  # [distance, norm, sum] per step
+        return GaussNewtonSQP(self._nlp, "piqp", max_iter or br.sqp_iter, tol or br.sqp_tol,
+                              reg, norm_rows, {"piqp": {"max_iter": qp_max_iter}})
+
+    def _ipopt(self, warm: bool, max_iter: int | None = None):
         from mcjax.planners.codegen import compiled_nlpsol
 
         br = self.cfg.branch
@@ -475,6 +503,10 @@ class BranchNMPC(SolveCycle):
         lbx[sa_all], ubx[sa_all] = 0.0, a_min - br.accel_emergency_mps2
         self.lbx, self.ubx = lbx, ubx
         self._x_rows = x_all[:, 0]
+
+    def _rows_of(self, family: str) -> np.ndarray:
+        """The constraint rows of one family (``row_family``), in order."""
+        return np.array([i for i, (fam, _) in enumerate(self.row_family) if fam == family])
 
     # -- the cycle's hooks -----------------------------------------------------------
 
