@@ -530,14 +530,17 @@ class BranchConfig:
     # the branch NLP's solver: "ipopt" (solved to branch.tol), or "sqp": first a
     # Gauss-Newton SQP whose convex QPs a sparse QP solver (PIQP) solves
     # (mcjax.planners.sqp), from the same warm start, accepted once the NLP's constraints
-    # hold to sqp_tol at its iterate, within sqp_iter QPs; else IPOPT from that start, as
-    # with "ipopt". The relaxation / retry / fallback cycle is the same
+    # hold to sqp_tol at its iterate, within sqp_iter QPs; else IPOPT (from sqp_handover),
+    # as with "ipopt". The relaxation / retry / fallback cycle is the same
     solver: Literal["ipopt", "sqp"] = "ipopt"
     sqp_iter: int = 4
     sqp_tol: float = 1e-3
     # the SQP's proximal weight on each step of the dual multipliers lambda (they have no
     # cost of their own, and the keep-out rows are bilinear in them)
     sqp_lam_reg: float = 1e-3
+    # where IPOPT starts when the SQP fails: at the SQP's last iterate and multipliers, or
+    # at the warm start the SQP had
+    sqp_handover: Literal["last_iterate", "warm_start"] = "last_iterate"
 
     def __post_init__(self) -> None:
         _positive("branch.k_sv", self.k_sv)

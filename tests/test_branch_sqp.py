@@ -85,7 +85,7 @@ class _Fake:
 
     def __call__(self, **args):
         self.calls.append(args)
-        return {"x": self.x}
+        return {"x": self.x, "lam_x": -self.x, "lam_g": 2 * self.x}
 
     def stats(self):
         return {"success": self.ok, "return_status": "ok" if self.ok else "no",
@@ -109,9 +109,25 @@ def test_first_success_hands_the_same_start_to_the_next_solver():
     assert ladder.stats()["solver"] == "sqp" and ladder.stats()["iter_count"] == 2
 
 
+def test_first_success_from_last_starts_the_next_solver_where_the_failed_one_stopped():
+    a, b = _Fake(False, 3, np.array([1.0, 2.0])), _Fake(True, 7, np.zeros(2))
+    ladder = FirstSuccess([a, b], ["sqp", "ipopt"], from_last=True)
+    ladder(x0=np.ones(2), p=4.0, lam_x0=np.zeros(2), lam_g0=np.zeros(2))
+    np.testing.assert_array_equal(a.calls[0]["x0"], np.ones(2))
+    np.testing.assert_array_equal(b.calls[0]["x0"], [1.0, 2.0])
+    np.testing.assert_array_equal(b.calls[0]["lam_x0"], [-1.0, -2.0])
+    np.testing.assert_array_equal(b.calls[0]["lam_g0"], [2.0, 4.0])
+    assert b.calls[0]["p"] == 4.0
+    # a non-finite point is not handed over
+    c, d = _Fake(False, 1, np.array([np.nan, 0.0])), _Fake(True, 1, np.zeros(2))
+    FirstSuccess([c, d], ["sqp", "ipopt"], from_last=True)(x0=np.ones(2))
+    np.testing.assert_array_equal(d.calls[0]["x0"], np.ones(2))
+
+
 @pytest.mark.parametrize("key, value", [("branch.solver", "snopt"), ("branch.sqp_iter", 0),
                                         ("branch.sqp_tol", 0.0), ("branch.sqp_tol", -1e-3),
-                                        ("branch.sqp_lam_reg", 0.0)])
+                                        ("branch.sqp_lam_reg", 0.0),
+                                        ("branch.sqp_handover", "cold")])
 def test_sqp_switches_reject_bad_values(key, value):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         Config().replace(**{key: value})
@@ -182,7 +198,7 @@ def test_sqp_planner_steps_keep_the_nlp_constraints_to_its_tolerance(monkeypatch
     """A closed loop with the switch on: every call the SQP answers satisfies the NLP's
     constraint rows to branch.sqp_tol and its variable bounds (both recomputed here from
     the NLP's own expressions at the returned point), within branch.sqp_iter QPs; every
-    call it fails is answered by IPOPT from the same start; every step succeeds."""
+    call it fails is answered by IPOPT; every step succeeds."""
     import casadi as ca
 
     cfg = Config().replace(**{"scenario.sv_x0_m": VB_X0, "branch.solver": "sqp"})

@@ -309,11 +309,11 @@ class BranchNMPC(SolveCycle):
 
     def _make_solver(self, warm: bool, max_iter: int | None = None):
         br = self.cfg.branch
-        if br.solver == "sqp":  # the SQP first, IPOPT from the same start when it fails
+        if br.solver == "sqp":  # the SQP first, IPOPT when it fails
             from mcjax.planners.sqp import FirstSuccess
 
             return FirstSuccess([self.sqp_solver(), self._ipopt(warm, max_iter)],
-                                ["sqp", "ipopt"])
+                                ["sqp", "ipopt"], br.sqp_handover == "last_iterate")
         return self._ipopt(warm, max_iter)
 
     def sqp_solver(self, max_iter: int | None = None, tol: float | None = None,

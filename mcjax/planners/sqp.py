@@ -103,14 +103,15 @@ class GaussNewtonSQP:
 
 
 class FirstSuccess:
-    """Solvers tried in order on the same arguments (the same start), the first success
-    answering: ``solvers`` nlpsol-like objects (``names`` label them). ``stats()`` is the
-    answering solver's, with ``solver`` its name, the iterations of every call made
-    (``iter_count``, and per solver ``iter_<name>``), each call's time and status
-    (``t_wall_<name>``, ``status_<name>``)."""
+    """Solvers tried in order, the first success answering: ``solvers`` nlpsol-like
+    objects (``names`` label them). Each starts from the arguments' start or, with
+    ``from_last``, from the point and multipliers the previous one stopped at (when
+    finite). ``stats()`` is the answering solver's, with ``solver`` its name, the
+    iterations of every call made (``iter_count``, and per solver ``iter_<name>``), each
+    call's time and status (``t_wall_<name>``, ``status_<name>``)."""
 
-    def __init__(self, solvers: list, names: list[str]):
-        self.solvers, self.names = solvers, names
+    def __init__(self, solvers: list, names: list[str], from_last: bool = False):
+        self.solvers, self.names, self.from_last = solvers, names, from_last
         self._stats: dict = {}
 
     def stats(self) -> dict:
@@ -128,5 +129,8 @@ class FirstSuccess:
             extra[f"status_{name}"] = st.get("return_status", "")
             if st.get("success", False):
                 break
+            if self.from_last and all(np.all(np.isfinite(np.asarray(sol[k])))
+                                      for k in ("x", "lam_x", "lam_g")):
+                args = {**args, "x0": sol["x"], "lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"]}
         self._stats = {**st, **extra, "iter_count": total, "solver": name}
         return sol
