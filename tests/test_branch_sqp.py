@@ -58,6 +58,28 @@ def test_sqp_reaches_the_projection_onto_the_disc():
     assert sol["f"] == pytest.approx((math.sqrt(5) - 1) ** 2, abs=1e-8)
 
 
+def test_sqp_needs_the_concave_rows_curvature_for_a_linear_objective():
+    """min -x - 2y on the unit disc: the objective has no curvature, so the QPs' only
+    curvature is the disc row's, mu Hess g with mu <= 0. With it the SQP is Newton's method
+    and reaches (1, 2)/sqrt(5) with mu = -sqrt(5)/2 (from -1 - 2 mu x = 0); without it
+    (no concave rows) the QPs are LPs that jump to the bounds and it never converges."""
+    import casadi as ca
+
+    w = ca.SX.sym("w", 2)
+    nlp = {"x": w, "p": ca.SX.sym("p", 0), "f": -w[0] - 2 * w[1],
+           "g": 1 - w[0] ** 2 - w[1] ** 2}
+    args = {"x0": np.array([0.9, 0.1]), "p": np.zeros(0), "lbx": np.full(2, -2.0),
+            "ubx": np.full(2, 2.0), "lbg": np.zeros(1), "ubg": np.full(1, np.inf)}
+    s = GaussNewtonSQP(nlp, max_iter=30, tol=1e-10, reg=1e-3, concave_rows=[0])
+    sol = s(**args)
+    assert s.stats()["success"] and s.stats()["iter_count"] <= 10
+    np.testing.assert_allclose(sol["x"], np.array([1.0, 2.0]) / math.sqrt(5), atol=1e-6)
+    np.testing.assert_allclose(sol["lam_g"][0], -math.sqrt(5) / 2, atol=1e-5)
+    flat = GaussNewtonSQP(nlp, max_iter=30, tol=1e-10, reg=1e-3, concave_rows=[])
+    flat(**args)
+    assert not flat.stats()["success"]
+
+
 def test_sqp_fails_when_its_cap_leaves_the_iterate_infeasible():
     """One QP from far outside does not make the disc row hold: a failed call (the solve
     cycle then tries the next solver or level), with the violation reported."""
@@ -133,6 +155,24 @@ def test_sqp_switches_reject_bad_values(key, value):
         Config().replace(**{key: value})
 
 
+def test_solver_switches_build_their_solver():
+    """branch.solver = "ipopt": IPOPT's nlpsol alone; "sqp": the SQP, then IPOPT, which
+    starts where the SQP stopped with branch.sqp_handover = "last_iterate" and at the SQP's
+    start with "warm_start"; the SQP takes branch.sqp_iter and branch.sqp_tol."""
+    from mcjax.planners.branch import BranchNMPC
+
+    cfg = Config().replace(**{"scenario.sv_x0_m": VB_X0})
+    assert not isinstance(BranchNMPC(cfg.replace(**{"branch.solver": "ipopt"}), 2).solver,
+                          FirstSuccess)
+    for handover, from_last in (("last_iterate", True), ("warm_start", False)):
+        c = cfg.replace(**{"branch.solver": "sqp", "branch.sqp_handover": handover,
+                           "branch.sqp_iter": 3, "branch.sqp_tol": 2e-3})
+        ladder = BranchNMPC(c, 2).solver
+        assert isinstance(ladder, FirstSuccess) and ladder.from_last is from_last
+        assert isinstance(ladder.solvers[0], GaussNewtonSQP)
+        assert ladder.solvers[0].max_iter == 3 and ladder.solvers[0].tol == 2e-3
+
+
 def _recorded_steps(cfg, steps):
     """The first ``steps`` steps of episode 0 with IPOPT: each level-0 call's arguments
     (the warm start included), IPOPT's solution and the NLP it was solved on."""
@@ -171,7 +211,8 @@ def test_sqp_reaches_ipopts_plan_on_recorded_steps(scenario):
     3.5 % at worst, 2e-4 (V-B) and 1e-3 (default) at the median). (Later in the default
     episode a QP this tight is degenerate enough that PIQP gives up on it; the closed loop
     then hands the step to IPOPT.)"""
-    cfg = Config().replace(**({"scenario.sv_x0_m": VB_X0} if scenario == "V-B" else {}))
+    cfg = Config().replace(**({"scenario.sv_x0_m": VB_X0} if scenario == "V-B" else {}),
+                           **{"branch.solver": "ipopt"})
     recorded = _recorded_steps(cfg, 12)
     assert len(recorded) >= 12
     sqp_cfg = cfg.replace(**{"branch.solver": "sqp"})
