@@ -532,7 +532,7 @@ class BranchConfig:
     # (mcjax.planners.sqp), from the same warm start, accepted once the NLP's constraints
     # hold to sqp_tol at its iterate, within sqp_iter QPs; else IPOPT (from sqp_handover),
     # as with "ipopt". The relaxation / retry / fallback cycle is the same
-    solver: Literal["ipopt", "sqp"] = "ipopt"
+    solver: Literal["ipopt", "sqp"] = "sqp"
     sqp_iter: int = 4
     sqp_tol: float = 1e-3
     # the SQP's proximal weight on each step of the dual multipliers lambda (they have no

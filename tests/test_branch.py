@@ -41,9 +41,15 @@ SPEC = get_spec("ia-bmpc")
 VB_X0 = [815.0, 772.5]  # Section V-B / Table II row 2: SV0 starts at 815 m
 
 
+# The NLP's formulation is checked on IPOPT's solutions, which meet every constraint to
+# 1e-6 (the default branch.solver = "sqp" accepts plans feasible to branch.sqp_tol;
+# tests/test_branch_sqp.py checks it against these)
+IPOPT = {"branch.solver": "ipopt"}
+
+
 @pytest.fixture(scope="module")
 def vb_cfg():
-    return Config().replace(**{"scenario.sv_x0_m": VB_X0})
+    return Config().replace(**{"scenario.sv_x0_m": VB_X0, **IPOPT})
 
 
 @pytest.fixture(scope="module")
@@ -287,7 +293,7 @@ def _check_branch_constraints(cfg, x0, sv_x, sv_v, sol, info):
 def test_every_step_satisfies_every_branch_constraints(scenario, vb_cfg):
     """A whole episode, relaxed steps included: the applied plan is the reported branch's,
     and every branch meets its constraints up to exactly the trace's relaxations."""
-    cfg = vb_cfg if scenario == "V-B" else Config()
+    cfg = vb_cfg if scenario == "V-B" else Config().replace(**IPOPT)
     tr = episode_slice(traffic_batch(cfg, [0]), 0)
     pl = build_planner(cfg, "ia-bmpc", 2)
     pl.reset()
@@ -763,8 +769,8 @@ FAST_EPISODES = (0, 1)
 @pytest.fixture(scope="module", params=["V-B", "default"])
 def ia_bmpc_fast(request, vb_cfg):
     """ia-bmpc alone on the first episodes of study100's traffic (the same per-episode keys),
-    run in this process: the fast suite's share of the slow study."""
-    cfg = vb_cfg if request.param == "V-B" else Config()
+    run in this process: the fast suite's share of the slow study (the default solver)."""
+    cfg = Config().replace(**({"scenario.sv_x0_m": VB_X0} if request.param == "V-B" else {}))
     batch = traffic_batch(cfg, FAST_EPISODES)
     pl = build_planner(cfg, "ia-bmpc", cfg.scenario.n_svs)
     rows = [run_episode(cfg, "ia-bmpc", episode_slice(batch, i), planner_obj=pl).metrics

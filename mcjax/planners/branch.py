@@ -64,8 +64,10 @@ docs/studies.md, from sweeps/ia_bmpc.toml and sweeps/section5b.toml):
 
 The trace says what was relaxed at every step (``relax_comfort_mps2``,
 ``relax_keepout_m``, ``relax_branch``, ``relax_weight``, ``relax_level``,
-``fallback_branch``; ``fallback`` = "relaxed" / "rescued"). The solver is
-IPOPT: the tree of branches is not the chain fatrop needs.
+``fallback_branch``; ``fallback`` = "relaxed" / "rescued"). The solver is a Gauss-Newton
+SQP with sparse QPs (``branch.solver = "sqp"``, :mod:`mcjax.planners.sqp`), with IPOPT for
+the steps it cannot solve (or IPOPT alone): the tree of branches is not the chain fatrop
+needs.
 """
 
 from __future__ import annotations
