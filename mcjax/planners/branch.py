@@ -292,6 +292,18 @@ def lane_end_floor(x, cfg: Config, sigmoid=None):
     return lo + (top - lo) * sig
 
 
+def _copy_fallback(dst, src, prev: dict, x: np.ndarray, lx: np.ndarray,
+                   lg: np.ndarray) -> None:
+    """The braking branch's variables, their multipliers and its rows' multipliers of a
+    solution ``prev`` in ``src``'s layout, written into ``dst``'s (x, lx, lg): the part of a
+    warm start that merging an SV's modes leaves as it is, whichever way it goes."""
+    for n in ("u", "x", "sa"):
+        x[dst.layout[(n, "fb")]] = prev["x"][src.layout[(n, "fb")]]
+        lx[dst.layout[(n, "fb")]] = prev["lam_x"][src.layout[(n, "fb")]]
+    for n in (("rows", "fb"), "fb_stop"):
+        lg[dst._rows[n]] = prev["lam_g"][src._rows[n]]
+
+
 class BranchNMPC(SolveCycle):
     """The branch NMPC (docs/design.md §2.7.5, with the changes of the module docstring) as
     one CasADi NLP (SX, IPOPT), built once per worker and called per step through the shared
@@ -775,11 +787,7 @@ class BranchNMPC(SolveCycle):
                 lg[sub._rows[(n, j)]] = sum(prev["lam_g"][self._rows[(n, m)]] for m in members)
         lx[sub.layout["u_shared"]] = prev["lam_x"][self.layout["u_shared"]]
         if sub.with_fallback:
-            for n in ("u", "x", "sa"):
-                x[sub.layout[(n, "fb")]] = prev["x"][self.layout[(n, "fb")]]
-                lx[sub.layout[(n, "fb")]] = prev["lam_x"][self.layout[(n, "fb")]]
-            for n in (("rows", "fb"), "fb_stop"):
-                lg[sub._rows[n]] = prev["lam_g"][self._rows[n]]
+            _copy_fallback(sub, self, prev, x, lx, lg)
         x[sub.layout["u_shared"]] = prev["x"][self.layout["u_shared"]]
         return {"x": x, "lam_x": lx, "lam_g": lg, "x_ref": prev["x_ref"]}
 
@@ -797,11 +805,7 @@ class BranchNMPC(SolveCycle):
                 lg[self._rows[(n, b)]] = share[b] * prev["lam_g"][sub._rows[(n, j)]]
         lx[self.layout["u_shared"]] = prev["lam_x"][sub.layout["u_shared"]]
         if sub.with_fallback:
-            for n in ("u", "x", "sa"):
-                x[self.layout[(n, "fb")]] = prev["x"][sub.layout[(n, "fb")]]
-                lx[self.layout[(n, "fb")]] = prev["lam_x"][sub.layout[(n, "fb")]]
-            for n in (("rows", "fb"), "fb_stop"):
-                lg[self._rows[n]] = prev["lam_g"][sub._rows[n]]
+            _copy_fallback(self, sub, prev, x, lx, lg)
         else:
             for n in ("u", "x", "sa"):
                 x[self.layout[(n, "fb")]] = x[self.layout[(n, 0)]]
