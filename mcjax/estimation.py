@@ -897,14 +897,14 @@ def _splitting_one(run: _Run, pt, planner: str, score, event, dist, lay,
             margins[(r, x["split_episode"])] = mi
         return m
 
-    res = splitting(scores, (steps, dk), score.oriented_threshold,
-                    splitting_options(opts, seed, pt.index, abort), on_batch=on_batch)
+    so = splitting_options(opts, seed, pt.index, abort)
+    res = splitting(scores, (steps, dk), score.oriented_threshold, so, on_batch=on_batch)
     if not abort:  # auto spends what splitting left on plain MC
         run.progress.shrink(opts.budget - ev.evaluated)
     out = splitting_record(res, pt, planner, opts, score, checked, ev.undefined_warning(),
                            (steps, dk, sv))
-    out["splitting"]["options"]["abort_invalid"] = abort
-    out["splitting"]["options"]["abort_short"] = abort
+    out["splitting"]["options"].update(abort_invalid=so.abort_invalid,
+                                       abort_short=so.abort_short)
     return out
 
 

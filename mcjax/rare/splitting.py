@@ -150,7 +150,7 @@ class Replicate:
     root: np.ndarray = field(repr=False)
     final: np.ndarray = field(repr=False)  # episode numbers of the final population
     aborted: bool = False
-    abort_cause: str = ""   # why abort_invalid or abort_short stopped it ("roots": too few)
+    abort_cause: str = ""   # why abort_invalid or abort_short stopped it
 
     @property
     def iterations(self) -> int:
@@ -324,9 +324,10 @@ def splitting(scores: Scores, shape: tuple[int, int], threshold: float,
             cause = None
             if opts.abort_invalid and any(ln.end == "extinct" for ln in lanes):
                 cause = "a replicate went extinct"
-            elif opts.abort_invalid and np.mean([len(np.unique(ln.roots))
-                                                 for ln in lanes]) < MIN_ROOTS:
-                cause = "roots"
+            elif opts.abort_invalid and (roots := np.mean([len(np.unique(ln.roots))
+                                                           for ln in lanes])) < MIN_ROOTS:
+                cause = (f"the populations descend from {roots:.1f} first draws on average, "
+                         f"< {MIN_ROOTS:g}")
             elif opts.abort_short:
                 short = [(r, need) for r in live
                          if (need := short_of_budget(lanes[r].levels, lanes[r].killed, thr,
@@ -502,13 +503,7 @@ def result_of(reps: list[Replicate], thr: float) -> SplittingResult:
     stopped = [i for i, x in enumerate(reps) if x.aborted]
     if stopped:
         validated = False
-        roots_now = float(np.mean([x.roots for x in reps]))
-        cause = next((x.abort_cause for x in reps if x.aborted and x.abort_cause
-                      and x.abort_cause != "roots"), None)
-        if cause is None:
-            cause = ("a replicate went extinct" if any(x.extinct for x in reps) else
-                     f"the populations descend from {roots_now:.1f} first draws on average, "
-                     f"< {MIN_ROOTS:g}")
+        cause = next(x.abort_cause for x in reps if x.aborted)
         warns.append(f"stopped early, replicate{'s' if len(stopped) > 1 else ''} "
                      f"{', '.join(map(str, stopped))} below the threshold: the interval could no "
                      f"longer be the validated rule ({cause})")
